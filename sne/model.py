@@ -1,0 +1,128 @@
+"""SNEtransformer (Hu, Liang et al., CVPR 2024): the network, free of I/O.
+
+A patch of P points, centred, scaled to unit radius and rotated into its PCA
+frame, goes through L layers of
+
+    enhanced graph convolution   e_cj = MLP([x_j - x_c, x_c, x_j, f_j, f_j - f_c]),
+                                 f_c' = max_j e_cj        (static in-patch kNN graph)
+    Transformer encoder layer    global self-attention over all P points
+
+and a head predicts an unoriented unit normal for every patch point, in the
+patch's local frame. Checkpoint loading lives in `sne.checkpoint`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .edgeconv import EdgeConv
+
+
+@dataclass
+class ModelConfig:
+    """Architecture hyper-parameters; saved inside every checkpoint."""
+
+    patch_size: int = 700  # points per patch (P)
+    k_graph: int = 16  # neighbours per point in the in-patch graph (self included)
+    dim: int = 64  # feature width
+    layers: int = 4  # number of (graph conv + transformer) layers (L)
+    heads: int = 4  # attention heads
+    ffn_ratio: float = 2.0  # transformer feed-forward width / dim
+    dropout: float = 0.0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+    def validate(self) -> None:
+        if self.patch_size < 2:
+            raise ValueError(f"patch_size must be >= 2, got {self.patch_size}")
+        if not 1 <= self.k_graph <= self.patch_size:
+            raise ValueError(f"k_graph must be in [1, patch_size], got {self.k_graph}")
+        if self.dim % self.heads:
+            raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
+        if self.layers < 1:
+            raise ValueError(f"layers must be >= 1, got {self.layers}")
+
+
+class TransformerLayer(nn.Module):
+    """Pre-norm Transformer encoder layer on `F.scaled_dot_product_attention`."""
+
+    def __init__(self, dim: int, heads: int, ffn_ratio: float, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(round(dim * ffn_ratio))
+        self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.dropout = dropout
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        B, P, C = h.shape
+        q, k, v = self.qkv(self.norm1(h)).view(B, P, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        drop = self.dropout if self.training else 0.0
+        a = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)  # (B, heads, P, C/heads)
+        h = h + F.dropout(self.proj(a.transpose(1, 2).reshape(B, P, C)), drop, self.training)
+        return h + F.dropout(self.ffn(self.norm2(h)), drop, self.training)
+
+
+class SNETransformer(nn.Module):
+    """Per-point unoriented normals for normalised patches.
+
+    forward(local, graph):
+        local: `(B, P, 3)` float, patch coordinates in the PCA frame, unit radius.
+        graph: `(B, P, k)` int64, in-patch kNN indices (see `sne.patches.graph`).
+        returns `(B, P, 3)` unit normals in the same local frame.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        d = config.dim
+        self.convs = nn.ModuleList()
+        self.conv_norms = nn.ModuleList()
+        self.blocks = nn.ModuleList()
+        for i in range(config.layers):
+            self.convs.append(EdgeConv(3 if i == 0 else d, d))
+            self.conv_norms.append(nn.LayerNorm(d))
+            self.blocks.append(TransformerLayer(d, config.heads, config.ffn_ratio, config.dropout))
+        self.head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 3))
+
+    def forward(self, local: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+        if local.ndim != 3 or local.shape[-1] != 3:
+            raise ValueError(f"local must have shape (B, P, 3), got {tuple(local.shape)}")
+        if graph.ndim != 3 or graph.shape[:2] != local.shape[:2]:
+            raise ValueError(f"graph must have shape (B, P, k) matching local, got {tuple(graph.shape)}")
+        f = local
+        for i, (conv, norm, block) in enumerate(zip(self.convs, self.conv_norms, self.blocks)):
+            g = norm(conv(local, f, graph))
+            f = g if i == 0 else f + g
+            f = block(f)
+        return F.normalize(self.head(f), dim=-1, eps=1e-8)
+
+
+def sin_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Unoriented sin loss `||n_hat x n||`, averaged (optionally weighted) over points.
+
+    pred, target: `(..., 3)`; weights: broadcastable to `pred.shape[:-1]`.
+    """
+    target = F.normalize(target, dim=-1, eps=1e-8)
+    s = torch.linalg.vector_norm(torch.cross(pred, target, dim=-1), dim=-1)
+    if weights is None:
+        return s.mean()
+    w = weights.expand_as(s)
+    return (s * w).sum() / w.sum().clamp_min(1e-12)
