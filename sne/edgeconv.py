@@ -1,0 +1,331 @@
+"""Enhanced graph convolution (EdgeConv) with its edge-feature ops in the C++ core.
+
+For each patch point ``c`` and each of its ``k`` graph neighbours ``j``
+(``graph[b, c, :]``, usually including ``c`` itself)::
+
+    e_cj = [x_j - x_c, x_c, x_j, f_j, f_j - f_c]            # 9 + 2F channels
+    f_c' = max_j LeakyReLU(W e_cj + b)
+
+Three implementations share one parameter layout (``EdgeConv.linear``, an
+``nn.Linear(9 + 2F, out)``), so a module can switch ``impl`` at any time:
+
+``"fused"`` (default, fastest)
+    Decomposes the first linear layer. With ``W = [Wa | Wb | Wc | Wd | We]``
+    (column blocks of 3, 3, 3, F, F)::
+
+        W e_cj + b = (Wa + Wc) x_j + (Wd + We) f_j          # a[j],      per point
+                   + (Wb - Wa) x_c - We f_c + b             # centre[c], per point
+
+    Both terms are ``(B, P, out)`` torch matmuls; the C++ op :func:`gather_max`
+    computes ``centre[c] + max_j a[j]`` without ever forming the
+    ``(B, P, k, ·)`` edge tensor, and routes the gradient to the arg-max.
+    Exact only for the MLP this module has: ONE linear layer followed by a
+    monotone non-decreasing activation (LeakyReLU with slope >= 0, ReLU), since
+    then ``max_j act(z_j) = act(max_j z_j)``. A multi-layer MLP, a norm with
+    possibly negative scale (BatchNorm) before the max, or a non-monotone
+    activation (GELU, SiLU) are NOT supported by this variant: use ``"gather"``.
+``"gather"``
+    The C++ op :func:`edge_features` builds the full ``(B, P, k, 9 + 2F)`` edge
+    tensor (backward: scatter-add into ``x`` and ``f``); any MLP can follow it.
+    Here it is followed by Linear -> LeakyReLU -> max.
+``"torch"``
+    The literal formula in plain torch (``torch.gather``, ``cat``, ``Linear``,
+    ``leaky_relu``, ``max``): the reference for tests and the benchmark baseline.
+
+The C++ ops take float32 (training) or float64 (gradcheck) CPU tensors; a
+non-contiguous tensor is copied once to a contiguous one. CUDA tensors fall
+back to the same math written in torch, so GPU runs work with any ``impl``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F_
+from torch import nn
+
+from . import _core
+
+__all__ = [
+    "EdgeConv",
+    "edge_features",
+    "edge_features_torch",
+    "gather_max",
+    "gather_max_torch",
+    "IMPLS",
+]
+
+IMPLS = ("fused", "gather", "torch")
+_FLOATS = {torch.float32: "f32", torch.float64: "f64"}
+
+
+# --------------------------------------------------------------------------
+# validation
+
+
+def _check_workers(workers) -> int:
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)):
+        raise TypeError(f"workers must be an int (-1 for all cores), got {type(workers).__name__}")
+    workers = int(workers)
+    if workers == 0 or workers < -1:
+        raise ValueError(f"workers must be -1 (all cores) or a positive integer, got {workers}")
+    return workers
+
+
+def _check_float(name: str, t, ndim: int) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in _FLOATS:
+        raise TypeError(f"{name} must be float32 or float64, got {t.dtype}")
+    if t.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
+
+
+def _check_finite(name: str, t: torch.Tensor) -> None:
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _check_graph(graph, B: int, P: int) -> torch.Tensor:
+    """Returns graph as int64; raises on wrong type/shape or out-of-range indices."""
+    if not isinstance(graph, torch.Tensor):
+        raise TypeError(f"graph must be a torch.Tensor of int64 indices, got {type(graph).__name__}")
+    if graph.dtype.is_floating_point or graph.dtype.is_complex or graph.dtype == torch.bool:
+        raise TypeError(f"graph must hold integer indices (int64), got {graph.dtype}")
+    if graph.ndim != 3 or graph.shape[0] != B or graph.shape[1] != P:
+        raise ValueError(f"graph must have shape (B, P, k) = ({B}, {P}, k), got {tuple(graph.shape)}")
+    if graph.shape[2] < 1:
+        raise ValueError("graph must have k >= 1 neighbours per point")
+    graph = graph.to(torch.int64)
+    if graph.numel():
+        lo, hi = int(graph.min()), int(graph.max())
+        if lo < 0 or hi >= P:
+            raise ValueError(
+                f"graph indices must lie in [0, P) = [0, {P}), got values in [{lo}, {hi}]"
+            )
+    return graph
+
+
+def _check_xf(x, f) -> None:
+    _check_float("x", x, 3)
+    _check_float("f", f, 3)
+    if x.shape[2] != 3:
+        raise ValueError(f"x must have shape (B, P, 3), got {tuple(x.shape)}")
+    if f.shape[:2] != x.shape[:2]:
+        raise ValueError(f"f must have shape (B, P, F) = ({x.shape[0]}, {x.shape[1]}, F), got {tuple(f.shape)}")
+    if f.dtype != x.dtype:
+        raise TypeError(f"x and f must have the same dtype, got {x.dtype} and {f.dtype}")
+    if f.device != x.device:
+        raise ValueError(f"x and f must be on the same device, got {x.device} and {f.device}")
+    if x.shape[0] < 1 or x.shape[1] < 1:
+        raise ValueError(f"x must be non-empty, got shape {tuple(x.shape)}")
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    """Zero-copy NumPy view of a CPU tensor (copied once if not contiguous)."""
+    return t.detach().contiguous().numpy()
+
+
+def _uses_core(*ts: torch.Tensor) -> bool:
+    return all(t.device.type == "cpu" for t in ts)
+
+
+# --------------------------------------------------------------------------
+# plain-torch versions (reference, and the CUDA path)
+
+
+def edge_features_torch(x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+    """``[x_j - x_c, x_c, x_j, f_j, f_j - f_c]`` as ``(B, P, k, 9 + 2F)``, in plain torch."""
+    B, P, k = graph.shape
+    Fd = f.shape[2]
+    idx = graph.reshape(B, P * k, 1)
+    xj = torch.gather(x, 1, idx.expand(B, P * k, 3)).reshape(B, P, k, 3)
+    fj = torch.gather(f, 1, idx.expand(B, P * k, Fd)).reshape(B, P, k, Fd)
+    xc = x.unsqueeze(2).expand(B, P, k, 3)
+    fc = f.unsqueeze(2).expand(B, P, k, Fd)
+    return torch.cat([xj - xc, xc, xj, fj, fj - fc], dim=-1)
+
+
+def gather_max_torch(a: torch.Tensor, centre: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+    """``centre[b, c] + max_s a[b, graph[b, c, s]]`` as ``(B, P, C)``, in plain torch."""
+    B, P, k = graph.shape
+    C = a.shape[2]
+    aj = torch.gather(a, 1, graph.reshape(B, P * k, 1).expand(B, P * k, C)).reshape(B, P, k, C)
+    return centre + aj.max(dim=2).values
+
+
+# --------------------------------------------------------------------------
+# autograd wrappers of the C++ ops
+
+
+class _EdgeGather(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, f, graph, workers):
+        sfx = _FLOATS[x.dtype]
+        g = _np(graph)
+        E = getattr(_core, "edge_gather_" + sfx)(_np(x), _np(f), g, workers)
+        ctx.save_for_backward(graph)
+        ctx.F = f.shape[2]
+        ctx.workers = workers
+        return torch.from_numpy(E)
+
+    @staticmethod
+    def backward(ctx, dE):
+        (graph,) = ctx.saved_tensors
+        sfx = _FLOATS[dE.dtype]
+        dx, df = getattr(_core, "edge_gather_backward_" + sfx)(_np(dE), _np(graph), ctx.F, ctx.workers)
+        return torch.from_numpy(dx), torch.from_numpy(df), None, None
+
+
+class _GatherMax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, a, centre, graph, workers):
+        sfx = _FLOATS[a.dtype]
+        out, arg = getattr(_core, "gather_max_" + sfx)(_np(a), _np(centre), _np(graph), workers)
+        arg = torch.from_numpy(arg)
+        ctx.save_for_backward(arg)
+        ctx.mark_non_differentiable(arg)
+        ctx.workers = workers
+        return torch.from_numpy(out), arg
+
+    @staticmethod
+    def backward(ctx, dout, _darg):
+        (arg,) = ctx.saved_tensors
+        sfx = _FLOATS[dout.dtype]
+        da = getattr(_core, "gather_max_backward_" + sfx)(_np(dout), _np(arg), ctx.workers)
+        return torch.from_numpy(da), dout, None, None
+
+
+# --------------------------------------------------------------------------
+# public functional ops
+
+
+def edge_features(x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor, *, workers: int = -1) -> torch.Tensor:
+    """Edge tensor ``E[b, c, s] = [x_j - x_c, x_c, x_j, f_j, f_j - f_c]``, ``j = graph[b, c, s]``.
+
+    x: ``(B, P, 3)``, f: ``(B, P, F)`` float32/float64 (same dtype), graph:
+    ``(B, P, k)`` integer indices into ``[0, P)`` (converted to int64).
+    Returns ``(B, P, k, 9 + 2F)``, differentiable w.r.t. x and f. On CPU it runs
+    in the C++ core (GIL released, ``workers`` threads, -1 = all cores); on
+    other devices it runs :func:`edge_features_torch`.
+    """
+    workers = _check_workers(workers)
+    _check_xf(x, f)
+    graph = _check_graph(graph, x.shape[0], x.shape[1])
+    if graph.device != x.device:
+        raise ValueError(f"graph must be on the same device as x ({x.device}), got {graph.device}")
+    _check_finite("x", x)
+    _check_finite("f", f)
+    if not _uses_core(x):
+        return edge_features_torch(x, f, graph)
+    return _EdgeGather.apply(x, f, graph, workers)
+
+
+def gather_max(a: torch.Tensor, centre: torch.Tensor, graph: torch.Tensor, *, workers: int = -1) -> torch.Tensor:
+    """``out[b, c] = centre[b, c] + max_s a[b, graph[b, c, s]]`` (channel-wise max).
+
+    a, centre: ``(B, P, C)`` float32/float64 (same dtype); graph: ``(B, P, k)``
+    integer indices into ``[0, P)``. Returns ``(B, P, C)``, differentiable w.r.t.
+    a (gradient goes to the arg-max neighbour per channel; among exactly equal
+    values the first in graph order wins) and centre. CPU runs in the C++ core,
+    other devices run :func:`gather_max_torch`.
+    """
+    workers = _check_workers(workers)
+    _check_float("a", a, 3)
+    _check_float("centre", centre, 3)
+    if centre.shape != a.shape:
+        raise ValueError(f"centre must have the shape of a {tuple(a.shape)}, got {tuple(centre.shape)}")
+    if centre.dtype != a.dtype:
+        raise TypeError(f"a and centre must have the same dtype, got {a.dtype} and {centre.dtype}")
+    if a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"a must be non-empty, got shape {tuple(a.shape)}")
+    graph = _check_graph(graph, a.shape[0], a.shape[1])
+    if not (a.device == centre.device == graph.device):
+        raise ValueError("a, centre and graph must be on the same device")
+    _check_finite("a", a)
+    _check_finite("centre", centre)
+    return _gather_max(a, centre, graph, workers)
+
+
+def _gather_max(a, centre, graph, workers):
+    if not _uses_core(a):
+        return gather_max_torch(a, centre, graph)
+    return _GatherMax.apply(a, centre, graph, workers)[0]
+
+
+# --------------------------------------------------------------------------
+# module
+
+
+class EdgeConv(nn.Module):
+    """``f_c' = max_j LeakyReLU(W [x_j - x_c, x_c, x_j, f_j, f_j - f_c] + b)``.
+
+    Parameters
+    ----------
+    in_features : F, channels of ``f``.
+    out_features : output channels.
+    negative_slope : LeakyReLU slope, must be >= 0 (monotone activation, which
+        the ``"fused"`` variant relies on; 0 gives ReLU).
+    impl : ``"fused"`` (default, fastest; C++ gather-max over a decomposed
+        linear layer), ``"gather"`` (C++ edge tensor + Linear) or ``"torch"``
+        (plain-torch reference). All share ``self.linear`` (``nn.Linear(9 + 2F,
+        out)``, input columns ordered ``[x_j - x_c, x_c, x_j, f_j, f_j - f_c]``),
+        so ``impl`` can be changed on a trained module.
+    workers : threads for the C++ ops (-1 = all cores).
+
+    ``forward(x (B, P, 3), f (B, P, F), graph (B, P, k) int64) -> (B, P, out)``.
+    CUDA inputs use the same math in torch.
+    """
+
+    def __init__(self, in_features: int, out_features: int, negative_slope: float = 0.2,
+                 impl: str = "fused", workers: int = -1):
+        super().__init__()
+        if int(in_features) < 0 or int(out_features) < 1:
+            raise ValueError(f"need in_features >= 0 and out_features >= 1, got {in_features}, {out_features}")
+        if not negative_slope >= 0:
+            raise ValueError(f"negative_slope must be >= 0 (monotone activation), got {negative_slope}")
+        self.in_features = int(in_features)
+        self.out_features = int(out_features)
+        self.negative_slope = float(negative_slope)
+        self.impl = impl
+        self.workers = _check_workers(workers)
+        self.linear = nn.Linear(9 + 2 * self.in_features, self.out_features)
+
+    @property
+    def impl(self) -> str:
+        return self._impl
+
+    @impl.setter
+    def impl(self, value: str) -> None:
+        if value not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {value!r}")
+        self._impl = value
+
+    def extra_repr(self) -> str:
+        return (f"in_features={self.in_features}, out_features={self.out_features}, "
+                f"negative_slope={self.negative_slope}, impl={self.impl!r}")
+
+    def forward(self, x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
+        _check_xf(x, f)
+        if f.shape[2] != self.in_features:
+            raise ValueError(f"f must have {self.in_features} channels, got shape {tuple(f.shape)}")
+        graph = _check_graph(graph, x.shape[0], x.shape[1])
+        if graph.device != x.device:
+            raise ValueError(f"graph must be on the same device as x ({x.device}), got {graph.device}")
+        if self.impl == "torch":
+            E = edge_features_torch(x, f, graph)
+            z = F_.leaky_relu(self.linear(E), self.negative_slope)
+            return z.max(dim=2).values
+        if self.impl == "gather":
+            E = _EdgeGather.apply(x, f, graph, self.workers) if _uses_core(x) else edge_features_torch(x, f, graph)
+            z = F_.leaky_relu(self.linear(E), self.negative_slope)
+            return z.max(dim=2).values
+        # fused: per-point terms, then centre + max over neighbours, then activation.
+        W, b = self.linear.weight, self.linear.bias
+        Fd = self.in_features
+        Wa, Wb, Wc = W[:, 0:3], W[:, 3:6], W[:, 6:9]
+        Wd, We = W[:, 9:9 + Fd], W[:, 9 + Fd:]
+        h = torch.cat([x, f], dim=-1)
+        a = F_.linear(h, torch.cat([Wa + Wc, Wd + We], dim=1))
+        centre = F_.linear(h, torch.cat([Wb - Wa, -We], dim=1), b)
+        z = _gather_max(a, centre, graph, self.workers)
+        return F_.leaky_relu(z, self.negative_slope)
