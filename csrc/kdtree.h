@@ -4,6 +4,7 @@
 #include <nanoflann.hpp>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <limits>
 #include <memory>
@@ -61,6 +62,42 @@ class HeapKNNResult {
   std::vector<Entry>& heap_;
 };
 
+// Hybrid search: the (at most) k nearest points with squared distance <= r2.
+class HybridResult {
+ public:
+  using Entry = HeapKNNResult::Entry;
+  HybridResult(size_t k, float r2, std::vector<Entry>& buf) : k_(k), r2_(r2), heap_(buf) {
+    heap_.clear();
+    heap_.reserve(k);
+  }
+  inline bool full() const { return heap_.size() == k_; }
+  inline size_t size() const { return heap_.size(); }
+  // nanoflann accepts a point when dist < worstDist(); nextafter keeps d == r2 in.
+  inline float worstDist() const {
+    return full() ? heap_.front().first : std::nextafter(r2_, std::numeric_limits<float>::max());
+  }
+  template <class I>
+  inline bool addPoint(float d, I idx) {
+    if (!(d <= r2_)) return true;
+    Entry e(d, static_cast<uint32_t>(idx));
+    if (heap_.size() < k_) {
+      heap_.push_back(e);
+      std::push_heap(heap_.begin(), heap_.end());
+    } else if (e < heap_.front()) {
+      std::pop_heap(heap_.begin(), heap_.end());
+      heap_.back() = e;
+      std::push_heap(heap_.begin(), heap_.end());
+    }
+    return true;
+  }
+  void sort() { std::sort_heap(heap_.begin(), heap_.end()); }
+
+ private:
+  size_t k_;
+  float r2_;
+  std::vector<Entry>& heap_;
+};
+
 class KDTree {
  public:
   using Metric = nanoflann::L2_Simple_Adaptor<float, PointCloudAdaptor, float>;
@@ -91,6 +128,20 @@ class KDTree {
       out_idx[i] = static_cast<int64_t>(scratch[i].second);
       if (out_sqdist) out_sqdist[i] = scratch[i].first;
     }
+  }
+
+  // Hybrid search: the min(k, #within) nearest points with squared distance
+  // <= r2, sorted ascending (ties by index); returns how many were written.
+  size_t hybrid(const float* q, float r2, size_t k, int64_t* out_idx, float* out_sqdist,
+                std::vector<HeapKNNResult::Entry>& scratch) const {
+    HybridResult res(k, r2, scratch);
+    index_->findNeighbors(res, q, SearchParams());
+    res.sort();
+    for (size_t i = 0; i < scratch.size(); ++i) {
+      out_idx[i] = static_cast<int64_t>(scratch[i].second);
+      if (out_sqdist) out_sqdist[i] = scratch[i].first;
+    }
+    return scratch.size();
   }
 
   // All points within squared radius r2, sorted ascending; returns them in `out`.

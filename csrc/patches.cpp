@@ -1,5 +1,208 @@
+// Patch extraction: for each centre, its P nearest points, centred at the
+// centre, rotated into the patch's PCA frame and scaled by the patch radius.
+// Conventions (documented in sne/patches.py, tested against NumPy):
+//   R columns = eigenvectors of the patch covariance (mean-centred, float64),
+//   eigenvalues descending; col j (j = 0, 1) signed so sum_i (d_i . e_j)^3 > 0
+//   (d_i = p_i - c), falling back to "largest-|.| component positive" when that
+//   third moment is ~0 (|m3| <= 1e-6 * sum |d_i . e_j|^3); col 2 = col 0 x col 1.
+//   local = (p - c) @ R / r, r = max_i |p_i - c| (r = 0 -> local = 0).
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
 #include "common.h"
+#include "kdtree.h"
+#include "parallel.h"
 
 namespace sne {
-void register_patches(py::module_& m) { (void)m; }
+
+// Cyclic Jacobi eigen-decomposition of a symmetric 3x3 matrix (float64).
+// On return w holds eigenvalues, V's columns the matching unit eigenvectors,
+// sorted by descending eigenvalue.
+void eig_sym3(const double A[3][3], double w[3], double V[3][3]) {
+  double a[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      a[i][j] = A[i][j];
+      V[i][j] = (i == j) ? 1.0 : 0.0;
+    }
+  static const int P[3] = {0, 0, 1}, Q[3] = {1, 2, 2};
+  for (int sweep = 0; sweep < 50; ++sweep) {
+    const double off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
+    const double diag = a[0][0] * a[0][0] + a[1][1] * a[1][1] + a[2][2] * a[2][2];
+    if (off == 0.0 || off <= 1e-36 * diag) break;
+    for (int r = 0; r < 3; ++r) {
+      const int p = P[r], q = Q[r];
+      const double apq = a[p][q];
+      if (apq == 0.0) continue;
+      const double theta = (a[q][q] - a[p][p]) / (2.0 * apq);
+      double t;
+      if (std::fabs(theta) > 1e150)
+        t = 0.5 / theta;
+      else
+        t = (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
+      const double c = 1.0 / std::sqrt(t * t + 1.0), s = t * c;
+      for (int k = 0; k < 3; ++k) {  // A <- A J (columns p, q)
+        const double akp = a[k][p], akq = a[k][q];
+        a[k][p] = c * akp - s * akq;
+        a[k][q] = s * akp + c * akq;
+      }
+      for (int k = 0; k < 3; ++k) {  // A <- J^T A (rows p, q)
+        const double apk = a[p][k], aqk = a[q][k];
+        a[p][k] = c * apk - s * aqk;
+        a[q][k] = s * apk + c * aqk;
+      }
+      a[p][q] = a[q][p] = 0.0;
+      for (int k = 0; k < 3; ++k) {  // V <- V J
+        const double vkp = V[k][p], vkq = V[k][q];
+        V[k][p] = c * vkp - s * vkq;
+        V[k][q] = s * vkp + c * vkq;
+      }
+    }
+  }
+  int order[3] = {0, 1, 2};
+  const double d[3] = {a[0][0], a[1][1], a[2][2]};
+  std::stable_sort(order, order + 3, [&](int x, int y) { return d[x] > d[y]; });
+  double Vs[3][3];
+  for (int j = 0; j < 3; ++j) {
+    w[j] = d[order[j]];
+    for (int i = 0; i < 3; ++i) Vs[i][j] = V[i][order[j]];
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) V[i][j] = Vs[i][j];
+}
+
+namespace {
+
+// One patch: pts (P,3) float32 world points, c the centre. Writes local (P,3),
+// R (3,3 row-major, columns = axes) and the radius.
+void frame_patch(const float* const* rows, size_t P, const float* c, float* local, float* Rout,
+                 float* radius, std::vector<double>& d) {
+  d.resize(3 * P);
+  double mean[3] = {0, 0, 0};
+  double r2max = 0.0;
+  for (size_t i = 0; i < P; ++i) {
+    double x = double(rows[i][0]) - c[0], y = double(rows[i][1]) - c[1], z = double(rows[i][2]) - c[2];
+    d[3 * i] = x;
+    d[3 * i + 1] = y;
+    d[3 * i + 2] = z;
+    mean[0] += x;
+    mean[1] += y;
+    mean[2] += z;
+    r2max = std::max(r2max, x * x + y * y + z * z);
+  }
+  for (double& m : mean) m /= double(P);
+  double C[3][3] = {{0, 0, 0}, {0, 0, 0}, {0, 0, 0}};
+  for (size_t i = 0; i < P; ++i) {
+    const double x = d[3 * i] - mean[0], y = d[3 * i + 1] - mean[1], z = d[3 * i + 2] - mean[2];
+    C[0][0] += x * x;
+    C[0][1] += x * y;
+    C[0][2] += x * z;
+    C[1][1] += y * y;
+    C[1][2] += y * z;
+    C[2][2] += z * z;
+  }
+  C[1][0] = C[0][1];
+  C[2][0] = C[0][2];
+  C[2][1] = C[1][2];
+  double w[3], V[3][3];
+  eig_sym3(C, w, V);
+  for (int j = 0; j < 2; ++j) {
+    double m3 = 0.0, a3 = 0.0;
+    for (size_t i = 0; i < P; ++i) {
+      const double t = d[3 * i] * V[0][j] + d[3 * i + 1] * V[1][j] + d[3 * i + 2] * V[2][j];
+      const double t3 = t * t * t;
+      m3 += t3;
+      a3 += std::fabs(t3);
+    }
+    bool flip;
+    if (std::fabs(m3) > 1e-6 * a3) {
+      flip = m3 < 0;
+    } else {
+      int best = 0;
+      for (int i = 1; i < 3; ++i)
+        if (std::fabs(V[i][j]) > std::fabs(V[best][j])) best = i;
+      flip = V[best][j] < 0;
+    }
+    if (flip)
+      for (int i = 0; i < 3; ++i) V[i][j] = -V[i][j];
+  }
+  // Third axis = e0 x e1 (proper rotation), renormalised.
+  V[0][2] = V[1][0] * V[2][1] - V[2][0] * V[1][1];
+  V[1][2] = V[2][0] * V[0][1] - V[0][0] * V[2][1];
+  V[2][2] = V[0][0] * V[1][1] - V[1][0] * V[0][1];
+  {
+    const double nn = std::sqrt(V[0][2] * V[0][2] + V[1][2] * V[1][2] + V[2][2] * V[2][2]);
+    for (int i = 0; i < 3; ++i) V[i][2] /= nn;
+  }
+  const double r = std::sqrt(r2max);
+  const double inv = r > 0 ? 1.0 / r : 0.0;
+  for (size_t i = 0; i < P; ++i) {
+    const double x = d[3 * i], y = d[3 * i + 1], z = d[3 * i + 2];
+    for (int j = 0; j < 3; ++j)
+      local[3 * i + j] = static_cast<float>((x * V[0][j] + y * V[1][j] + z * V[2][j]) * inv);
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) Rout[3 * i + j] = static_cast<float>(V[i][j]);
+  *radius = static_cast<float>(r);
+}
+
+py::tuple extract_patches(const KDTree& tree, const farray& centers, size_t P, int workers) {
+  require_shape(centers, "centers", {-1, 3});
+  if (P < 1 || P > tree.size())
+    throw std::invalid_argument("patch_size must be in [1, n_points], got " + std::to_string(P));
+  const int nw = resolve_workers(workers);
+  const py::ssize_t B = centers.shape(0), Ps = static_cast<py::ssize_t>(P);
+  py::array_t<int64_t> idx({B, Ps});
+  py::array_t<float> local({B, Ps, py::ssize_t(3)});
+  py::array_t<float> rot({B, py::ssize_t(3), py::ssize_t(3)});
+  py::array_t<float> rad(B);
+  const float* cp = centers.data();
+  int64_t* ip = idx.mutable_data();
+  float* lp = local.mutable_data();
+  float* rp = rot.mutable_data();
+  float* dp = rad.mutable_data();
+  const float* pts = tree.data();
+  {
+    py::gil_scoped_release release;
+    parallel_for(static_cast<size_t>(B), nw, 64, [&](size_t lo, size_t hi) {
+      std::vector<HeapKNNResult::Entry> scratch;
+      std::vector<double> d;
+      std::vector<const float*> rows(P);
+      for (size_t b = lo; b < hi; ++b) {
+        int64_t* ib = ip + b * P;
+        tree.knn(cp + 3 * b, P, ib, nullptr, scratch);
+        for (size_t i = 0; i < P; ++i) rows[i] = pts + 3 * ib[i];
+        frame_patch(rows.data(), P, cp + 3 * b, lp + b * P * 3, rp + 9 * b, dp + b, d);
+      }
+    });
+  }
+  return py::make_tuple(idx, local, rot, rad);
+}
+
+py::array_t<double> eig_sym3_py(const darray& A) {
+  require_shape(A, "A", {3, 3});
+  double a[3][3], w[3], V[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) a[i][j] = A.at(i, j);
+  eig_sym3(a, w, V);
+  py::array_t<double> out({4, 3});
+  auto o = out.mutable_unchecked<2>();
+  for (int j = 0; j < 3; ++j) o(0, j) = w[j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) o(1 + i, j) = V[i][j];
+  return out;
+}
+
+}  // namespace
+
+void register_patches(py::module_& m) {
+  m.def("extract_patches", &extract_patches, py::arg("tree"), py::arg("centers"), py::arg("patch_size"),
+        py::arg("workers"),
+        "(tree, centers (B,3), P, workers) -> (indices (B,P) int64, local (B,P,3) f32, "
+        "rotations (B,3,3) f32, radii (B,) f32)");
+  m.def("eig_sym3", &eig_sym3_py, py::arg("A"),
+        "symmetric 3x3 -> (4,3): row 0 eigenvalues (descending), rows 1..3 eigenvectors as columns");
+}
+
 }  // namespace sne
