@@ -1,0 +1,451 @@
+"""Whole-cloud prediction with an SNEtransformer model.
+
+The model predicts normals for fixed-size patches (the `P` nearest neighbours of
+a centre point, normalised and rotated into their PCA frame; see `sne.patches`).
+`predict_normals` turns that into normals for a whole cloud in one of two modes:
+
+cover (default)
+    Pick patch centres so that every point lies in the *inner* part of at
+    least one patch (among the `cover_fraction * P` points nearest to its
+    centre), run the model on those patches only, and merge each point's
+    predictions from all patches that contain it. A cloud needs roughly
+    `2-3 N / (cover_fraction * P)` patches instead of `N`.
+
+per-point
+    One patch per query point; the point's normal is the prediction for the
+    patch's centre (index 0 of the nearest-first patch). Slow (one patch per
+    point); meant for `.pidx` evaluation of a few thousand points and as the
+    accuracy reference for the cover.
+
+Merging (cover mode). Normals are unoriented, so a point's contributions are
+merged sign-invariantly: the weighted sum of outer products `sum_i w_i n_i n_i^T`
+is accumulated and its principal eigenvector is the merged normal (flipping any
+contribution's sign changes nothing). The weight favours patches whose centre is
+near the point: `w = exp(-(d / (sigma r))^2)` with `d` the distance from the
+patch centre, `r` the patch radius and `sigma = merge_sigma`. The output sign
+follows the contribution with the largest weight, so a point predicted by a
+single patch gets exactly that patch's prediction.
+
+Memory stays bounded: the centres are chosen up front (an int64 array), then
+patches are extracted, run and merged `chunk_size` patches at a time; the
+accumulators are `(N, 6)` float64 plus `(N, 4)` for the best contribution.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+MODES = ("cover", "per-point")
+MIN_POINTS = 3
+
+__all__ = ["predict_normals", "select_centers", "merge_normals", "check_points", "MODES", "MIN_POINTS"]
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def check_points(points, drop_invalid: bool = False, name: str = "points"):
+    """Validate a cloud at the boundary; shared by `sne.api.estimate_normals` and the CLI.
+
+    points: `(N, 3)` array-like of any real dtype (converted once to float32 C-contiguous).
+    Rows with NaN or inf raise ValueError (giving their count) unless `drop_invalid`,
+    in which case they are set aside.
+    Returns `(valid_points (M, 3) float32, valid_mask (N,) bool or None when all rows are valid)`.
+    """
+    if isinstance(points, torch.Tensor):
+        points = points.detach().cpu().numpy()
+    arr = np.asarray(points)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real numeric (N, 3) array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise ValueError(f"{name} is empty (0 points)")
+    arr = np.ascontiguousarray(arr, dtype=np.float32)
+    finite = np.isfinite(arr).all(axis=1)
+    n_bad = int(arr.shape[0] - np.count_nonzero(finite))
+    mask = None
+    if n_bad:
+        if not drop_invalid:
+            raise ValueError(
+                f"{name} has {n_bad} row(s) with NaN or inf coordinates (first at row {int(np.argmin(finite))}); "
+                "remove them or pass drop_invalid=True (CLI: --drop-invalid)"
+            )
+        mask = finite
+        arr = np.ascontiguousarray(arr[finite])
+    if arr.shape[0] < MIN_POINTS:
+        raise ValueError(f"{name} has {arr.shape[0]} valid point(s); at least {MIN_POINTS} are needed")
+    return arr, mask
+
+
+def _check_device(device) -> torch.device:
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device must be 'cpu' or 'cuda[:index]', got {device!r}") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda[:index]', got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"device={device!r} requested but CUDA is not available to this torch build "
+                f"({torch.__version__}); use device='cpu'"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device={device!r}: only {torch.cuda.device_count()} CUDA device(s) present")
+    return dev
+
+
+def _positive_int(value, name: str, allow_none: bool = True):
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+# ----------------------------------------------------------------------------- cover
+
+
+def select_centers(
+    points: np.ndarray,
+    inner: int,
+    *,
+    tree=None,
+    candidates: np.ndarray | None = None,
+    seed: int = 0,
+    workers: int = -1,
+) -> np.ndarray:
+    """Greedy cover: patch centres such that every candidate is among the `inner`
+    nearest neighbours of at least one centre.
+
+    points: `(N, 3)` float32. inner: points each centre covers (its `inner` nearest,
+    itself included). candidates: `(M,)` int64 point indices that must be covered
+    (default all); centres are drawn from them. Candidates are visited in a random
+    order (`seed`); an uncovered one becomes a centre and covers its `inner`
+    neighbours. kNN queries are batched; acceptance stays sequential, so the result
+    equals the one-at-a-time greedy. Returns `(C,)` int64 centre indices.
+    """
+    from .knn import KDTree
+
+    n = points.shape[0]
+    inner = max(1, min(int(inner), n))
+    if tree is None:
+        tree = KDTree(points)
+    order = np.arange(n, dtype=np.int64) if candidates is None else np.unique(np.asarray(candidates, dtype=np.int64))
+    order = np.random.default_rng(seed).permutation(order)
+    covered = np.zeros(n, dtype=bool)
+    centres: list[int] = []
+    pos = 0
+    # Expected centres ~ 2.5 n / inner; query a few per expected remaining centre.
+    block_size = 256
+    while pos < order.size:
+        block = order[pos : pos + block_size]
+        pos += block.size
+        block = block[~covered[block]]
+        if block.size == 0:
+            continue
+        _, nbr = tree.query(points[block], k=inner, workers=workers)
+        nbr = np.asarray(nbr, dtype=np.int64).reshape(block.size, inner)
+        for i in range(block.size):
+            c = block[i]
+            if covered[c]:
+                continue
+            covered[nbr[i]] = True
+            covered[c] = True
+            centres.append(int(c))
+    return np.asarray(centres, dtype=np.int64)
+
+
+# ----------------------------------------------------------------------------- merge
+
+_UPPER = (np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2]))
+
+
+class _Merger:
+    """Sign-invariant weighted merge of per-point normal contributions."""
+
+    def __init__(self, n: int):
+        self.acc = np.zeros((n, 6), dtype=np.float64)
+        self.best_w = np.full(n, -1.0, dtype=np.float64)
+        self.best_n = np.zeros((n, 3), dtype=np.float64)
+
+    def add(self, indices: np.ndarray, normals: np.ndarray, weights: np.ndarray) -> None:
+        """indices `(E,)` int64, normals `(E, 3)`, weights `(E,)`; non-finite normals are skipped."""
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        weights = np.asarray(weights, dtype=np.float64).reshape(-1)
+        ok = np.isfinite(normals).all(axis=1) & np.isfinite(weights) & (weights > 0)
+        if not ok.all():
+            indices, normals, weights = indices[ok], normals[ok], weights[ok]
+        if indices.size == 0:
+            return
+        outer = normals[:, _UPPER[0]] * normals[:, _UPPER[1]] * weights[:, None]
+        np.add.at(self.acc, indices, outer)
+        # Best contribution: the largest weight; among equal weights the last one (any chunking).
+        np.maximum.at(self.best_w, indices, weights)
+        win = weights >= self.best_w[indices]
+        self.best_n[indices[win]] = normals[win]
+
+    def result(self, block: int = 1 << 18) -> np.ndarray:
+        n = self.acc.shape[0]
+        out = np.full((n, 3), np.nan, dtype=np.float32)
+        for lo in range(0, n, block):
+            hi = min(n, lo + block)
+            a = self.acc[lo:hi]
+            m = np.empty((hi - lo, 3, 3), dtype=np.float64)
+            m[:, _UPPER[0], _UPPER[1]] = a
+            m[:, _UPPER[1], _UPPER[0]] = a
+            has = self.best_w[lo:hi] > 0
+            vec = np.zeros((hi - lo, 3), dtype=np.float64)
+            if has.any():
+                _, v = np.linalg.eigh(m[has])
+                vec[has] = v[:, :, -1]
+            ref = self.best_n[lo:hi]
+            sign = np.where(np.einsum("ij,ij->i", vec, ref) < 0, -1.0, 1.0)
+            vec *= sign[:, None]
+            vec /= np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-30)
+            vec[~has] = np.nan
+            out[lo:hi] = vec
+        return out
+
+
+def merge_normals(n_points: int, indices, normals, weights) -> np.ndarray:
+    """Merge unoriented normal contributions per point (the cover's merge rule).
+
+    indices: `(E,)` int64 point indices; normals: `(E, 3)` unit normals; weights: `(E,)` > 0.
+    Returns `(n_points, 3)` float32: the principal eigenvector of `sum w n n^T` per point,
+    signed like that point's largest-weight contribution; NaN rows for points without one.
+    Flipping the sign of any contribution gives the same result.
+    """
+    m = _Merger(int(n_points))
+    m.add(indices, normals, weights)
+    return m.result()
+
+
+# ----------------------------------------------------------------------------- model plumbing
+
+
+def _resolve_model(model, weights, dev: torch.device):
+    if model is not None and weights is not None:
+        raise ValueError("pass either model= or weights=, not both")
+    if model is None:
+        from .checkpoint import DEFAULT_WEIGHTS, load_model
+
+        if weights is None and not DEFAULT_WEIGHTS.exists():
+            raise FileNotFoundError(
+                f"the shipped default model {DEFAULT_WEIGHTS} is missing from this install; "
+                "pass weights=PATH (CLI: --weights PATH) or use method='pca'/'jet'"
+            )
+        model, _ = load_model(weights, device=dev)
+    if not hasattr(model, "config") or not hasattr(model.config, "patch_size"):
+        raise TypeError(f"model must be an sne SNETransformer (with a .config), got {type(model).__name__}")
+    return model
+
+
+def _as_numpy(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+# ----------------------------------------------------------------------------- predictor
+
+
+def predict_normals(
+    points,
+    *,
+    model=None,
+    weights=None,
+    mode: str = "cover",
+    query_indices=None,
+    batch_size: int = 16,
+    threads: int | None = None,
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+    drop_invalid: bool = False,
+    chunk_size: int | None = None,
+    cover_fraction: float = 0.5,
+    merge_sigma: float = 0.5,
+    return_info: bool = False,
+):
+    """Unoriented unit normals for a whole cloud with an SNEtransformer model.
+
+    points: `(N, 3)` array-like (any real dtype; converted once to float32).
+    model / weights: an `SNETransformer` instance, or a checkpoint path; neither means
+        the shipped default `sne/weights/default.pt`. A given model is put in eval mode
+        (restored afterwards) and moved to `device`.
+    mode: "cover" (patches covering the cloud, predictions merged; default) or
+        "per-point" (one patch per query point, its centre's prediction).
+    query_indices: `(M,)` int64 indices into `points`; only those points' normals are
+        returned, `(M, 3)`. In cover mode only the query points need covering, so
+        fewer patches run (they still see their full neighbourhood). Default: all points.
+    batch_size: patches per model call. chunk_size: patches extracted and merged at a
+        time (bounds memory; default `max(64 * batch_size, 1024)`); it does not change
+        the result.
+    threads: torch intra-op threads and kd-tree/patch workers for this call (restored
+        afterwards); None keeps torch's setting and uses all cores for the C++ parts.
+    device: "cpu" or "cuda[:i]" (ValueError when CUDA is not available).
+    seed: seeds the cover's visiting order (results are deterministic for a seed).
+    progress: called as `progress(done_patches, total_patches)` after each batch.
+    drop_invalid: rows with NaN/inf raise ValueError by default; with True they are
+        left out of the computation and their output rows are NaN (so rows stay
+        aligned with the input).
+    cover_fraction: the inner part of a patch (fraction of P nearest the centre) that
+        counts as covered. merge_sigma: width of the merge weight (see module doc).
+    return_info: also return a dict (patches run, patch size, graph k, timings, ...).
+
+    Small clouds: with fewer points than the model's patch size P, patches hold all
+    N points (P = N) and the graph uses k = min(k_graph, N); fewer than 3 valid points
+    raise ValueError. Duplicate points are fine.
+
+    Returns `(N, 3)` float32 (or `(M, 3)` with query_indices), plus the info dict
+    when `return_info`.
+    """
+    t0 = time.perf_counter()
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    batch_size = _positive_int(batch_size, "batch_size", allow_none=False)
+    chunk_size = _positive_int(chunk_size, "chunk_size")
+    threads = _positive_int(threads, "threads")
+    if not (0.0 < float(cover_fraction) <= 1.0):
+        raise ValueError(f"cover_fraction must be in (0, 1], got {cover_fraction!r}")
+    if not (float(merge_sigma) > 0.0 and math.isfinite(float(merge_sigma))):
+        raise ValueError(f"merge_sigma must be a positive number, got {merge_sigma!r}")
+    if progress is not None and not callable(progress):
+        raise TypeError("progress must be a callable progress(done, total)")
+    dev = _check_device(device)
+
+    pts_all, valid = check_points(points, drop_invalid=drop_invalid)
+    n_total = valid.shape[0] if valid is not None else pts_all.shape[0]
+    n = pts_all.shape[0]
+
+    # Query indices refer to the caller's rows; map them onto the valid subset.
+    if query_indices is not None:
+        q = np.asarray(query_indices)
+        if q.ndim != 1 or not (np.issubdtype(q.dtype, np.integer) or q.size == 0):
+            raise ValueError(f"query_indices must be a 1-D integer array, got shape {q.shape} dtype {q.dtype}")
+        q = q.astype(np.int64)
+        if q.size and (q.min() < 0 or q.max() >= n_total):
+            raise ValueError(f"query_indices must lie in [0, {n_total}), got range [{q.min()}, {q.max()}]")
+        if valid is not None:
+            remap = np.cumsum(valid) - 1
+            q_valid = valid[q]
+            q_local = remap[q[q_valid]]
+        else:
+            q_valid = None
+            q_local = q
+    else:
+        q = None
+        q_valid = None
+        q_local = None
+
+    model = _resolve_model(model, weights, dev)
+    from . import patches as _patches
+    from .knn import KDTree
+
+    cfg = model.config
+    P = int(min(cfg.patch_size, n))
+    k = int(min(cfg.k_graph, P))
+    inner = max(1, int(round(float(cover_fraction) * P)))
+    workers = threads if threads is not None else -1
+    if chunk_size is None:
+        chunk_size = max(64 * batch_size, 1024)
+
+    old_threads = torch.get_num_threads()
+    was_training = model.training
+    info: dict = {}
+    try:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        model.eval()
+        model.to(dev)
+        tree = KDTree(pts_all)
+        t_cover = time.perf_counter()
+        if mode == "cover":
+            centres = select_centers(pts_all, inner, tree=tree, candidates=q_local, seed=seed, workers=workers)
+        else:
+            centres = np.arange(n, dtype=np.int64) if q_local is None else q_local
+        t_cover = time.perf_counter() - t_cover
+        total = int(centres.size)
+        merger = _Merger(n) if mode == "cover" else None
+        centre_out = np.full((total, 3), np.nan, dtype=np.float32) if mode == "per-point" else None
+        done = 0
+        t_model = 0.0
+        with torch.inference_mode():
+            for c0 in range(0, total, chunk_size):
+                ctr = centres[c0 : c0 + chunk_size]
+                pt = _patches.extract_at(None, ctr, P, tree=tree, workers=workers)
+                idx_chunk = _as_numpy(pt.indices)
+                local_chunk = _as_numpy(pt.local)
+                rot_chunk = _as_numpy(pt.rotations)
+                for b0 in range(0, ctr.size, batch_size):
+                    b1 = min(ctr.size, b0 + batch_size)
+                    local_b = np.ascontiguousarray(local_chunk[b0:b1], dtype=np.float32)
+                    g = _as_numpy(_patches.graph(local_b, k))
+                    tm = time.perf_counter()
+                    out = model(
+                        torch.from_numpy(local_b).to(dev),
+                        torch.from_numpy(np.ascontiguousarray(g, dtype=np.int64)).to(dev),
+                    )
+                    out = out.float().cpu().numpy()
+                    t_model += time.perf_counter() - tm
+                    rot_b = np.ascontiguousarray(rot_chunk[b0:b1], dtype=np.float32)
+                    if mode == "per-point":
+                        nw = _as_numpy(_patches.to_world(np.ascontiguousarray(out[:, :1]), rot_b))
+                        centre_out[c0 + b0 : c0 + b1] = nw[:, 0]
+                    else:
+                        nw = _as_numpy(_patches.to_world(out, rot_b))
+                        # local = (p - c) R / r, so |local| is the distance to the centre over
+                        # the patch radius (0 for a radius-0 patch of duplicates).
+                        d = np.linalg.norm(local_b.astype(np.float64), axis=-1)
+                        w = np.exp(-np.square(d / float(merge_sigma)))
+                        merger.add(idx_chunk[b0:b1], nw, w)
+                    done += b1 - b0
+                    if progress is not None:
+                        progress(done, total)
+        if mode == "cover":
+            merged = merger.result()
+            if q_local is not None:
+                merged = merged[q_local]
+        else:
+            merged = centre_out
+        info = {
+            "mode": mode,
+            "n_points": n_total,
+            "n_valid": n,
+            "n_invalid": n_total - n,
+            "n_patches": total,
+            "patch_size": P,
+            "k_graph": k,
+            "inner": inner if mode == "cover" else None,
+            "device": str(dev),
+            "threads": torch.get_num_threads(),
+            "seconds_cover": t_cover,
+            "seconds_model": t_model,
+        }
+    finally:
+        if threads is not None:
+            torch.set_num_threads(old_threads)
+        model.train(was_training)
+
+    # Back onto the caller's rows (NaN for invalid points).
+    if q is not None:
+        if q_valid is not None:
+            res = np.full((q.size, 3), np.nan, dtype=np.float32)
+            res[q_valid] = merged
+        else:
+            res = merged
+    elif valid is not None:
+        res = np.full((n_total, 3), np.nan, dtype=np.float32)
+        res[valid] = merged
+    else:
+        res = merged
+    res = np.ascontiguousarray(res, dtype=np.float32)
+    info["seconds"] = time.perf_counter() - t0
+    return (res, info) if return_info else res

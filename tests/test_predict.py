@@ -1,0 +1,295 @@
+"""Whole-cloud prediction: cover, merge, streaming, per-point mode, bad clouds."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from sne import KDTree, estimate_normals
+from sne import patches as sp
+from sne.model import ModelConfig, SNETransformer
+from sne.predict import check_points, merge_normals, predict_normals, select_centers
+from sne.shapes import sample_analytic
+
+
+def tiny_model(patch_size=64, k_graph=8, seed=0):
+    torch.manual_seed(seed)
+    return SNETransformer(ModelConfig(patch_size=patch_size, k_graph=k_graph, dim=16, layers=1, heads=2)).eval()
+
+
+class PlaneModel(nn.Module):
+    """Predicts the local z axis for every point: the patch's PCA normal."""
+
+    def __init__(self, patch_size=32, k_graph=8):
+        super().__init__()
+        self.config = ModelConfig(patch_size=patch_size, k_graph=k_graph, dim=16, layers=1, heads=2)
+        self.dummy = nn.Parameter(torch.zeros(1))
+
+    def forward(self, local, graph):
+        assert graph.shape[:2] == local.shape[:2] and graph.dtype == torch.int64
+        out = torch.zeros_like(local)
+        out[..., 2] = 1.0
+        return out
+
+
+def cloud(n=1500, name="torus", seed=0):
+    pts, _ = sample_analytic(name, n, np.random.default_rng(seed))[:2]
+    return np.asarray(pts, dtype=np.float32)
+
+
+def unit_rows(a):
+    return np.allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- cover
+
+
+@pytest.mark.parametrize("n,inner", [(500, 8), (2000, 32), (3000, 100)])
+def test_cover_reaches_every_point(n, inner):
+    pts = cloud(n, seed=n)
+    tree = KDTree(pts)
+    centres = select_centers(pts, inner, tree=tree, seed=1)
+    assert centres.dtype == np.int64 and len(np.unique(centres)) == len(centres)
+    # Each point must be among the `inner` nearest of some centre (the patch's inner part).
+    _, nbr = tree.query(pts[centres], k=inner, workers=1)
+    covered = np.zeros(n, bool)
+    covered[np.asarray(nbr).ravel()] = True
+    assert covered.all()
+    # ... and the patches that predict_normals extracts agree (nearest-first).
+    p = sp.extract_at(pts, centres, 2 * inner, tree=tree)
+    covered[:] = False
+    covered[np.asarray(p.indices)[:, :inner].ravel()] = True
+    assert covered.all()
+    # Far fewer patches than points.
+    assert len(centres) < 4 * n / inner
+
+
+def test_cover_candidates_subset():
+    pts = cloud(2000)
+    cand = np.random.default_rng(0).choice(2000, 50, replace=False)
+    centres = select_centers(pts, 16, candidates=cand)
+    _, nbr = KDTree(pts).query(pts[centres], k=16, workers=1)
+    assert np.isin(cand, np.asarray(nbr).ravel()).all()
+    assert np.isin(centres, cand).all() and len(centres) <= 50
+
+
+# ----------------------------------------------------------------------------- merge
+
+
+def reference_merge(n, idx, nrm, w):
+    out = np.full((n, 3), np.nan)
+    for i in range(n):
+        sel = idx == i
+        if not sel.any():
+            continue
+        m = np.einsum("e,ei,ej->ij", w[sel], nrm[sel], nrm[sel])
+        v = np.linalg.eigh(m)[1][:, -1]
+        best = np.flatnonzero(sel)[np.argmax(w[sel])]
+        out[i] = v * np.sign(v @ nrm[best])
+    return out
+
+
+def test_merge_matches_reference_and_ignores_sign_flips():
+    rng = np.random.default_rng(3)
+    n, e = 40, 400
+    idx = rng.integers(0, n - 2, e)  # last two points get nothing
+    base = rng.standard_normal((n, 3))
+    nrm = base[idx] + 0.3 * rng.standard_normal((e, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    w = rng.random(e) + 0.01
+    got = merge_normals(n, idx, nrm, w)
+    ref = reference_merge(n, idx, nrm, w)
+    np.testing.assert_allclose(got[:-2], ref[:-2], atol=1e-5)
+    assert np.isnan(got[-2:]).all()
+    flip = np.where(rng.random(e) < 0.5, -1.0, 1.0)
+    got_flipped = merge_normals(n, idx, nrm * flip[:, None], w)
+    # Unoriented: same line; the sign follows the best contribution.
+    np.testing.assert_allclose(np.abs(np.sum(got_flipped[:-2] * got[:-2], axis=1)), 1.0, atol=1e-5)
+    # A point seen by a single patch gets exactly that prediction.
+    one = merge_normals(3, np.array([0, 1, 2]), nrm[:3], w[:3])
+    np.testing.assert_allclose(one, nrm[:3], atol=1e-6)
+
+
+def test_merge_prefers_heavy_contributions():
+    a = np.array([[0, 0, 1.0], [1.0, 0, 0]])
+    got = merge_normals(1, np.array([0, 0]), a, np.array([0.9, 0.1]))
+    np.testing.assert_allclose(np.abs(got[0]), [0, 0, 1], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- predictor
+
+
+def test_plane_recovered_in_world_frame():
+    # A tilted noisy plane; a model answering the local PCA z axis must give the plane normal
+    # back in world coordinates in both modes (tests undoing each patch's rotation).
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    uv = rng.uniform(-1, 1, (800, 2))
+    pts = (np.c_[uv, 0.001 * rng.standard_normal(800)] @ q.T + [3, -2, 5]).astype(np.float32)
+    normal = q[:, 2]
+    for mode in ("cover", "per-point"):
+        out = predict_normals(pts, model=PlaneModel(), mode=mode)
+        assert out.shape == (800, 3) and out.dtype == np.float32
+        np.testing.assert_allclose(np.abs(out @ normal), 1.0, atol=1e-3)
+
+
+def test_streaming_chunks_give_same_result():
+    pts = cloud(1200)
+    m = tiny_model()
+    a, info = predict_normals(pts, model=m, return_info=True)
+    b = predict_normals(pts, model=m, chunk_size=3, batch_size=2)
+    c = predict_normals(pts, model=m, chunk_size=7, batch_size=64)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(a, c, atol=1e-5)
+    assert unit_rows(a)
+    assert 0 < info["n_patches"] < 1200 / 4 and info["patch_size"] == 64 and info["k_graph"] == 8
+
+
+def test_per_point_matches_manual_reference():
+    pts = cloud(600)
+    m = tiny_model()
+    q = np.array([0, 5, 17, 599, 5])
+    got = predict_normals(pts, model=m, mode="per-point", query_indices=q)
+    assert got.shape == (5, 3)
+    p = sp.extract_at(pts, q, 64)
+    local = torch.from_numpy(np.asarray(p.local, dtype=np.float32))
+    g = torch.as_tensor(np.asarray(sp.graph(np.asarray(p.local, dtype=np.float32), 8)))
+    with torch.no_grad():
+        out = m(local, g).numpy()
+    ref = np.asarray(sp.to_world(np.ascontiguousarray(out[:, :1]), np.asarray(p.rotations)))[:, 0]
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    full = predict_normals(pts, model=m, mode="per-point")
+    assert full.shape == (600, 3)
+    np.testing.assert_allclose(full[q], got, atol=1e-5)
+
+
+def test_query_indices_cover_mode():
+    pts = cloud(1500)
+    m = tiny_model()
+    q = np.array([3, 99, 1499])
+    got, info = predict_normals(pts, model=m, query_indices=q, return_info=True)
+    assert got.shape == (3, 3) and unit_rows(got)
+    assert info["n_patches"] <= 3
+    assert predict_normals(pts, model=m, query_indices=np.array([], dtype=np.int64)).shape == (0, 3)
+    with pytest.raises(ValueError, match="query_indices"):
+        predict_normals(pts, model=m, query_indices=np.array([1500]))
+
+
+@pytest.mark.parametrize("n", [3, 10, 63, 64, 65])
+def test_fewer_points_than_patch_size(n):
+    pts = cloud(n, name="sphere", seed=n)
+    out, info = predict_normals(pts, model=tiny_model(), return_info=True)
+    assert out.shape == (n, 3) and unit_rows(out)
+    assert info["patch_size"] == min(64, n) and info["k_graph"] == min(8, info["patch_size"])
+    out = predict_normals(pts, model=tiny_model(), mode="per-point")
+    assert out.shape == (n, 3) and unit_rows(out)
+
+
+def test_too_few_points():
+    with pytest.raises(ValueError, match="at least 3"):
+        predict_normals(np.zeros((2, 3)), model=tiny_model())
+    with pytest.raises(ValueError, match="empty"):
+        predict_normals(np.zeros((0, 3)), model=tiny_model())
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        predict_normals(np.zeros((10, 2)), model=tiny_model())
+
+
+def test_duplicates_and_outliers_give_finite_normals():
+    base = cloud(200)
+    dup = np.repeat(base, 3, axis=0)
+    out = predict_normals(dup, model=tiny_model())
+    assert unit_rows(out)
+    same = np.ones((50, 3), np.float32)
+    assert unit_rows(predict_normals(same, model=tiny_model()))
+    outlier = np.vstack([base, [[1e4, -1e4, 1e4]]]).astype(np.float32)
+    assert unit_rows(predict_normals(outlier, model=tiny_model()))
+
+
+def test_nan_rows_rejected_or_dropped():
+    pts = cloud(500).astype(np.float64)
+    bad = pts.copy()
+    bad[[4, 100, 300]] = [np.nan, 0, 0]
+    bad[200, 2] = np.inf
+    m = tiny_model()
+    with pytest.raises(ValueError, match="4 row"):
+        predict_normals(bad, model=m)
+    out = predict_normals(bad, model=m, drop_invalid=True)
+    keep = np.ones(500, bool)
+    keep[[4, 100, 200, 300]] = False
+    assert out.shape == (500, 3)
+    assert np.isnan(out[~keep]).all()
+    np.testing.assert_allclose(out[keep], predict_normals(pts[keep], model=m), atol=1e-5)
+    # query indices refer to the caller's rows
+    q = predict_normals(bad, model=m, drop_invalid=True, mode="per-point", query_indices=np.array([4, 5]))
+    assert np.isnan(q[0]).all() and unit_rows(q[1:])
+    with pytest.raises(ValueError, match="valid point"):
+        predict_normals(np.full((10, 3), np.nan), model=m, drop_invalid=True)
+
+
+def test_options_validated_and_restored():
+    pts = cloud(300)
+    m = tiny_model()
+    m.train()
+    before = torch.get_num_threads()
+    calls = []
+    predict_normals(pts, model=m, threads=1, progress=lambda d, t: calls.append((d, t)))
+    assert torch.get_num_threads() == before and m.training
+    assert calls and calls[-1][0] == calls[-1][1] and all(a[0] < b[0] for a, b in zip(calls, calls[1:]))
+    for kwargs, match in [
+        (dict(mode="dense"), "mode"),
+        (dict(batch_size=0), "batch_size"),
+        (dict(threads=0), "threads"),
+        (dict(chunk_size=-1), "chunk_size"),
+        (dict(cover_fraction=0), "cover_fraction"),
+        (dict(device="tpu"), "device"),
+        (dict(weights="x.pt"), "not both"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            predict_normals(pts, model=m, **kwargs)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            predict_normals(pts, model=m, device="cuda")
+    with pytest.raises(FileNotFoundError):
+        predict_normals(pts, weights="/nonexistent/w.pt")
+
+
+def test_seed_determinism():
+    pts = cloud(800)
+    m = tiny_model()
+    a = predict_normals(pts, model=m, seed=5)
+    b = predict_normals(pts, model=m, seed=5)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_api_single_code_path():
+    pts = cloud(400)
+    m = tiny_model()
+    np.testing.assert_array_equal(estimate_normals(pts, model=m), predict_normals(pts, model=m))
+    np.testing.assert_array_equal(
+        estimate_normals(torch.from_numpy(pts), model=m, mode="per-point"),
+        predict_normals(pts, model=m, mode="per-point"),
+    )
+    with pytest.raises(ValueError, match="k is not used"):
+        estimate_normals(pts, k=10, model=m)
+    with pytest.raises(ValueError, match="method"):
+        estimate_normals(pts, method="magic")
+
+
+def test_api_classical_nan_handling():
+    pytest.importorskip("sne.classical")
+    pts = cloud(400).astype(np.float64)
+    pts[7] = np.nan
+    with pytest.raises(ValueError, match="1 row"):
+        estimate_normals(pts, method="pca", k=10)
+    out = estimate_normals(pts, method="pca", k=10, drop_invalid=True)
+    assert out.shape == (400, 3) and np.isnan(out[7]).all()
+    assert unit_rows(np.delete(out, 7, axis=0))
+
+
+def test_check_points_conversion():
+    a = np.arange(30, dtype=np.int32).reshape(10, 3)[::1]
+    pts, mask = check_points(a)
+    assert pts.dtype == np.float32 and pts.flags.c_contiguous and mask is None
+    with pytest.raises(TypeError):
+        check_points(np.array([["a", "b", "c"]] * 3))
