@@ -1,0 +1,159 @@
+"""`sne make-benchmark`: write a PCPNet-layout benchmark from meshes and analytic shapes.
+
+Layout (exactly PCPNet's, so `sne eval` runs unchanged on the real dataset):
+
+* per shape and variant: `<stem>.xyz` ("x y z" per line), `<stem>.normals`
+  ("nx ny nz", ground truth), `<stem>.pidx` (query point indices, one per
+  line, random order, drawn without replacement);
+  stem = `<shape>` + the variant's suffix (see `sne.sampling.VARIANTS`):
+  clean `<shape>`, `<shape>_noise_white_1.20e-03`, `_6.00e-03`, `_1.20e-02`,
+  `<shape>_ddist_minmax_layers` (striped), `<shape>_ddist_minmax` (gradient);
+* list files `testset_<variant>.txt` (one stem per line) and `testset_all.txt`;
+* `benchmark.json`: the generator settings and the shape list (not read by eval).
+
+Sampling: a shape's clean cloud is one area-uniform sample of `--points` points;
+the three noise variants add Gaussian noise to that same clean cloud and share
+its `.pidx` (as in PCPNet). Each density variant is a fresh sample with exactly
+`--points` points (see `sne.sampling.make_variant`) and its own `.pidx`. Meshes
+are normalised first (bounding box centred, diagonal 1), like the analytic
+shapes. Every random draw is seeded from (`--seed`, shape name, variant), so a
+shape's files do not depend on which other shapes are written.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import sampling
+from .io import atomic_write
+
+SPLITS = ("test", "train", "val", "all")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out", type=Path, help="output folder (created if missing)")
+    p.add_argument("--meshes", type=Path, default=None, help="folder of meshes (.obj .off .stl .ply)")
+    p.add_argument("--analytic", action="store_true", help="include the analytic shapes of sne.shapes")
+    p.add_argument("--points", type=int, default=100000, help="points per cloud (default 100000)")
+    p.add_argument("--queries", type=int, default=5000, help="query indices per cloud in .pidx (default 5000)")
+    p.add_argument("--seed", type=int, default=0, help="seed for the split and all sampling (default 0)")
+    p.add_argument("--split", choices=SPLITS, default="test",
+                   help="which shapes of sne.sampling.split_shapes to write (default test)")
+
+
+def _rng(seed: int, *keys) -> np.random.Generator:
+    h = hashlib.sha256(":".join(str(k) for k in (seed,) + keys).encode()).digest()
+    return np.random.default_rng([int.from_bytes(h[i:i + 4], "little") for i in range(0, 16, 4)])
+
+
+def _write_table(path: Path, array: np.ndarray, fmt: str) -> None:
+    """Fast atomic text writer: one `%`-format over the whole array (much faster than np.savetxt)."""
+    a = np.asarray(array)
+    cols = 1 if a.ndim == 1 else a.shape[1]
+    line = " ".join([fmt] * cols) + "\n"
+    text = (line * len(a)) % tuple(a.ravel().tolist())
+    with atomic_write(path, "wb") as fh:
+        fh.write(text.encode("ascii"))
+
+
+def write_cloud(folder: Path, stem: str, points, normals, pidx) -> None:
+    """Write `<stem>.xyz`, `<stem>.normals` and `<stem>.pidx` into `folder` (atomically each)."""
+    _write_table(folder / f"{stem}.xyz", np.asarray(points, dtype=np.float64), "%.6f")
+    _write_table(folder / f"{stem}.normals", np.asarray(normals, dtype=np.float64), "%.6f")
+    _write_table(folder / f"{stem}.pidx", np.asarray(pidx, dtype=np.int64), "%d")
+
+
+def _source(kind_source):
+    """(n, rng) -> (points, normals) for a catalog source (mesh Path or analytic name)."""
+    if isinstance(kind_source, Path):
+        v, f = sampling.load_mesh(kind_source)
+        v = sampling.normalize_vertices(v)
+        return lambda n, rng: sampling.sample_mesh(v, f, n, rng)
+    from .shapes import sample_analytic
+
+    return lambda n, rng: sample_analytic(kind_source, n, rng)
+
+
+def generate_shape(folder: Path, name: str, fn, n_points: int, n_queries: int, seed: int) -> list[str]:
+    """Write the six variants of one shape; returns the stems written, in VARIANTS order."""
+    stems = []
+    clean_p, clean_n = fn(n_points, _rng(seed, name, "clean"))
+    clean_pidx = _rng(seed, name, "pidx").choice(n_points, size=n_queries, replace=False)
+    for vname, var in sampling.VARIANTS.items():
+        stem = name + var.suffix
+        if var.kind == "clean":
+            p, nr, pidx = clean_p, clean_n, clean_pidx
+        elif var.kind == "noise":
+            p = sampling.add_gaussian_noise(clean_p, var.params["sigma_frac"], _rng(seed, name, vname))
+            nr, pidx = clean_n, clean_pidx
+        else:
+            rng = _rng(seed, name, vname)
+            p, nr = sampling.make_variant(fn, var, n_points, rng)
+            pidx = rng.choice(n_points, size=n_queries, replace=False)
+        write_cloud(folder, stem, p, nr, pidx)
+        stems.append(stem)
+    return stems
+
+
+def main(args) -> int:
+    from .cli import CLIError
+
+    if args.meshes is None and not args.analytic:
+        raise CLIError("give --meshes DIR, --analytic, or both")
+    if args.points < 1:
+        raise CLIError(f"--points must be >= 1, got {args.points}")
+    if not 1 <= args.queries <= args.points:
+        raise CLIError(f"--queries must be in [1, --points={args.points}], got {args.queries}")
+    if args.meshes is not None and not args.meshes.is_dir():
+        raise CLIError(f"--meshes {args.meshes}: not a folder")
+    catalog = sampling.shape_catalog(args.meshes, args.analytic, args.seed)
+    chosen = [s for split in ("train", "val", "test") for s in catalog[split]] if args.split == "all" \
+        else catalog[args.split]
+    chosen = sorted(chosen, key=lambda s: s[0])
+    if not chosen:
+        raise CLIError(f"no shapes in the {args.split} split")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+
+    lists: dict[str, list[str]] = {v: [] for v in sampling.VARIANTS}
+    written, skipped = [], []
+    for i, (name, src) in enumerate(chosen):
+        try:
+            fn = _source(src)
+        except (ValueError, OSError) as exc:
+            print(f"sne make-benchmark: warning: skipping {src}: {exc}", file=sys.stderr)
+            skipped.append(name)
+            continue
+        stems = generate_shape(out, name, fn, args.points, args.queries, args.seed)
+        for vname, stem in zip(sampling.VARIANTS, stems):
+            lists[vname].append(stem)
+        written.append(name)
+        print(f"[{i + 1}/{len(chosen)}] {name}", file=sys.stderr)
+    if not written:
+        raise CLIError("no shape could be written")
+
+    every = []
+    for vname, stems in lists.items():
+        _write_lines(out / f"testset_{vname}.txt", stems)
+        every += stems
+    _write_lines(out / "testset_all.txt", every)
+    manifest = {
+        "seed": args.seed, "split": args.split, "points": args.points, "queries": args.queries,
+        "meshes": str(args.meshes) if args.meshes is not None else None, "analytic": bool(args.analytic),
+        "shapes": written, "skipped": skipped,
+        "variants": {k: {"suffix": v.suffix, "kind": v.kind, **v.params} for k, v in sampling.VARIANTS.items()},
+    }
+    with atomic_write(out / "benchmark.json", "w") as fh:
+        json.dump(manifest, fh, indent=2)
+    print(f"wrote {len(written)} shapes x {len(sampling.VARIANTS)} variants to {out}", file=sys.stderr)
+    return 0
+
+
+def _write_lines(path: Path, lines: list[str]) -> None:
+    with atomic_write(path, "w") as fh:
+        fh.write("".join(f"{s}\n" for s in lines))
