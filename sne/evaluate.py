@@ -38,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=int, default=None, help="neighbourhood size for --method")
     p.add_argument("--weights", type=Path, default=None, help="model weights for --method sne")
     p.add_argument("--workers", type=int, default=None, help="threads for --method (-1: all cores)")
+    p.add_argument("--mode", choices=("cover", "per-point"), default=None,
+                   help="--method sne only: patch cover (default) or one patch per query point")
+    p.add_argument("--device", default=None, help="--method sne only: torch device, e.g. cuda")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG", help="write PGP curves to this PNG")
 
@@ -146,26 +149,20 @@ def evaluate_normals_fn(data_dir, lists, fn: Callable, label: str = "custom", _p
 
 
 def _method_fn(method: str, k, weights=None, workers=None, **opts) -> Callable:
+    """fn(points, pidx) for `sne.estimate_normals`: pca/jet on the whole cloud; sne for the queries only."""
     from . import estimate_normals
 
     kw = dict(opts)
-    if workers is not None:
-        kw["workers"] = workers
     if method == "sne":
+        if k is not None:
+            raise ValueError("k is not used by method 'sne' (the model fixes its patch size)")
         if weights is not None:
             kw["weights"] = weights
-        if k is not None:
-            kw["k"] = k
-
-        def fn(points, pidx):
-            try:
-                return estimate_normals(points, method="sne", query_indices=pidx, **kw)
-            except TypeError as exc:  # predict without per-point mode: score the whole cloud
-                if "query_indices" not in str(exc):
-                    raise
-                return estimate_normals(points, method="sne", **kw)
-
-        return fn
+        if workers is not None:
+            kw["threads"] = None if workers == -1 else workers
+        return lambda points, pidx: estimate_normals(points, method="sne", query_indices=pidx, **kw)
+    if workers is not None:
+        kw["workers"] = workers
     return lambda points, pidx: estimate_normals(points, method=method, k=k, **kw)
 
 
@@ -252,6 +249,13 @@ def main(args) -> int:
         opts["weights"] = args.weights
     if args.workers is not None:
         opts["workers"] = args.workers
+    for opt in ("mode", "device"):
+        if getattr(args, opt) is not None:
+            if args.method != "sne":
+                raise CLIError(f"--{opt} applies to --method sne only")
+            opts[opt] = getattr(args, opt)
+    if args.method == "sne" and args.k is not None:
+        raise CLIError("--k does not apply to --method sne (the model fixes its patch size)")
     res = evaluate(args.data, args.lists, method=args.method, k=args.k, pred_dir=args.pred,
                    _private=True, **opts)
     if args.plot is not None:

@@ -185,3 +185,26 @@ def test_eval_argument_errors(bench, tmp_path, capsys):
     assert "testset" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["eval", "--data", str(bench)])  # neither --method nor --pred
+
+
+def test_eval_sne_with_weights(bench, tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    from sne.checkpoint import save_checkpoint
+    from sne.model import ModelConfig, SNETransformer
+    import sne
+
+    torch.manual_seed(0)
+    model = SNETransformer(ModelConfig(patch_size=32, k_graph=8, dim=8, layers=1, heads=2))
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, model)
+    res = _eval_json(capsys, "--data", str(bench), "--list", "testset_no_noise", "--method", "sne",
+                     "--weights", str(ckpt), "--workers", "1")
+    assert res["method"] == "sne"
+    nm = (bench / "testset_no_noise.txt").read_text().split()[0]
+    p = io.read_xyz(bench / f"{nm}.xyz")
+    idx = io.read_pidx(bench / f"{nm}.pidx")
+    pred = sne.estimate_normals(p, method="sne", weights=ckpt, query_indices=idx, threads=1)
+    gt = io.read_normals(bench / f"{nm}.normals")[idx]
+    assert res["per_shape"][nm] == pytest.approx(metrics.rmse_deg(pred, gt), rel=1e-5)
+    assert cli.main(["eval", "--data", str(bench), "--method", "sne", "--k", "8"]) == 2
+    assert cli.main(["eval", "--data", str(bench), "--method", "pca", "--mode", "per-point"]) == 2
