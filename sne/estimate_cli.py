@@ -76,6 +76,8 @@ def _check_paths(inp: Path, out: Path, force: bool) -> None:
         raise _error(f"{inp}: no such file")
     if inp.is_dir():
         raise _error(f"{inp}: is a directory, expected a point cloud file")
+    if out.is_dir():
+        raise _error(f"{out}: output path is a directory")
     for p, what in ((inp, "input"), (out, "output")):
         ext = "".join(p.suffixes[-1:]).lower()
         known = sio.READ_FORMATS if what == "input" else sio.WRITE_FORMATS

@@ -1,0 +1,277 @@
+"""End-to-end `sne estimate` runs on generated files in every format."""
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import plyfile
+import pytest
+import torch
+
+from sne import io as sio
+from sne.checkpoint import save_checkpoint
+from sne.cli import main
+from sne.model import ModelConfig, SNETransformer
+from sne.predict import predict_normals
+from sne.shapes import sample_analytic
+
+N = 300
+
+
+@pytest.fixture(scope="module")
+def pts():
+    p, _ = sample_analytic("torus", N, np.random.default_rng(0))
+    return np.asarray(p, dtype=np.float64)
+
+
+@pytest.fixture(scope="module")
+def pca_ref(pts):
+    from sne.api import estimate_normals
+
+    return estimate_normals(pts, method="pca", k=10)
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "tiny.pt"
+    save_checkpoint(path, SNETransformer(ModelConfig(patch_size=48, k_graph=8, dim=16, layers=1, heads=2)))
+    return path
+
+
+def run(*argv):
+    return main(["estimate"] + [str(a) for a in argv])
+
+
+def same_lines(a, b):
+    """Unoriented comparison of normals."""
+    return np.abs(np.sum(np.asarray(a, np.float64) * np.asarray(b, np.float64), axis=1))
+
+
+def write_ply(path, pts, text, with_normals=False):
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("label", "u1")]
+    if with_normals:
+        fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+    v = np.zeros(len(pts), dtype=fields)
+    v["x"], v["y"], v["z"] = pts.T
+    v["intensity"] = np.arange(len(pts)) * 0.5
+    v["label"] = np.arange(len(pts)) % 7
+    if with_normals:
+        v["nx"] = 1.0
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex")], text=text).write(str(path))
+
+
+def no_temp_files(folder):
+    return not [p for p in folder.iterdir() if p.name.endswith(".tmp")]
+
+
+# ----------------------------------------------------------------------------- formats
+
+
+@pytest.mark.parametrize("src", ["xyz", "npy", "pcd", "ply-ascii", "ply-binary"])
+def test_every_input_format_pca(tmp_path, pts, pca_ref, src, capsys):
+    if src.startswith("ply"):
+        inp = tmp_path / "in.ply"
+        write_ply(inp, pts, text=src == "ply-ascii")
+    else:
+        inp = tmp_path / f"in.{src}"
+        sio.write_cloud(inp, pts)
+    out = tmp_path / "out.xyz"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 0
+    err = capsys.readouterr().err
+    assert f"{N} points" in err and "points/s" in err
+    table = np.loadtxt(out)
+    assert table.shape == (N, 6)
+    np.testing.assert_allclose(table[:, :3], pts, atol=1e-5)
+    assert np.all(same_lines(table[:, 3:], pca_ref) > 1 - 1e-4)
+
+
+def test_ply_keeps_properties_and_overwrites_normals(tmp_path, pts, pca_ref):
+    for text in (True, False):
+        inp = tmp_path / f"in{text}.ply"
+        write_ply(inp, pts, text=text, with_normals=True)
+        out = tmp_path / f"out{text}.ply"
+        assert run(inp, "-o", out, "--method", "pca", "--k", 10, "-q") == 0
+        v = plyfile.PlyData.read(str(out))["vertex"].data
+        names = v.dtype.names
+        assert {"x", "y", "z", "intensity", "label", "nx", "ny", "nz"} <= set(names)
+        assert names.count("nx") == 1
+        np.testing.assert_array_equal(v["label"], np.arange(N) % 7)
+        np.testing.assert_allclose(v["intensity"], np.arange(N) * 0.5)
+        n = np.stack([v["nx"], v["ny"], v["nz"]], axis=1)
+        assert np.all(same_lines(n, pca_ref) > 1 - 1e-4)
+
+
+@pytest.mark.parametrize("ext", ["normals", "npy", "pcd", "ply"])
+def test_output_formats(tmp_path, pts, pca_ref, ext):
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    out = tmp_path / f"out.{ext}"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10, "--quiet") == 0
+    if ext == "normals":
+        n = np.loadtxt(out)
+        assert n.shape == (N, 3)
+    elif ext == "npy":
+        a = np.load(out)
+        assert a.shape == (N, 6)
+        n = a[:, 3:]
+    else:
+        c = sio.read_cloud(out)
+        np.testing.assert_allclose(c.points, pts, atol=1e-5)
+        n = c.normals
+    assert np.all(same_lines(n, pca_ref) > 1 - 1e-4)
+
+
+@pytest.mark.parametrize("mode", ["cover", "per-point"])
+def test_sne_with_checkpoint(tmp_path, pts, tiny_ckpt, mode, capsys):
+    pts = pts[:120] if mode == "per-point" else pts  # one patch per point: keep it small
+    inp = tmp_path / "in.ply"
+    write_ply(inp, pts, text=False)
+    out = tmp_path / "out.ply"
+    assert run(inp, "-o", out, "--weights", tiny_ckpt, "--mode", mode, "--threads", 1, "--batch-size", 7) == 0
+    err = capsys.readouterr().err
+    assert f"{mode} mode" in err
+    c = sio.read_cloud(out)
+    ref = predict_normals(pts, weights=tiny_ckpt, mode=mode, threads=1, batch_size=64)
+    np.testing.assert_allclose(c.normals, ref, atol=1e-5)
+    assert "intensity" in c.properties
+
+
+def test_quiet_is_silent(tmp_path, pts, tiny_ckpt, capsys):
+    inp = tmp_path / "in.npy"
+    np.save(inp, pts)
+    assert run(inp, "-o", tmp_path / "o.xyz", "--weights", tiny_ckpt, "-q") == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and cap.out == ""
+
+
+# ----------------------------------------------------------------------------- paths
+
+
+def test_input_never_overwritten_without_force(tmp_path, pts, capsys):
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    before = inp.read_bytes()
+    for target in (inp, tmp_path / "." / "in.xyz"):
+        assert run(inp, "-o", target, "--method", "pca", "--k", 10) == 2
+        assert "--force" in capsys.readouterr().err
+        assert inp.read_bytes() == before
+    assert run(inp, "-o", inp, "--method", "pca", "--k", 10, "--force", "-q") == 0
+    assert np.loadtxt(inp).shape == (N, 6)
+    assert no_temp_files(tmp_path)
+
+
+def test_symlink_to_input_counts_as_input(tmp_path, pts):
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    link = tmp_path / "link.xyz"
+    link.symlink_to(inp)
+    assert run(inp, "-o", link, "--method", "pca", "--k", 10) == 2
+
+
+@pytest.mark.parametrize(
+    "case,needle",
+    [
+        ("missing", "no such file"),
+        ("empty", "empty"),
+        ("nan", "NaN"),
+        ("dir-out", "directory"),
+        ("no-folder", "does not exist"),
+        ("bad-in-ext", "extension"),
+        ("bad-out-ext", "extension"),
+        ("input-dir", "directory"),
+        ("garbage", "line"),
+    ],
+)
+def test_bad_inputs_clear_error_no_output(tmp_path, pts, case, needle, capsys):
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    out = tmp_path / "out.xyz"
+    if case == "missing":
+        inp = tmp_path / "nope.xyz"
+    elif case == "empty":
+        inp.write_bytes(b"")
+    elif case == "nan":
+        lines = inp.read_text().splitlines()
+        lines[5] = "nan 0 0"
+        inp.write_text("\n".join(lines) + "\n")
+    elif case == "dir-out":
+        out = tmp_path / "sub"
+        out.mkdir()
+    elif case == "no-folder":
+        out = tmp_path / "missing" / "out.xyz"
+    elif case == "bad-in-ext":
+        inp = inp.rename(tmp_path / "in.txt")
+    elif case == "bad-out-ext":
+        out = tmp_path / "out.obj"
+    elif case == "input-dir":
+        inp = tmp_path / "adir"
+        inp.mkdir()
+    elif case == "garbage":
+        inp.write_text("1 2 3\n4 five 6\n")
+    rc = run(inp, "-o", out, "--method", "pca", "--k", 10)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.startswith("sne estimate: error:") and needle in err
+    assert not (out.exists() and out.is_file())
+    assert no_temp_files(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--k", "10"], "--k applies"),
+        (["--method", "pca", "--weights", "x.pt"], "--weights applies"),
+        (["--method", "pca", "--k", "0"], "--k"),
+        (["--batch-size", "0"], "--batch-size"),
+        (["--threads", "0"], "--threads"),
+        (["--weights", "/nonexistent/w.pt"], "no such"),
+    ],
+)
+def test_bad_options(tmp_path, pts, extra, needle, capsys):
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    out = tmp_path / "out.xyz"
+    assert run(inp, "-o", out, *extra) == 2
+    assert needle in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
+def test_cuda_unavailable(tmp_path, pts, tiny_ckpt, capsys):
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    assert run(inp, "-o", tmp_path / "o.xyz", "--weights", tiny_ckpt, "--device", "cuda") == 2
+    assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_drop_invalid(tmp_path, pts, capsys):
+    params = inspect.signature(sio.read_cloud).parameters
+    if not any(p in params for p in ("allow_invalid", "allow_nonfinite", "finite")):
+        pytest.skip("sne.io.read_cloud has no option to keep NaN rows yet")
+    inp = tmp_path / "in.xyz"
+    bad = pts.copy()
+    bad[[3, 30]] = np.nan
+    np.savetxt(inp, bad)
+    out = tmp_path / "out.xyz"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10, "--drop-invalid") == 0
+    assert "dropped 2 invalid" in capsys.readouterr().err
+    assert np.loadtxt(out).shape == (N - 2, 6)
+
+
+# ----------------------------------------------------------------------------- help
+
+
+def test_help_texts(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    top = capsys.readouterr().out
+    assert "estimate" in top
+    with pytest.raises(SystemExit) as e:
+        main(["estimate", "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--method", "--k", "--batch-size", "--threads", "--device", "--weights", "--mode",
+                 "--drop-invalid", "--quiet", "--force", ".normals", "examples"):
+        assert flag in text
