@@ -30,7 +30,7 @@ import numpy as np
 __all__ = [
     "MESH_EXTENSIONS", "load_mesh", "normalize_vertices", "sample_mesh", "add_gaussian_noise",
     "striped_density", "gradient_density", "Variant", "VARIANTS", "make_variant",
-    "split_shapes", "list_meshes", "mesh_names", "shape_catalog",
+    "split_shapes", "list_meshes", "mesh_names", "is_flat", "shape_catalog",
 ]
 
 #: File extensions (lower case) that `list_meshes` picks up; all load with trimesh.
@@ -355,20 +355,45 @@ def mesh_names(paths: Sequence[Path]) -> dict[str, Path]:
 ANALYTIC_PREFIX = "analytic_"
 
 
+def is_flat(vertices, rel_tol: float = 1e-6) -> bool:
+    """True when the vertices span no volume (a planar, 2-D mesh): smallest principal
+    extent <= rel_tol x bounding-box diagonal. Such meshes (alligator.obj, woody.obj)
+    make trivial clean benchmark clouds."""
+    v = np.asarray(vertices, dtype=np.float64)
+    c = v - v.mean(axis=0)
+    diag = float(np.linalg.norm(np.ptp(v, axis=0)))
+    if diag == 0:
+        return True
+    _, s, vt = np.linalg.svd(c, full_matrices=False)
+    extent = float(np.ptp(c @ vt[-1]))
+    return extent <= rel_tol * diag
+
+
 def shape_catalog(meshes_dir=None, analytic: bool = True, seed: int = 0,
-                  fractions=(0.7, 0.1, 0.2)) -> dict[str, list[tuple[str, object]]]:
+                  fractions=(0.7, 0.1, 0.2), drop_flat: bool = True) -> dict[str, list[tuple[str, object]]]:
     """The single source of truth for which shape goes to which split.
 
     Meshes (named by `mesh_names`) and analytic shapes (named `analytic_<shape>`)
     are split separately with `split_shapes(names, seed, fractions)`, so each
-    split holds both kinds. Returns `{split: [(name, source), ...]}` where source
-    is a mesh `Path` or an analytic shape name (`str`, for `sne.shapes`).
+    split holds both kinds. The split is computed over *all* mesh names found,
+    then, with `drop_flat`, planar meshes (`is_flat`) are removed from whichever
+    split they fell in, so dropping them never moves another shape between
+    splits. A mesh that fails to load is kept here (the benchmark skips it with
+    a warning). Returns `{split: [(name, source), ...]}` where source is a mesh
+    `Path` or an analytic shape name (`str`, for `sne.shapes`).
     """
     out = {"train": [], "val": [], "test": []}
     if meshes_dir is not None:
         by_name = mesh_names(list_meshes(meshes_dir))
         for split, names in split_shapes(list(by_name), seed, fractions).items():
-            out[split] += [(nm, by_name[nm]) for nm in names]
+            for nm in names:
+                if drop_flat:
+                    try:
+                        if is_flat(load_mesh(by_name[nm])[0]):
+                            continue
+                    except (ValueError, OSError):
+                        pass
+                out[split].append((nm, by_name[nm]))
     if analytic:
         from .shapes import ANALYTIC_SHAPES
 

@@ -278,3 +278,21 @@ def test_shape_catalog(tmp_path):
     assert all(isinstance(src, str) for nm, src in cat["test"] if nm.startswith("analytic_"))
     mesh_test = [nm for nm, _ in cat["test"] if not nm.startswith("analytic_")]
     assert mesh_test == sampling.split_shapes([f"m{i}" for i in range(6)], 0)["test"]
+    # a planar mesh is dropped from its split without moving any other shape
+    names6 = [f"m{i}" for i in range(6)]
+    flat = sampling.split_shapes(names6, 0)["train"][0]
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]])
+    trimesh.Trimesh(v, [[0, 1, 2], [1, 3, 2]], process=False).export(tmp_path / f"{flat}.obj")
+    cat2 = sampling.shape_catalog(tmp_path, analytic=False, seed=0)
+    for split, names in sampling.split_shapes(names6, 0).items():
+        assert [nm for nm, _ in cat2[split]] == [n for n in names if n != flat]
+    kept = sampling.shape_catalog(tmp_path, analytic=False, seed=0, drop_flat=False)
+    assert flat in [nm for nm, _ in kept["train"]]
+
+
+def test_is_flat():
+    rng = np.random.default_rng(0)
+    plane = np.column_stack([rng.random((50, 2)), np.zeros(50)]) @ np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    assert sampling.is_flat(plane)
+    assert not sampling.is_flat(plane + np.array([0, 0, 1e-3]) * rng.random((50, 1)))
+    assert not sampling.is_flat(rng.random((50, 3)))
