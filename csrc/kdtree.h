@@ -98,17 +98,74 @@ class HybridResult {
   std::vector<Entry>& heap_;
 };
 
+// Sorted-array k-NN result set for small k (<= kSmallK): O(k) insertion but
+// branch-cheap and cache-resident, faster than a heap for k ~ 16.
+class SmallKNNResult {
+ public:
+  SmallKNNResult(size_t k, float* d, uint32_t* i) : k_(k), d_(d), i_(i) {}
+  inline bool full() const { return n_ == k_; }
+  inline size_t size() const { return n_; }
+  inline float worstDist() const { return n_ == k_ ? d_[k_ - 1] : std::numeric_limits<float>::max(); }
+  template <class I>
+  inline bool addPoint(float d, I idx) {
+    size_t pos;
+    if (n_ < k_) {
+      pos = n_++;
+    } else {
+      if (!(d < d_[k_ - 1])) return true;
+      pos = k_ - 1;
+    }
+    const uint32_t id = static_cast<uint32_t>(idx);
+    while (pos > 0 && (d_[pos - 1] > d || (d_[pos - 1] == d && i_[pos - 1] > id))) {
+      d_[pos] = d_[pos - 1];
+      i_[pos] = i_[pos - 1];
+      --pos;
+    }
+    d_[pos] = d;
+    i_[pos] = id;
+    return true;
+  }
+
+ private:
+  size_t k_, n_ = 0;
+  float* d_;
+  uint32_t* i_;
+};
+
 class KDTree {
  public:
   using Metric = nanoflann::L2_Simple_Adaptor<float, PointCloudAdaptor, float>;
   using Index = nanoflann::KDTreeSingleIndexAdaptor<Metric, PointCloudAdaptor, 3>;
+  static constexpr size_t kSmallK = 32;
 
-  // Takes ownership of a copy of the (n, 3) float32 points.
+  // Takes ownership of a copy of the (n, 3) float32 points. Internally the
+  // points are also stored permuted into tree (leaf) order, so a leaf's points
+  // are contiguous in memory; every index this class returns refers to the
+  // original order, and data() returns the original order.
   KDTree(std::vector<float> points, size_t leaf_size) : pts_(std::move(points)), leaf_size_(leaf_size) {
+    const size_t n = pts_.size() / 3;
     adaptor_.pts = pts_.data();
-    adaptor_.n = pts_.size() / 3;
+    adaptor_.n = n;
     index_ = std::make_unique<Index>(3, adaptor_, nanoflann::KDTreeSingleIndexAdaptorParams(leaf_size));
     index_->buildIndex();
+#if NANOFLANN_VERSION < 0x150
+    auto& vacc = index_->vAcc;
+#else
+    auto& vacc = index_->vAcc_;
+#endif
+    if (vacc.size() == n) {
+      perm_.resize(n);
+      sorted_.resize(3 * n);
+      for (size_t pos = 0; pos < n; ++pos) {
+        const size_t o = vacc[pos];
+        perm_[pos] = static_cast<uint32_t>(o);
+        sorted_[3 * pos] = pts_[3 * o];
+        sorted_[3 * pos + 1] = pts_[3 * o + 1];
+        sorted_[3 * pos + 2] = pts_[3 * o + 2];
+        vacc[pos] = pos;
+      }
+      adaptor_.pts = sorted_.data();
+    }
   }
   KDTree(const KDTree&) = delete;
   KDTree& operator=(const KDTree&) = delete;
@@ -117,17 +174,28 @@ class KDTree {
   size_t leaf_size() const { return leaf_size_; }
   const float* data() const { return pts_.data(); }
 
-  // k nearest neighbours of q (k <= size()), sorted ascending, ties by index.
+  // k nearest neighbours of q (k <= size()), sorted ascending; equal
+  // distances are ordered by (original) index. `out_sqdist` may be null.
   // `scratch` is per-thread storage reused across calls.
   void knn(const float* q, size_t k, int64_t* out_idx, float* out_sqdist,
            std::vector<HeapKNNResult::Entry>& scratch) const {
+    if (k <= kSmallK) {
+      float d[kSmallK];
+      uint32_t id[kSmallK];
+      SmallKNNResult res(k, d, id);
+      index_->findNeighbors(res, q, SearchParams());
+      const size_t n = res.size();
+      for (size_t i = 0; i < n; ++i) {
+        out_idx[i] = static_cast<int64_t>(orig(id[i]));
+        if (out_sqdist) out_sqdist[i] = d[i];
+      }
+      fix_ties(d, out_idx, n);
+      return;
+    }
     HeapKNNResult res(k, scratch);
     index_->findNeighbors(res, q, SearchParams());
     res.sort();
-    for (size_t i = 0; i < scratch.size(); ++i) {
-      out_idx[i] = static_cast<int64_t>(scratch[i].second);
-      if (out_sqdist) out_sqdist[i] = scratch[i].first;
-    }
+    emit(scratch, out_idx, out_sqdist);
   }
 
   // Hybrid search: the min(k, #within) nearest points with squared distance
@@ -137,14 +205,12 @@ class KDTree {
     HybridResult res(k, r2, scratch);
     index_->findNeighbors(res, q, SearchParams());
     res.sort();
-    for (size_t i = 0; i < scratch.size(); ++i) {
-      out_idx[i] = static_cast<int64_t>(scratch[i].second);
-      if (out_sqdist) out_sqdist[i] = scratch[i].first;
-    }
+    emit(scratch, out_idx, out_sqdist);
     return scratch.size();
   }
 
-  // All points within squared radius r2, sorted ascending; returns them in `out`.
+  // All points within squared radius r2, sorted ascending (ties by index);
+  // returns (original index, squared distance) pairs in `out`.
   void radius(const float* q, float r2, std::vector<std::pair<uint32_t, float>>& out) const {
 #if NANOFLANN_VERSION < 0x150
     SearchParams params;
@@ -159,10 +225,43 @@ class KDTree {
     out.clear();
     for (auto& m : matches) out.emplace_back(m.first, m.second);
 #endif
+    for (auto& m : out) m.first = orig(m.first);
+    std::sort(out.begin(), out.end(), [](const std::pair<uint32_t, float>& a, const std::pair<uint32_t, float>& b) {
+      return a.second < b.second || (a.second == b.second && a.first < b.first);
+    });
   }
 
  private:
-  std::vector<float> pts_;
+  inline uint32_t orig(uint32_t pos) const { return perm_.empty() ? pos : perm_[pos]; }
+
+  void emit(const std::vector<HeapKNNResult::Entry>& e, int64_t* out_idx, float* out_sqdist) const {
+    const size_t n = e.size();
+    for (size_t i = 0; i < n; ++i) {
+      out_idx[i] = static_cast<int64_t>(orig(e[i].second));
+      if (out_sqdist) out_sqdist[i] = e[i].first;
+    }
+    // Runs of equal distance: order by original index.
+    size_t i = 0;
+    while (i < n) {
+      size_t j = i + 1;
+      while (j < n && e[j].first == e[i].first) ++j;
+      if (j - i > 1) std::sort(out_idx + i, out_idx + j);
+      i = j;
+    }
+  }
+  static void fix_ties(const float* d, int64_t* out_idx, size_t n) {
+    size_t i = 0;
+    while (i < n) {
+      size_t j = i + 1;
+      while (j < n && d[j] == d[i]) ++j;
+      if (j - i > 1) std::sort(out_idx + i, out_idx + j);
+      i = j;
+    }
+  }
+
+  std::vector<float> pts_;     // original order (data())
+  std::vector<float> sorted_;  // tree order (searched)
+  std::vector<uint32_t> perm_; // tree position -> original index
   size_t leaf_size_;
   PointCloudAdaptor adaptor_;
   std::unique_ptr<Index> index_;

@@ -1,6 +1,7 @@
 // sne._core.KDTree: the shared kd-tree (kdtree.h) exposed to Python, with
 // threaded k-NN and hybrid (radius-capped k-NN) queries. Validation and
 // dtype policy live in sne/knn.py; this file only keeps C++ safe.
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <limits>
@@ -22,7 +23,48 @@ std::vector<float> copy_points(const farray& pts) {
   return v;
 }
 
-py::tuple knn_query(const KDTree& tree, const farray& q, size_t k, int workers) {
+// Spread the low 21 bits of x to every third bit (Morton code).
+inline uint64_t spread3(uint64_t x) {
+  x &= 0x1fffff;
+  x = (x | x << 32) & 0x1f00000000ffffULL;
+  x = (x | x << 16) & 0x1f0000ff0000ffULL;
+  x = (x | x << 8) & 0x100f00f00f00f00fULL;
+  x = (x | x << 4) & 0x10c30c30c30c30c3ULL;
+  x = (x | x << 2) & 0x1249249249249249ULL;
+  return x;
+}
+
+}  // namespace
+
+// Query order along a Z-order (Morton) curve over the queries' bounding box,
+// so consecutive queries touch the same tree nodes (cache-friendly).
+std::vector<uint32_t> morton_order(const float* q, size_t m) {
+  float lo[3] = {q[0], q[1], q[2]}, hi[3] = {q[0], q[1], q[2]};
+  for (size_t i = 1; i < m; ++i)
+    for (int d = 0; d < 3; ++d) {
+      lo[d] = std::min(lo[d], q[3 * i + d]);
+      hi[d] = std::max(hi[d], q[3 * i + d]);
+    }
+  double ext = std::max({double(hi[0]) - lo[0], double(hi[1]) - lo[1], double(hi[2]) - lo[2]});
+  const double scale = ext > 0 ? 1048575.0 / ext : 0.0;  // 20 bits per axis
+  std::vector<uint64_t> key(m);
+  for (size_t i = 0; i < m; ++i) {
+    uint64_t c = 0;
+    for (int d = 0; d < 3; ++d) {
+      uint64_t v = static_cast<uint64_t>((double(q[3 * i + d]) - lo[d]) * scale);
+      c |= spread3(std::min<uint64_t>(v, 1048575)) << d;
+    }
+    key[i] = c;
+  }
+  std::vector<uint32_t> order(m);
+  for (size_t i = 0; i < m; ++i) order[i] = static_cast<uint32_t>(i);
+  std::sort(order.begin(), order.end(), [&](uint32_t a, uint32_t b) { return key[a] < key[b]; });
+  return order;
+}
+
+namespace {
+
+py::tuple knn_query(const KDTree& tree, const farray& q, size_t k, int workers, bool zorder) {
   require_shape(q, "queries", {-1, 3});
   if (k < 1 || k > tree.size())
     throw std::invalid_argument("k must be in [1, n_points], got " + std::to_string(k));
@@ -35,9 +77,12 @@ py::tuple knn_query(const KDTree& tree, const farray& q, size_t k, int workers) 
   int64_t* ip = idx.mutable_data();
   {
     py::gil_scoped_release release;
+    std::vector<uint32_t> order;
+    if (zorder && m > 2048) order = morton_order(qp, m);
     parallel_for(m, nw, 256, [&](size_t lo, size_t hi) {
       std::vector<HeapKNNResult::Entry> scratch;
-      for (size_t i = lo; i < hi; ++i) {
+      for (size_t ii = lo; ii < hi; ++ii) {
+        const size_t i = order.empty() ? ii : order[ii];
         tree.knn(qp + 3 * i, k, ip + i * k, dp + i * k, scratch);
         for (size_t j = 0; j < k; ++j) dp[i * k + j] = std::sqrt(dp[i * k + j]);
       }
@@ -105,6 +150,7 @@ void register_knn(py::module_& m) {
           },
           "(N, 3) float32 read-only view of the tree's points (original order)")
       .def("query", &knn_query, py::arg("queries"), py::arg("k"), py::arg("workers"),
+           py::arg("zorder") = true,
            "(M,3) -> (dist (M,k) float32, idx (M,k) int64), ascending")
       .def("query_hybrid", &hybrid_query, py::arg("queries"), py::arg("r"), py::arg("max_nn"),
            py::arg("workers"),

@@ -42,7 +42,8 @@ def as_points(a, name: str, *, ndim: int = 2, allow_empty: bool = False) -> np.n
         raise ValueError(f"{name}: expected shape {shape_txt}, got {arr.shape}")
     if arr.size == 0 and not allow_empty:
         raise ValueError(f"{name}: expected at least one point, got shape {arr.shape}")
-    out = np.ascontiguousarray(arr, dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.ascontiguousarray(arr, dtype=np.float32)
     if not np.isfinite(out).all():
         if np.isfinite(arr).all():
             raise ValueError(f"{name}: values overflow float32 (|x| > 3.4e38)")
