@@ -278,9 +278,42 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
       }
     double centre[3];
     for (int d = 0; d < 3; ++d) centre[d] = n ? 0.5 * (lo[d] + hi[d]) : 0.0;
+    // Spatially coherent order (Morton code of a 2^21 grid): the tree's points
+    // and the query sequence then share cache lines, which matters for large
+    // clouds stored in scan or random order. Results go back to input order.
+    std::vector<uint32_t> order_idx(n);
+    {
+      std::vector<std::pair<uint64_t, uint32_t>> keys(n);
+      double ext = 0;
+      for (int d = 0; d < 3; ++d) ext = std::max(ext, hi[d] - lo[d]);
+      const double inv = ext > 0 ? 2097151.0 / ext : 0.0;
+      auto spread = [](uint64_t v) {
+        v &= 0x1fffff;
+        v = (v | v << 32) & 0x1f00000000ffffULL;
+        v = (v | v << 16) & 0x1f0000ff0000ffULL;
+        v = (v | v << 8) & 0x100f00f00f00f00fULL;
+        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
+        v = (v | v << 2) & 0x1249249249249249ULL;
+        return v;
+      };
+      parallel_for(n, nthreads, 1 << 14, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i) {
+          uint64_t code = 0;
+          for (int d = 0; d < 3; ++d) {
+            const double t = (static_cast<double>(src[3 * i + d]) - lo[d]) * inv;
+            code |= spread(static_cast<uint64_t>(std::min(std::max(t, 0.0), 2097151.0))) << d;
+          }
+          keys[i] = {code, static_cast<uint32_t>(i)};
+        }
+      });
+      std::sort(keys.begin(), keys.end());
+      for (size_t i = 0; i < n; ++i) order_idx[i] = keys[i].second;
+    }
     std::vector<float> pts(3 * n);
-    for (size_t i = 0; i < n; ++i)
-      for (int d = 0; d < 3; ++d) pts[3 * i + d] = static_cast<float>(src[3 * i + d] - centre[d]);
+    for (size_t i = 0; i < n; ++i) {
+      const size_t j = order_idx[i];
+      for (int d = 0; d < 3; ++d) pts[3 * i + d] = static_cast<float>(src[3 * j + d] - centre[d]);
+    }
     // Float32 resolution of the input coordinates.
     double mag = 0;
     for (int d = 0; d < 3 && n; ++d) mag = std::max({mag, std::fabs(lo[d]), std::fabs(hi[d])});
@@ -321,9 +354,10 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
           }
         }
         double nrm[3];
-        st[i] = estimate_one(cnt, method, order, scale2, nrm, s);
-        cn[i] = static_cast<int32_t>(cnt);
-        for (int d = 0; d < 3; ++d) out[3 * i + d] = static_cast<float>(nrm[d]);
+        const size_t o = order_idx[i];
+        st[o] = estimate_one(cnt, method, order, scale2, nrm, s);
+        cn[o] = static_cast<int32_t>(cnt);
+        for (int d = 0; d < 3; ++d) out[3 * o + d] = static_cast<float>(nrm[d]);
       }
     });
   }
