@@ -146,7 +146,7 @@ def accuracy(args):
     torch.set_num_threads(args.threads)
     model, which = _model(args.weights)
     rows = []
-    for i, name in enumerate(SHAPES):
+    for i, name in enumerate(args.shapes):
         rng = np.random.default_rng(100 + i)
         pts, nrm = sample_analytic(name, args.accuracy_n, rng)
         pts = (pts + 0.005 * rng.standard_normal(pts.shape)).astype(np.float32)  # bbox diagonal is 1
@@ -175,6 +175,7 @@ def main():
     ap.add_argument("--subset", type=int, default=200, help="query points for the per-point speed run")
     ap.add_argument("--accuracy-n", type=int, default=20000)
     ap.add_argument("--queries", type=int, default=500)
+    ap.add_argument("--shapes", nargs="*", default=list(SHAPES))
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, default=0, help=argparse.SUPPRESS)

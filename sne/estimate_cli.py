@@ -20,7 +20,13 @@ output formats (by extension):
   .ply      input properties kept, nx ny nz added or overwritten
   .xyz      6 columns: x y z nx ny nz
   .normals  PCPNet: 3 columns nx ny nz (one row per input point)
-  .pcd .npy points and normals (.npy: an (N, 6) float32 array)
+  .pcd      fields x y z normal_x normal_y normal_z (+ input properties)
+  .npy      an (N, 6) array: x y z nx ny nz
+  .las .laz normals as extra dimensions nx ny nz (needs laspy)
+
+--drop-invalid leaves points with NaN/inf coordinates out of the output file
+and reports how many; without it such points are an error. The summary line
+(stderr) gives the point count, seconds and points per second.
 
 examples:
   sne estimate scan.ply -o scan_normals.ply
@@ -32,15 +38,15 @@ examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
-        "Estimate unoriented unit normals for a point cloud file with the shipped "
-        "SNEtransformer model (default) or a classical PCA / n-jet fit, and write "
+        "Estimate unoriented unit normals for a point cloud file with the shipped\n"
+        "SNEtransformer model (default) or a classical PCA / n-jet fit, and write\n"
         "the cloud with normals in the format given by OUTPUT's extension."
     )
     parser.epilog = EPILOG
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("input", metavar="INPUT", help="point cloud: .xyz .ply .pcd .npy .las/.laz")
     parser.add_argument("-o", "--output", required=True, metavar="OUTPUT",
-                        help="where to write the result: .ply .xyz .normals .pcd .npy")
+                        help="where to write the result: .ply .xyz .normals .pcd .npy .las/.laz")
     parser.add_argument("--method", choices=("sne", "pca", "jet"), default="sne",
                         help="sne: learned SNEtransformer (default); pca / jet: classical fits")
     parser.add_argument("--k", type=int, default=None, metavar="K",
@@ -108,9 +114,32 @@ def _read(path: Path, drop_invalid: bool):
     try:
         return sio.read_cloud(path)
     except ValueError as exc:
-        if "NaN" in str(exc) and not drop_invalid:
+        if "NaN" not in str(exc):
+            raise
+        if not drop_invalid:
             raise _error(f"{exc} (or pass --drop-invalid)") from None
-        raise
+        return _read_keeping_invalid(path, exc)
+
+
+def _read_keeping_invalid(path: Path, exc: Exception):
+    """Fallback for --drop-invalid while sne.io.read_cloud rejects NaN rows: plain .xyz / .npy."""
+    from . import io as sio
+
+    ext = path.suffix.lower()
+    if ext == ".xyz":
+        table = sio._parse_table(path, sio._read_bytes(path, ".xyz"), ".xyz")
+        if table.shape[1] < 3:
+            raise _error(f"{path}: line 1 has {table.shape[1]} columns, expected at least 3 (x y z)")
+        props = {f"col{c}": table[:, c].copy() for c in range(3, table.shape[1])} if table.shape[1] != 6 else {}
+        points = table[:, :3]
+    elif ext == ".npy":
+        arr = np.load(path, allow_pickle=False)
+        if arr.dtype.names or arr.ndim != 2 or arr.shape[1] not in (3, 6):
+            raise _error(f"{exc}; --drop-invalid reads only plain (N, 3) / (N, 6) .npy arrays")
+        points, props = arr[:, :3], {}
+    else:
+        raise _error(f"{exc}; --drop-invalid is supported for .xyz and .npy input only in this version")
+    return sio.Cloud(np.ascontiguousarray(points, dtype=np.float64), None, props, {"format": ext}, path)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -1,8 +1,6 @@
 """End-to-end `sne estimate` runs on generated files in every format."""
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 import plyfile
 import pytest
@@ -245,18 +243,26 @@ def test_cuda_unavailable(tmp_path, pts, tiny_ckpt, capsys):
     assert "CUDA is not available" in capsys.readouterr().err
 
 
-def test_drop_invalid(tmp_path, pts, capsys):
-    params = inspect.signature(sio.read_cloud).parameters
-    if not any(p in params for p in ("allow_invalid", "allow_nonfinite", "finite")):
-        pytest.skip("sne.io.read_cloud has no option to keep NaN rows yet")
-    inp = tmp_path / "in.xyz"
+@pytest.mark.parametrize("ext", ["xyz", "npy"])
+def test_drop_invalid(tmp_path, pts, pca_ref, ext, capsys):
+    inp = tmp_path / f"in.{ext}"
     bad = pts.copy()
     bad[[3, 30]] = np.nan
-    np.savetxt(inp, bad)
+    bad[40, 1] = np.inf
+    np.savetxt(inp, bad) if ext == "xyz" else np.save(inp, bad)
     out = tmp_path / "out.xyz"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 2
+    assert "--drop-invalid" in capsys.readouterr().err and not out.exists()
     assert run(inp, "-o", out, "--method", "pca", "--k", 10, "--drop-invalid") == 0
-    assert "dropped 2 invalid" in capsys.readouterr().err
-    assert np.loadtxt(out).shape == (N - 2, 6)
+    assert "dropped 3 invalid" in capsys.readouterr().err
+    table = np.loadtxt(out)
+    keep = np.isfinite(bad).all(axis=1)
+    assert table.shape == (N - 3, 6)
+    np.testing.assert_allclose(table[:, :3], pts[keep], atol=1e-5)
+    from sne.api import estimate_normals
+
+    ref = estimate_normals(pts[keep], method="pca", k=10)
+    assert np.all(same_lines(table[:, 3:], ref) > 1 - 1e-4)
 
 
 # ----------------------------------------------------------------------------- help
