@@ -24,6 +24,7 @@ import contextlib
 import dataclasses
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Iterator
 
@@ -125,7 +126,9 @@ def _parse_table(path, text: bytes, what: str, first_line: int = 1, ncols: int |
     if not text.strip():
         raise ValueError(f"{path}: empty {what} file (no data rows)")
     try:
-        table = np.loadtxt(_BytesLines(text), dtype=np.float64, comments="#", ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": checked below
+            table = np.loadtxt(_BytesLines(text), dtype=np.float64, comments="#", ndmin=2)
     except ValueError:
         _diagnose_table(path, text, what, first_line, ncols)
         raise ValueError(f"{path}: cannot parse the {what} data") from None
