@@ -6,10 +6,13 @@
 //   edge_gather:        (x, f, graph) -> E (B, P, k, 9 + 2F)
 //                       E[b,c,s] = [x_j - x_c, x_c, x_j, f_j, f_j - f_c], j = graph[b,c,s]
 //   edge_gather_backward: dE -> (dx, df)  (scatter-add; threads own whole batches)
-//   gather_max:         (a, centre, graph) -> out (B, P, C), argmax (B, P, C) int32
-//                       out[b,c,:] = centre[b,c,:] + max_s a[b, graph[b,c,s], :]
-//   gather_max_backward: (dout, argmax) -> da  (scatter to the arg-max; threads own
-//                       (batch, channel-block) pairs so no two threads write one element)
+//   gather_max:         (ac (B, P, 2C), graph, slope) -> out (B, P, C), argmax (B, P, C) int32
+//                       with a = ac[..., :C], centre = ac[..., C:] (one matmul output):
+//                       out[b,c,:] = act(centre[b,c,:] + max_s a[b, graph[b,c,s], :]),
+//                       act = LeakyReLU(slope) (slope 1 = identity)
+//   gather_max_backward: (dout, out, argmax, slope) -> dac (B, P, 2C)  (scatter to the
+//                       arg-max; threads own (batch, channel-block) pairs, so no two
+//                       threads write one element)
 #include <cstdint>
 #include <cstring>
 #include <limits>
@@ -28,8 +31,8 @@ using garray = py::array_t<int64_t, py::array::c_style>;
 using aarray = py::array_t<int32_t, py::array::c_style>;
 
 [[noreturn]] void bad_index(int64_t j, int64_t P) {
-  throw std::invalid_argument("graph: neighbour index " + std::to_string(j) + " out of range [0, " +
-                              std::to_string(P) + ")");
+  throw std::invalid_argument("graph indices must lie in [0, P) = [0, " + std::to_string(P) + "), got " +
+                              std::to_string(j));
 }
 
 inline int64_t checked(int64_t j, int64_t P) {
@@ -134,13 +137,28 @@ py::tuple edge_gather_backward(carray<T> dE, garray graph, int64_t F, int worker
 }
 
 // ---------------------------------------------------------------------------
-// Variant 2: decomposed first layer, out = centre + max over neighbours of a.
+// Variant 2: decomposed first layer, out = act(centre + max over neighbours of a).
+
+// o = max(o, src) channel-wise, am = ji where src won (first wins ties). Written
+// branch-free with restrict so that it vectorises.
+template <class T>
+inline void max_update(T* __restrict o, int32_t* __restrict am, const T* __restrict src, int32_t ji,
+                       int64_t C) {
+  for (int64_t q = 0; q < C; ++q) {
+    const T v = src[q];
+    const T cur = o[q];
+    const int32_t mask = -static_cast<int32_t>(v > cur);  // all ones where v wins
+    o[q] = cur < v ? v : cur;
+    am[q] = (ji & mask) | (am[q] & ~mask);
+  }
+}
 
 template <class T>
-py::tuple gather_max(carray<T> a, carray<T> centre, garray graph, int workers) {
-  require_shape(a, "a", {-1, -1, -1});
-  const int64_t B = a.shape(0), P = a.shape(1), C = a.shape(2);
-  require_shape(centre, "centre", {B, P, C});
+py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers) {
+  require_shape(ac, "ac", {-1, -1, -1});
+  const int64_t B = ac.shape(0), P = ac.shape(1), C2 = ac.shape(2);
+  if (C2 % 2) throw std::invalid_argument("ac: last dimension must be even (a and centre), got " + std::to_string(C2));
+  const int64_t C = C2 / 2;
   require_shape(graph, "graph", {B, P, -1});
   const int64_t K = graph.shape(2);
   if (K < 1) throw std::invalid_argument("graph: k must be >= 1");
@@ -148,11 +166,11 @@ py::tuple gather_max(carray<T> a, carray<T> centre, garray graph, int workers) {
   const int nw = resolve_workers(workers);
   carray<T> out({B, P, C});
   aarray arg({B, P, C});
-  const T* ap = a.data();
-  const T* cp = centre.data();
+  const T* ap = ac.data();
   const int64_t* gp = graph.data();
   T* op = out.mutable_data();
   int32_t* argp = arg.mutable_data();
+  const T sl = static_cast<T>(slope);
   {
     py::gil_scoped_release release;
     parallel_for(static_cast<size_t>(B * P), nw, 64, [&](size_t lo, size_t hi) {
@@ -161,9 +179,9 @@ py::tuple gather_max(carray<T> a, carray<T> centre, garray graph, int workers) {
         const int64_t* g = gp + r * K;
         T* o = op + r * C;
         int32_t* am = argp + r * C;
-        const T* cen = cp + r * C;
+        const T* cen = ap + r * C2 + C;
         const int64_t j0 = checked(g[0], P);
-        const T* src = ap + (b * P + j0) * C;
+        const T* src = ap + (b * P + j0) * C2;
         const int32_t j0i = static_cast<int32_t>(j0);
         for (int64_t q = 0; q < C; ++q) {
           o[q] = src[q];
@@ -171,16 +189,12 @@ py::tuple gather_max(carray<T> a, carray<T> centre, garray graph, int workers) {
         }
         for (int64_t s = 1; s < K; ++s) {
           const int64_t j = checked(g[s], P);
-          const int32_t ji = static_cast<int32_t>(j);
-          src = ap + (b * P + j) * C;
-          for (int64_t q = 0; q < C; ++q) {
-            const T v = src[q];
-            const bool gt = v > o[q];
-            o[q] = gt ? v : o[q];
-            am[q] = gt ? ji : am[q];
-          }
+          max_update(o, am, ap + (b * P + j) * C2, static_cast<int32_t>(j), C);
         }
-        for (int64_t q = 0; q < C; ++q) o[q] += cen[q];
+        for (int64_t q = 0; q < C; ++q) {
+          const T z = o[q] + cen[q];
+          o[q] = z > T(0) ? z : sl * z;
+        }
       }
     });
   }
@@ -188,18 +202,20 @@ py::tuple gather_max(carray<T> a, carray<T> centre, garray graph, int workers) {
 }
 
 template <class T>
-carray<T> gather_max_backward(carray<T> dout, aarray arg, int workers) {
+carray<T> gather_max_backward(carray<T> dout, carray<T> out, aarray arg, double slope, int workers) {
   require_shape(dout, "grad", {-1, -1, -1});
-  const int64_t B = dout.shape(0), P = dout.shape(1), C = dout.shape(2);
+  const int64_t B = dout.shape(0), P = dout.shape(1), C = dout.shape(2), C2 = 2 * C;
+  require_shape(out, "out", {B, P, C});
   require_shape(arg, "argmax", {B, P, C});
   const int nw = resolve_workers(workers);
-  carray<T> da({B, P, C});
+  carray<T> dac({B, P, C2});
   const T* gp = dout.data();
+  const T* outp = out.data();
   const int32_t* argp = arg.data();
-  T* dap = da.mutable_data();
+  T* dp = dac.mutable_data();
+  const T sl = static_cast<T>(slope);
   {
     py::gil_scoped_release release;
-    std::memset(dap, 0, sizeof(T) * B * P * C);
     // A task is one (batch, channel block): every write of a task lands in its
     // own batch and channels, so tasks never race.
     int64_t nblk = 1;
@@ -208,23 +224,28 @@ carray<T> gather_max_backward(carray<T> dout, aarray arg, int workers) {
     parallel_for(static_cast<size_t>(B * nblk), nw, 1, [&](size_t lo, size_t hi) {
       for (size_t t = lo; t < hi; ++t) {
         const int64_t b = static_cast<int64_t>(t) / nblk;
-        const int64_t q0 = (static_cast<int64_t>(t) % nblk) * blk;
+        const int64_t q0 = std::min(C, (static_cast<int64_t>(t) % nblk) * blk);
         const int64_t q1 = std::min(C, q0 + blk);
-        T* dab = dap + b * P * C;
+        T* db = dp + b * P * C2;
+        for (int64_t c = 0; c < P; ++c) std::memset(db + c * C2 + q0, 0, sizeof(T) * (q1 - q0));
         for (int64_t c = 0; c < P; ++c) {
           const int64_t r = b * P + c;
           const T* g = gp + r * C;
+          const T* o = outp + r * C;
           const int32_t* am = argp + r * C;
+          T* dcen = db + c * C2 + C;
           for (int64_t q = q0; q < q1; ++q) {
+            const T dz = o[q] > T(0) ? g[q] : sl * g[q];
+            dcen[q] = dz;
             const int32_t j = am[q];
             if (j < 0 || j >= P) bad_index(j, P);
-            dab[static_cast<int64_t>(j) * C + q] += g[q];
+            db[static_cast<int64_t>(j) * C2 + q] += dz;
           }
         }
       }
     });
   }
-  return da;
+  return dac;
 }
 
 template <class T>
@@ -235,10 +256,12 @@ void register_typed(py::module_& m, const char* suffix) {
         "E (B,P,k,9+2F) = [x_j-x_c, x_c, x_j, f_j, f_j-f_c] for j = graph[b,c,:]");
   m.def(("edge_gather_backward_" + s).c_str(), &edge_gather_backward<T>, "grad"_a, "graph"_a, "F"_a,
         "workers"_a = -1, "(dx (B,P,3), df (B,P,F)) from dE (B,P,k,9+2F)");
-  m.def(("gather_max_" + s).c_str(), &gather_max<T>, "a"_a, "centre"_a, "graph"_a, "workers"_a = -1,
-        "(out, argmax) with out (B,P,C) = centre + max_s a[graph[b,c,s]], argmax int32 point indices");
-  m.def(("gather_max_backward_" + s).c_str(), &gather_max_backward<T>, "grad"_a, "argmax"_a,
-        "workers"_a = -1, "da (B,P,C): grad scattered to the arg-max points");
+  m.def(("gather_max_" + s).c_str(), &gather_max<T>, "ac"_a, "graph"_a, "negative_slope"_a = 1.0,
+        "workers"_a = -1,
+        "(out, argmax): out (B,P,C) = leaky_relu(ac[...,C:] + max_s ac[graph[b,c,s], :C]), "
+        "argmax (B,P,C) int32 point indices");
+  m.def(("gather_max_backward_" + s).c_str(), &gather_max_backward<T>, "grad"_a, "out"_a, "argmax"_a,
+        "negative_slope"_a = 1.0, "workers"_a = -1, "d ac (B,P,2C) from d out (B,P,C)");
 }
 
 }  // namespace

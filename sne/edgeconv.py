@@ -85,8 +85,12 @@ def _check_finite(name: str, t: torch.Tensor) -> None:
         raise ValueError(f"{name} contains NaN or inf")
 
 
-def _check_graph(graph, B: int, P: int) -> torch.Tensor:
-    """Returns graph as int64; raises on wrong type/shape or out-of-range indices."""
+def _check_graph(graph, B: int, P: int, check_range: bool = True) -> torch.Tensor:
+    """Returns graph as int64; raises on wrong type/shape or out-of-range indices.
+
+    ``check_range=False`` skips the range pass for the C++ kernels, which check
+    every index themselves and raise the same ValueError.
+    """
     if not isinstance(graph, torch.Tensor):
         raise TypeError(f"graph must be a torch.Tensor of int64 indices, got {type(graph).__name__}")
     if graph.dtype.is_floating_point or graph.dtype.is_complex or graph.dtype == torch.bool:
@@ -96,7 +100,7 @@ def _check_graph(graph, B: int, P: int) -> torch.Tensor:
     if graph.shape[2] < 1:
         raise ValueError("graph must have k >= 1 neighbours per point")
     graph = graph.to(torch.int64)
-    if graph.numel():
+    if check_range and graph.numel():
         lo, hi = int(graph.min()), int(graph.max())
         if lo < 0 or hi >= P:
             raise ValueError(
@@ -177,22 +181,24 @@ class _EdgeGather(torch.autograd.Function):
 
 
 class _GatherMax(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, a, centre, graph, workers):
-        sfx = _FLOATS[a.dtype]
-        out, arg = getattr(_core, "gather_max_" + sfx)(_np(a), _np(centre), _np(graph), workers)
-        arg = torch.from_numpy(arg)
-        ctx.save_for_backward(arg)
-        ctx.mark_non_differentiable(arg)
-        ctx.workers = workers
-        return torch.from_numpy(out), arg
+    """``ac (B, P, 2C)`` = [a | centre] -> ``leaky_relu(centre + max_j a[j], slope)``."""
 
     @staticmethod
-    def backward(ctx, dout, _darg):
-        (arg,) = ctx.saved_tensors
+    def forward(ctx, ac, graph, slope, workers):
+        sfx = _FLOATS[ac.dtype]
+        out, arg = getattr(_core, "gather_max_" + sfx)(_np(ac), _np(graph), slope, workers)
+        out = torch.from_numpy(out)
+        ctx.save_for_backward(out, torch.from_numpy(arg))
+        ctx.slope = slope
+        ctx.workers = workers
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        out, arg = ctx.saved_tensors
         sfx = _FLOATS[dout.dtype]
-        da = getattr(_core, "gather_max_backward_" + sfx)(_np(dout), _np(arg), ctx.workers)
-        return torch.from_numpy(da), dout, None, None
+        dac = getattr(_core, "gather_max_backward_" + sfx)(_np(dout), _np(out), _np(arg), ctx.slope, ctx.workers)
+        return torch.from_numpy(dac), None, None, None
 
 
 # --------------------------------------------------------------------------
@@ -210,9 +216,9 @@ def edge_features(x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor, *, work
     """
     workers = _check_workers(workers)
     _check_xf(x, f)
-    graph = _check_graph(graph, x.shape[0], x.shape[1])
-    if graph.device != x.device:
-        raise ValueError(f"graph must be on the same device as x ({x.device}), got {graph.device}")
+    if not isinstance(graph, torch.Tensor) or graph.device != x.device:
+        raise ValueError(f"graph must be a tensor on the same device as x ({x.device})")
+    graph = _check_graph(graph, x.shape[0], x.shape[1], check_range=not _uses_core(x))
     _check_finite("x", x)
     _check_finite("f", f)
     if not _uses_core(x):
@@ -220,16 +226,21 @@ def edge_features(x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor, *, work
     return _EdgeGather.apply(x, f, graph, workers)
 
 
-def gather_max(a: torch.Tensor, centre: torch.Tensor, graph: torch.Tensor, *, workers: int = -1) -> torch.Tensor:
-    """``out[b, c] = centre[b, c] + max_s a[b, graph[b, c, s]]`` (channel-wise max).
+def gather_max(a: torch.Tensor, centre: torch.Tensor, graph: torch.Tensor, *,
+               negative_slope: float | None = None, workers: int = -1) -> torch.Tensor:
+    """``out[b, c] = act(centre[b, c] + max_s a[b, graph[b, c, s]])`` (channel-wise max).
 
     a, centre: ``(B, P, C)`` float32/float64 (same dtype); graph: ``(B, P, k)``
-    integer indices into ``[0, P)``. Returns ``(B, P, C)``, differentiable w.r.t.
-    a (gradient goes to the arg-max neighbour per channel; among exactly equal
-    values the first in graph order wins) and centre. CPU runs in the C++ core,
-    other devices run :func:`gather_max_torch`.
+    integer indices into ``[0, P)``. ``act`` is LeakyReLU(negative_slope), or the
+    identity for ``negative_slope=None``. Returns ``(B, P, C)``, differentiable
+    w.r.t. a (the gradient goes to the arg-max neighbour per channel; among
+    exactly equal values the first in graph order wins) and centre. CPU runs in
+    the C++ core (a and centre are concatenated once to one ``(B, P, 2C)``
+    array, the layout the kernel reads); other devices run
+    :func:`gather_max_torch`.
     """
     workers = _check_workers(workers)
+    slope = _check_slope(negative_slope)
     _check_float("a", a, 3)
     _check_float("centre", centre, 3)
     if centre.shape != a.shape:
@@ -238,18 +249,25 @@ def gather_max(a: torch.Tensor, centre: torch.Tensor, graph: torch.Tensor, *, wo
         raise TypeError(f"a and centre must have the same dtype, got {a.dtype} and {centre.dtype}")
     if a.shape[0] < 1 or a.shape[1] < 1:
         raise ValueError(f"a must be non-empty, got shape {tuple(a.shape)}")
-    graph = _check_graph(graph, a.shape[0], a.shape[1])
     if not (a.device == centre.device == graph.device):
         raise ValueError("a, centre and graph must be on the same device")
+    core = _uses_core(a)
+    graph = _check_graph(graph, a.shape[0], a.shape[1], check_range=not core)
     _check_finite("a", a)
     _check_finite("centre", centre)
-    return _gather_max(a, centre, graph, workers)
+    if not core:
+        out = gather_max_torch(a, centre, graph)
+        return out if negative_slope is None else F_.leaky_relu(out, slope)
+    return _GatherMax.apply(torch.cat([a, centre], dim=-1), graph, slope, workers)
 
 
-def _gather_max(a, centre, graph, workers):
-    if not _uses_core(a):
-        return gather_max_torch(a, centre, graph)
-    return _GatherMax.apply(a, centre, graph, workers)[0]
+def _check_slope(negative_slope) -> float:
+    if negative_slope is None:
+        return 1.0  # LeakyReLU with slope 1 is the identity, exactly
+    slope = float(negative_slope)
+    if not slope >= 0:
+        raise ValueError(f"negative_slope must be >= 0 (a monotone activation), got {negative_slope}")
+    return slope
 
 
 # --------------------------------------------------------------------------
@@ -308,24 +326,31 @@ class EdgeConv(nn.Module):
         _check_xf(x, f)
         if f.shape[2] != self.in_features:
             raise ValueError(f"f must have {self.in_features} channels, got shape {tuple(f.shape)}")
-        graph = _check_graph(graph, x.shape[0], x.shape[1])
-        if graph.device != x.device:
-            raise ValueError(f"graph must be on the same device as x ({x.device}), got {graph.device}")
+        if not isinstance(graph, torch.Tensor) or graph.device != x.device:
+            raise ValueError(f"graph must be a tensor on the same device as x ({x.device})")
+        core = _uses_core(x) and self.impl != "torch"
+        graph = _check_graph(graph, x.shape[0], x.shape[1], check_range=not core)
+        slope = self.negative_slope
         if self.impl == "torch":
             E = edge_features_torch(x, f, graph)
-            z = F_.leaky_relu(self.linear(E), self.negative_slope)
+            z = F_.leaky_relu(self.linear(E), slope)
             return z.max(dim=2).values
         if self.impl == "gather":
-            E = _EdgeGather.apply(x, f, graph, self.workers) if _uses_core(x) else edge_features_torch(x, f, graph)
-            z = F_.leaky_relu(self.linear(E), self.negative_slope)
+            E = _EdgeGather.apply(x, f, graph, self.workers) if core else edge_features_torch(x, f, graph)
+            B, P, k, D = E.shape
+            # 2-D matmul: torch's Linear on a small 4-D float64 input takes a slow path.
+            z = F_.linear(E.reshape(B * P * k, D), self.linear.weight, self.linear.bias)
+            z = F_.leaky_relu(z, slope).reshape(B, P, k, self.out_features)
             return z.max(dim=2).values
-        # fused: per-point terms, then centre + max over neighbours, then activation.
+        # fused: one matmul gives both per-point terms [a | centre] (B, P, 2C),
+        # then act(centre + max_j a[j]) in one C++ pass.
         W, b = self.linear.weight, self.linear.bias
-        Fd = self.in_features
+        Fd, C = self.in_features, self.out_features
         Wa, Wb, Wc = W[:, 0:3], W[:, 3:6], W[:, 6:9]
         Wd, We = W[:, 9:9 + Fd], W[:, 9 + Fd:]
-        h = torch.cat([x, f], dim=-1)
-        a = F_.linear(h, torch.cat([Wa + Wc, Wd + We], dim=1))
-        centre = F_.linear(h, torch.cat([Wb - Wa, -We], dim=1), b)
-        z = _gather_max(a, centre, graph, self.workers)
-        return F_.leaky_relu(z, self.negative_slope)
+        W2 = torch.cat([torch.cat([Wa + Wc, Wd + We], dim=1), torch.cat([Wb - Wa, -We], dim=1)], dim=0)
+        b2 = torch.cat([torch.zeros_like(b), b])
+        ac = F_.linear(torch.cat([x, f], dim=-1), W2, b2)
+        if not core:
+            return F_.leaky_relu(gather_max_torch(ac[..., :C], ac[..., C:], graph), slope)
+        return _GatherMax.apply(ac, graph, slope, self.workers)

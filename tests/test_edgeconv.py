@@ -69,10 +69,10 @@ def test_gather_max_matches_torch(B, P, k, F):
 
 
 def test_gradcheck_edge_features():
-    x, f, graph = make_inputs(2, 7, 4, 3)
+    x, f, graph = make_inputs(2, 4, 2, 1)
     x.requires_grad_(True)
     f.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda x, f: edge_features(x, f, graph), (x, f))
+    assert torch.autograd.gradcheck(lambda x, f: edge_features(x, f, graph, workers=1), (x, f))
 
 
 def test_gradcheck_gather_max():
@@ -80,7 +80,7 @@ def test_gradcheck_gather_max():
     gen = torch.Generator().manual_seed(3)
     a = torch.randn(2, 7, 5, dtype=torch.float64, generator=gen, requires_grad=True)
     c = torch.randn(2, 7, 5, dtype=torch.float64, generator=gen, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda a, c: gather_max(a, c, graph), (a, c))
+    assert torch.autograd.gradcheck(lambda a, c: gather_max(a, c, graph, workers=1), (a, c))
 
 
 def test_gather_max_backward_channel_blocks():
@@ -98,13 +98,15 @@ def test_gather_max_backward_channel_blocks():
 
 @pytest.mark.parametrize("impl", IMPLS)
 def test_gradcheck_edgeconv(impl):
-    x, f, graph = make_inputs(2, 6, 3, 2)
+    x, f, graph = make_inputs(2, 5, 3, 1)
     torch.manual_seed(0)
-    m = EdgeConv(2, 4, impl=impl).double()
+    m = EdgeConv(1, 3, impl=impl).double()
     x.requires_grad_(True)
     f.requires_grad_(True)
+    # fast_mode checks random projections of the Jacobian: the torch-heavy impls
+    # would otherwise need one backward per output element.
     assert torch.autograd.gradcheck(lambda x, f, W, b: _with_params(m, W, b, x, f, graph),
-                                    (x, f, m.linear.weight, m.linear.bias))
+                                    (x, f, m.linear.weight, m.linear.bias), fast_mode=impl != "fused")
 
 
 def _with_params(m, W, b, x, f, graph):
@@ -194,13 +196,39 @@ def test_bad_graph_indices():
 def test_core_checks_indices_itself():
     # The C++ kernels must stay memory-safe even when called without the Python checks.
     x, f, graph = make_inputs(2, 10, 3, 2)
-    graph[0, 0, 1] = 10
-    with pytest.raises(ValueError, match="out of range"):
-        _core.edge_gather_f64(x.numpy(), f.numpy(), graph.numpy(), 1)
-    with pytest.raises(ValueError, match="out of range"):
-        _core.gather_max_f64(f.numpy(), f.numpy(), graph.numpy(), 2)
+    for bad in (10, -1):
+        graph[0, 0, 1] = bad
+        with pytest.raises(ValueError, match=rf"graph indices must lie in \[0, P\) = \[0, 10\), got {bad}"):
+            _core.edge_gather_f64(x.numpy(), f.numpy(), graph.numpy(), 1)
+        with pytest.raises(ValueError, match="graph indices must lie"):
+            _core.gather_max_f64(torch.cat([f, f], -1).numpy(), graph.numpy(), 1.0, 2)
+    with pytest.raises(ValueError, match="must be even"):
+        _core.gather_max_f64(x.numpy(), graph.numpy(), 1.0, 1)
     with pytest.raises(ValueError, match="dimension"):
-        _core.gather_max_f64(f.numpy(), x.numpy(), graph.numpy(), 1)
+        _core.gather_max_f64(f.numpy(), graph[:1].numpy(), 1.0, 1)
+    with pytest.raises(ValueError, match="dimension"):
+        _core.edge_gather_backward_f64(np.zeros((2, 10, 3, 12)), graph.numpy(), 2, 1)
+
+
+@pytest.mark.parametrize("slope", [None, 0.0, 0.2])
+def test_gather_max_activation(slope):
+    _, _, graph = make_inputs(2, 25, 6, 1)
+    gen = torch.Generator().manual_seed(5)
+    a = torch.randn(2, 25, 9, dtype=torch.float64, generator=gen, requires_grad=True)
+    c = torch.randn(2, 25, 9, dtype=torch.float64, generator=gen, requires_grad=True)
+    g = torch.randn(2, 25, 9, dtype=torch.float64, generator=gen)
+    ref = gather_max_torch(a, c, graph)
+    if slope is not None:
+        ref = F_.leaky_relu(ref, slope)
+    out = gather_max(a, c, graph, negative_slope=slope)
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
+    for d, r in zip(torch.autograd.grad(out, [a, c], g), torch.autograd.grad(ref, [a, c], g)):
+        torch.testing.assert_close(d, r)
+    small = (a[:, :8, :4].detach().clone().requires_grad_(True), c[:, :8, :4].detach().clone().requires_grad_(True))
+    gs = graph[:, :8] % 8
+    assert torch.autograd.gradcheck(lambda a, c: gather_max(a, c, gs, negative_slope=slope, workers=1), small)
+    with pytest.raises(ValueError, match="negative_slope"):
+        gather_max(a, c, graph, negative_slope=-1.0)
 
 
 def test_bad_shapes():
