@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import ModelConfig
+# torch (via .model) is imported inside functions, so `sne --help` stays fast.
 
 
 @dataclass
@@ -67,9 +67,11 @@ class TrainConfig:
         return cls(**d)
 
 
-def load_config(path: str | os.PathLike) -> tuple[ModelConfig, TrainConfig]:
+def load_config(path: str | os.PathLike) -> tuple["ModelConfig", TrainConfig]:
     """Read a TOML config with `[model]` and `[train]` tables."""
     import tomllib
+
+    from .model import ModelConfig
 
     path = Path(path)
     try:
@@ -159,7 +161,7 @@ def load_pcpnet_clouds(data_dir: str, list_files: list[str]) -> list[Cloud]:
     return clouds
 
 
-def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: ModelConfig, center_weight: float, workers: int,
+def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: "ModelConfig", center_weight: float, workers: int,
                rng: np.random.Generator | None = None):
     """One training batch: (local (B,P,3), graph (B,P,k), target (B,P,3), weight (B,P) | None).
 
@@ -188,7 +190,7 @@ def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: ModelConfig, center_weig
 class BatchProducer:
     """Background thread producing training batches into a bounded queue."""
 
-    def __init__(self, clouds: list[Cloud], mcfg: ModelConfig, tcfg: TrainConfig, n_batches: int, seed: int):
+    def __init__(self, clouds: list[Cloud], mcfg: "ModelConfig", tcfg: TrainConfig, n_batches: int, seed: int):
         self.q: queue.Queue = queue.Queue(maxsize=4)
         self.error: BaseException | None = None
         self._stop = threading.Event()
@@ -238,7 +240,7 @@ def validation_queries(clouds: list[Cloud], n_queries: int, seed: int) -> list[n
     return [rng.choice(len(c.points), size=min(n_queries, len(c.points)), replace=False) for c in clouds]
 
 
-def validate(model, clouds: list[Cloud], queries: list[np.ndarray], mcfg: ModelConfig, device, workers=-1,
+def validate(model, clouds: list[Cloud], queries: list[np.ndarray], mcfg: "ModelConfig", device, workers=-1,
              batch_size=64) -> dict:
     """Per-point protocol on held-out clouds: per-cloud angle RMSE, mean per variant, average."""
     import torch
@@ -298,7 +300,7 @@ def plot_log(log_rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, meshes: str | None = None,
+def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *, meshes: str | None = None,
           data: str | None = None, lists: list[str] | None = None, resume: bool = False, device: str = "cpu",
           threads: int | None = None, quiet: bool = False, config_path: str | None = None) -> dict:
     """Train (or resume) a model; returns the final metadata. Checkpoints go to out_dir."""
@@ -469,6 +471,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args) -> int:
+    from .model import ModelConfig
+
     mcfg, tcfg = load_config(args.config) if args.config else (ModelConfig(), TrainConfig())
     for attr, key in (("epochs", "epochs"), ("patches_per_epoch", "patches_per_epoch"),
                       ("time_limit", "time_limit_minutes"), ("seed", "seed")):
