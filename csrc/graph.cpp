@@ -5,6 +5,7 @@
 #include <vector>
 
 #include "common.h"
+#include "kdtree.h"
 #include "parallel.h"
 
 namespace sne {
@@ -47,7 +48,27 @@ void patch_knn(const float* x, size_t P, size_t k, int64_t* out, std::vector<flo
   }
 }
 
-py::array_t<int64_t> patch_graph(const farray& local, size_t k, int workers) {
+// Same result through a small kd-tree over the patch: k nearest (ties by
+// index), then self moved to the front (or inserted, dropping the last, when
+// more than k-1 lower-index duplicates tie with it at distance 0).
+void patch_knn_tree(const float* x, size_t P, size_t k, int64_t* out, std::vector<HeapKNNResult::Entry>& scratch) {
+  KDTree tree(std::vector<float>(x, x + 3 * P), 8);
+  for (size_t i = 0; i < P; ++i) {
+    int64_t* o = out + i * k;
+    tree.knn(x + 3 * i, k, o, nullptr, scratch);
+    size_t pos = k;
+    for (size_t t = 0; t < k; ++t)
+      if (o[t] == static_cast<int64_t>(i)) {
+        pos = t;
+        break;
+      }
+    if (pos == k) pos = k - 1;
+    for (size_t t = pos; t > 0; --t) o[t] = o[t - 1];
+    o[0] = static_cast<int64_t>(i);
+  }
+}
+
+py::array_t<int64_t> patch_graph(const farray& local, size_t k, int workers, int method) {
   require_shape(local, "local", {-1, -1, 3});
   const size_t B = static_cast<size_t>(local.shape(0)), P = static_cast<size_t>(local.shape(1));
   if (k < 1 || k > P) throw std::invalid_argument("k must be in [1, P], got " + std::to_string(k));
@@ -59,7 +80,14 @@ py::array_t<int64_t> patch_graph(const farray& local, size_t k, int workers) {
     py::gil_scoped_release release;
     parallel_for(B, nw, 1, [&](size_t lo, size_t hi) {
       std::vector<float> d2;
-      for (size_t b = lo; b < hi; ++b) patch_knn(xp + b * P * 3, P, k, op + b * P * k, d2);
+      std::vector<HeapKNNResult::Entry> scratch;
+      const bool use_tree = method == 2 || (method == 0 && P > 96);
+      for (size_t b = lo; b < hi; ++b) {
+        if (use_tree)
+          patch_knn_tree(xp + b * P * 3, P, k, op + b * P * k, scratch);
+        else
+          patch_knn(xp + b * P * 3, P, k, op + b * P * k, d2);
+      }
     });
   }
   return out;
@@ -68,8 +96,8 @@ py::array_t<int64_t> patch_graph(const farray& local, size_t k, int workers) {
 }  // namespace
 
 void register_graph(py::module_& m) {
-  m.def("patch_graph", &patch_graph, py::arg("local"), py::arg("k"), py::arg("workers"),
-        "local (B,P,3) f32 -> (B,P,k) int64: self first, then k-1 nearest in the patch");
+  m.def("patch_graph", &patch_graph, py::arg("local"), py::arg("k"), py::arg("workers"), py::arg("method") = 0,
+        "method: 0 auto, 1 brute force, 2 per-patch kd-tree. local (B,P,3) f32 -> (B,P,k) int64: self first, then k-1 nearest in the patch");
 }
 
 }  // namespace sne

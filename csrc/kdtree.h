@@ -48,9 +48,7 @@ class HeapKNNResult {
       heap_.push_back(e);
       std::push_heap(heap_.begin(), heap_.end());
     } else if (e < heap_.front()) {
-      std::pop_heap(heap_.begin(), heap_.end());
-      heap_.back() = e;
-      std::push_heap(heap_.begin(), heap_.end());
+      replace_top(e);
     }
     return true;
   }
@@ -58,6 +56,22 @@ class HeapKNNResult {
   void sort() { std::sort_heap(heap_.begin(), heap_.end()); }
 
  private:
+  // Replace the max with e and sift it down (one pass, stops early): about half
+  // the work of pop_heap + push_heap.
+  inline void replace_top(const Entry& e) {
+    Entry* h = heap_.data();
+    const size_t n = heap_.size();
+    size_t i = 0;
+    for (;;) {
+      size_t c = 2 * i + 1;
+      if (c >= n) break;
+      if (c + 1 < n && h[c] < h[c + 1]) ++c;
+      if (!(e < h[c])) break;
+      h[i] = h[c];
+      i = c;
+    }
+    h[i] = e;
+  }
   size_t k_;
   std::vector<Entry>& heap_;
 };
@@ -198,6 +212,23 @@ class KDTree {
     emit(scratch, out_idx, out_sqdist);
   }
 
+  // knn() that also writes the neighbours' coordinates to out_xyz (k, 3),
+  // read from the tree-ordered copy (cache-friendly gather).
+  void knn_points(const float* q, size_t k, int64_t* out_idx, float* out_sqdist, float* out_xyz,
+                  std::vector<HeapKNNResult::Entry>& scratch) const {
+    HeapKNNResult res(k, scratch);
+    index_->findNeighbors(res, q, SearchParams());
+    res.sort();
+    emit(scratch, out_idx, out_sqdist);
+    const float* P = adaptor_.pts;
+    for (size_t i = 0; i < scratch.size(); ++i) {
+      const uint32_t pos = scratch[i].second;
+      out_xyz[3 * i] = P[3 * pos];
+      out_xyz[3 * i + 1] = P[3 * pos + 1];
+      out_xyz[3 * i + 2] = P[3 * pos + 2];
+    }
+  }
+
   // Hybrid search: the min(k, #within) nearest points with squared distance
   // <= r2, sorted ascending (ties by index); returns how many were written.
   size_t hybrid(const float* q, float r2, size_t k, int64_t* out_idx, float* out_sqdist,
@@ -234,19 +265,24 @@ class KDTree {
  private:
   inline uint32_t orig(uint32_t pos) const { return perm_.empty() ? pos : perm_[pos]; }
 
-  void emit(const std::vector<HeapKNNResult::Entry>& e, int64_t* out_idx, float* out_sqdist) const {
+  // Writes sorted entries as original indices. Runs of equal distance are
+  // first reordered by original index (in `e` itself, so callers that read
+  // e[i].second afterwards stay consistent with out_idx).
+  void emit(std::vector<HeapKNNResult::Entry>& e, int64_t* out_idx, float* out_sqdist) const {
     const size_t n = e.size();
-    for (size_t i = 0; i < n; ++i) {
-      out_idx[i] = static_cast<int64_t>(orig(e[i].second));
-      if (out_sqdist) out_sqdist[i] = e[i].first;
-    }
-    // Runs of equal distance: order by original index.
     size_t i = 0;
     while (i < n) {
       size_t j = i + 1;
       while (j < n && e[j].first == e[i].first) ++j;
-      if (j - i > 1) std::sort(out_idx + i, out_idx + j);
+      if (j - i > 1)
+        std::sort(e.begin() + i, e.begin() + j, [this](const HeapKNNResult::Entry& a, const HeapKNNResult::Entry& b) {
+          return orig(a.second) < orig(b.second);
+        });
       i = j;
+    }
+    for (size_t t = 0; t < n; ++t) {
+      out_idx[t] = static_cast<int64_t>(orig(e[t].second));
+      if (out_sqdist) out_sqdist[t] = e[t].first;
     }
   }
   static void fix_ties(const float* d, int64_t* out_idx, size_t n) {

@@ -16,6 +16,8 @@
 
 namespace sne {
 
+std::vector<uint32_t> morton_order(const float* q, size_t m);  // knn.cpp
+
 // Cyclic Jacobi eigen-decomposition of a symmetric 3x3 matrix (float64).
 // On return w holds eigenvalues, V's columns the matching unit eigenvectors,
 // sorted by descending eigenvalue.
@@ -76,13 +78,13 @@ namespace {
 
 // One patch: pts (P,3) float32 world points, c the centre. Writes local (P,3),
 // R (3,3 row-major, columns = axes) and the radius.
-void frame_patch(const float* const* rows, size_t P, const float* c, float* local, float* Rout,
+void frame_patch(const float* xyz, size_t P, const float* c, float* local, float* Rout,
                  float* radius, std::vector<double>& d) {
   d.resize(3 * P);
   double mean[3] = {0, 0, 0};
   double r2max = 0.0;
   for (size_t i = 0; i < P; ++i) {
-    double x = double(rows[i][0]) - c[0], y = double(rows[i][1]) - c[1], z = double(rows[i][2]) - c[2];
+    double x = double(xyz[3 * i]) - c[0], y = double(xyz[3 * i + 1]) - c[1], z = double(xyz[3 * i + 2]) - c[2];
     d[3 * i] = x;
     d[3 * i + 1] = y;
     d[3 * i + 2] = z;
@@ -162,18 +164,18 @@ py::tuple extract_patches(const KDTree& tree, const farray& centers, size_t P, i
   float* lp = local.mutable_data();
   float* rp = rot.mutable_data();
   float* dp = rad.mutable_data();
-  const float* pts = tree.data();
   {
     py::gil_scoped_release release;
-    parallel_for(static_cast<size_t>(B), nw, 64, [&](size_t lo, size_t hi) {
+    std::vector<uint32_t> order;
+    if (B > 256) order = morton_order(cp, static_cast<size_t>(B));
+    parallel_for(static_cast<size_t>(B), nw, 16, [&](size_t lo, size_t hi) {
       std::vector<HeapKNNResult::Entry> scratch;
       std::vector<double> d;
-      std::vector<const float*> rows(P);
-      for (size_t b = lo; b < hi; ++b) {
-        int64_t* ib = ip + b * P;
-        tree.knn(cp + 3 * b, P, ib, nullptr, scratch);
-        for (size_t i = 0; i < P; ++i) rows[i] = pts + 3 * ib[i];
-        frame_patch(rows.data(), P, cp + 3 * b, lp + b * P * 3, rp + 9 * b, dp + b, d);
+      std::vector<float> xyz(3 * P);
+      for (size_t bb = lo; bb < hi; ++bb) {
+        const size_t b = order.empty() ? bb : order[bb];
+        tree.knn_points(cp + 3 * b, P, ip + b * P, nullptr, xyz.data(), scratch);
+        frame_patch(xyz.data(), P, cp + 3 * b, lp + b * P * 3, rp + 9 * b, dp + b, d);
       }
     });
   }
