@@ -361,7 +361,7 @@ def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *,
     n_batches = max(1, tcfg.patches_per_epoch // tcfg.batch_size)
     meta_base = {"model_config": mcfg.to_dict(), "train_config": dataclasses.asdict(tcfg), "data_recipe": recipe,
                  "seed": tcfg.seed, "commit": _git_commit(), "config_file": config_path,
-                 "torch": torch.__version__, "device": device}
+                 "torch": str(torch.__version__), "device": device}
 
     def checkpoint(path: Path, extra_meta: dict | None = None):
         meta = {**meta_base, "epoch": state["epoch"], "step": state["step"], "train_seconds": state["elapsed"],
