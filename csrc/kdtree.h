@@ -112,6 +112,25 @@ class HybridResult {
   std::vector<Entry>& heap_;
 };
 
+// Collects every point with squared distance < bound (unsorted).
+class CollectResult {
+ public:
+  using Entry = HeapKNNResult::Entry;
+  CollectResult(float bound, std::vector<Entry>& buf) : bound_(bound), v_(buf) { v_.clear(); }
+  inline bool full() const { return true; }
+  inline size_t size() const { return v_.size(); }
+  inline float worstDist() const { return bound_; }
+  template <class I>
+  inline bool addPoint(float d, I idx) {
+    if (d < bound_) v_.emplace_back(d, static_cast<uint32_t>(idx));
+    return true;
+  }
+
+ private:
+  float bound_;
+  std::vector<Entry>& v_;
+};
+
 // Sorted-array k-NN result set for small k (<= kSmallK): O(k) insertion but
 // branch-cheap and cache-resident, faster than a heap for k ~ 16.
 class SmallKNNResult {
@@ -227,6 +246,33 @@ class KDTree {
       out_xyz[3 * i + 1] = P[3 * pos + 1];
       out_xyz[3 * i + 2] = P[3 * pos + 2];
     }
+  }
+
+  // knn_points() for large k given an upper bound `rmax` on the k-th
+  // neighbour distance (e.g. r_prev + |q - q_prev| from a nearby query):
+  // collects the ball, then selects. Same result as knn_points(); falls back
+  // to it when the ball holds fewer than k points. Returns the k-th distance.
+  float knn_points_bounded(const float* q, size_t k, float rmax, int64_t* out_idx, float* out_xyz,
+                           std::vector<HeapKNNResult::Entry>& scratch) const {
+    const float b2 = std::nextafter(rmax * rmax * 1.0001f, std::numeric_limits<float>::max());
+    CollectResult res(b2, scratch);
+    if (std::isfinite(b2)) index_->findNeighbors(res, q, SearchParams());
+    if (scratch.size() < k) {
+      knn_points(q, k, out_idx, nullptr, out_xyz, scratch);
+      return std::sqrt(scratch.back().first);
+    }
+    if (scratch.size() > k) std::nth_element(scratch.begin(), scratch.begin() + (k - 1), scratch.end());
+    scratch.resize(k);
+    std::sort(scratch.begin(), scratch.end());
+    emit(scratch, out_idx, nullptr);
+    const float* P = adaptor_.pts;
+    for (size_t i = 0; i < k; ++i) {
+      const uint32_t pos = scratch[i].second;
+      out_xyz[3 * i] = P[3 * pos];
+      out_xyz[3 * i + 1] = P[3 * pos + 1];
+      out_xyz[3 * i + 2] = P[3 * pos + 2];
+    }
+    return std::sqrt(scratch.back().first);
   }
 
   // Hybrid search: the min(k, #within) nearest points with squared distance

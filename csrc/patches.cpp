@@ -172,9 +172,24 @@ py::tuple extract_patches(const KDTree& tree, const farray& centers, size_t P, i
       std::vector<HeapKNNResult::Entry> scratch;
       std::vector<double> d;
       std::vector<float> xyz(3 * P);
+      float rprev = -1.0f;
+      const float* cprev = nullptr;
       for (size_t bb = lo; bb < hi; ++bb) {
         const size_t b = order.empty() ? bb : order[bb];
-        tree.knn_points(cp + 3 * b, P, ip + b * P, nullptr, xyz.data(), scratch);
+        const float* c = cp + 3 * b;
+        float delta = 0.0f;
+        if (cprev) {
+          const float dx = c[0] - cprev[0], dy = c[1] - cprev[1], dz = c[2] - cprev[2];
+          delta = std::sqrt(dx * dx + dy * dy + dz * dz);
+        }
+        // Neighbouring (Morton-ordered) centres: the previous patch bounds this one.
+        if (P > 32 && cprev && delta <= 0.5f * rprev) {
+          rprev = tree.knn_points_bounded(c, P, (rprev + delta) * 1.0001f, ip + b * P, xyz.data(), scratch);
+        } else {
+          tree.knn_points(c, P, ip + b * P, nullptr, xyz.data(), scratch);
+          rprev = std::sqrt(scratch.back().first);
+        }
+        cprev = c;
         frame_patch(xyz.data(), P, cp + 3 * b, lp + b * P * 3, rp + 9 * b, dp + b, d);
       }
     });

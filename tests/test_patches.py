@@ -319,3 +319,15 @@ def test_to_world_bad_shapes():
         sp.to_world(np.zeros((3, 3)), R)
     with pytest.raises(ValueError, match="rotations"):
         sp.to_world(np.zeros((4, 3)), np.eye(3))
+
+
+def test_extract_neighbours_equal_tree_query_many_centres():
+    # > 256 centres: Morton order + ball bounded by the previous patch; must
+    # give exactly the plain k-NN result (ties included)
+    rng = np.random.default_rng(16)
+    X = np.round(rng.random((4000, 3)) * 20) / 20  # many exact ties
+    tree = KDTree(X)
+    C = np.vstack([X[rng.choice(4000, 500, replace=False)], rng.random((100, 3))])
+    out = sp.extract(None, C, 120, tree=tree)
+    _, idx = tree.query(C, 120)
+    np.testing.assert_array_equal(out.indices, idx)
