@@ -14,7 +14,9 @@
 //                       arg-max; threads own (batch, channel-block) pairs, so no two
 //                       threads write one element)
 #include <cstdint>
+#include <algorithm>
 #include <cstring>
+#include <vector>
 #include <limits>
 #include <stdexcept>
 #include <string>
@@ -153,8 +155,14 @@ inline void max_update(T* __restrict o, int32_t* __restrict am, const T* __restr
   }
 }
 
+// Inference path: o = max(o, src) without tracking the winner.
 template <class T>
-py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers) {
+inline void max_only(T* __restrict o, const T* __restrict src, int64_t C) {
+  for (int64_t q = 0; q < C; ++q) o[q] = o[q] < src[q] ? src[q] : o[q];
+}
+
+template <class T>
+py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool with_argmax) {
   require_shape(ac, "ac", {-1, -1, -1});
   const int64_t B = ac.shape(0), P = ac.shape(1), C2 = ac.shape(2);
   if (C2 % 2) throw std::invalid_argument("ac: last dimension must be even (a and centre), got " + std::to_string(C2));
@@ -165,7 +173,7 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers) {
   if (P > std::numeric_limits<int32_t>::max()) throw std::invalid_argument("gather_max: P too large");
   const int nw = resolve_workers(workers);
   carray<T> out({B, P, C});
-  aarray arg({B, P, C});
+  aarray arg(with_argmax ? std::vector<py::ssize_t>{B, P, C} : std::vector<py::ssize_t>{0, 0, 0});
   const T* ap = ac.data();
   const int64_t* gp = graph.data();
   T* op = out.mutable_data();
@@ -178,18 +186,19 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers) {
         const int64_t b = static_cast<int64_t>(r) / P;
         const int64_t* g = gp + r * K;
         T* o = op + r * C;
-        int32_t* am = argp + r * C;
         const T* cen = ap + r * C2 + C;
         const int64_t j0 = checked(g[0], P);
         const T* src = ap + (b * P + j0) * C2;
-        const int32_t j0i = static_cast<int32_t>(j0);
-        for (int64_t q = 0; q < C; ++q) {
-          o[q] = src[q];
-          am[q] = j0i;
-        }
-        for (int64_t s = 1; s < K; ++s) {
-          const int64_t j = checked(g[s], P);
-          max_update(o, am, ap + (b * P + j) * C2, static_cast<int32_t>(j), C);
+        std::memcpy(o, src, sizeof(T) * C);
+        if (with_argmax) {
+          int32_t* am = argp + r * C;
+          std::fill(am, am + C, static_cast<int32_t>(j0));
+          for (int64_t s = 1; s < K; ++s) {
+            const int64_t j = checked(g[s], P);
+            max_update(o, am, ap + (b * P + j) * C2, static_cast<int32_t>(j), C);
+          }
+        } else {
+          for (int64_t s = 1; s < K; ++s) max_only(o, ap + (b * P + checked(g[s], P)) * C2, C);
         }
         for (int64_t q = 0; q < C; ++q) {
           const T z = o[q] + cen[q];
@@ -257,9 +266,9 @@ void register_typed(py::module_& m, const char* suffix) {
   m.def(("edge_gather_backward_" + s).c_str(), &edge_gather_backward<T>, "grad"_a, "graph"_a, "F"_a,
         "workers"_a = -1, "(dx (B,P,3), df (B,P,F)) from dE (B,P,k,9+2F)");
   m.def(("gather_max_" + s).c_str(), &gather_max<T>, "ac"_a, "graph"_a, "negative_slope"_a = 1.0,
-        "workers"_a = -1,
+        "workers"_a = -1, "with_argmax"_a = true,
         "(out, argmax): out (B,P,C) = leaky_relu(ac[...,C:] + max_s ac[graph[b,c,s], :C]), "
-        "argmax (B,P,C) int32 point indices");
+        "argmax (B,P,C) int32 point indices (shape (0,0,0) when with_argmax is false)");
   m.def(("gather_max_backward_" + s).c_str(), &gather_max_backward<T>, "grad"_a, "out"_a, "argmax"_a,
         "negative_slope"_a = 1.0, "workers"_a = -1, "d ac (B,P,2C) from d out (B,P,C)");
 }

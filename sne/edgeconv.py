@@ -186,7 +186,9 @@ class _GatherMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, ac, graph, slope, workers):
         sfx = _FLOATS[ac.dtype]
-        out, arg = getattr(_core, "gather_max_" + sfx)(_np(ac), _np(graph), slope, workers)
+        # Without autograd (inference) the arg-max is not needed: a plain max is faster.
+        with_arg = ctx.needs_input_grad[0]
+        out, arg = getattr(_core, "gather_max_" + sfx)(_np(ac), _np(graph), slope, workers, with_arg)
         out = torch.from_numpy(out)
         ctx.save_for_backward(out, torch.from_numpy(arg))
         ctx.slope = slope

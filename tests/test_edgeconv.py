@@ -293,3 +293,17 @@ def test_cuda_falls_back_to_torch(impl):
     ref = m(x, f, graph)
     out = m.cuda()(x.cuda(), f.cuda(), graph.cuda())
     torch.testing.assert_close(out.cpu(), ref, rtol=1e-4, atol=1e-4)
+
+
+def test_inference_path_without_argmax():
+    # Under no_grad the kernel skips the arg-max bookkeeping; results must not change.
+    x, f, graph = make_inputs(3, 30, 8, 5, dtype=torch.float32)
+    m = EdgeConv(5, 16)
+    y = m(x, f, graph)
+    with torch.no_grad():
+        y0 = m(x, f, graph)
+    torch.testing.assert_close(y0, y.detach(), rtol=0, atol=0)
+    arr = torch.cat([f, f], -1).numpy()
+    out, arg = _core.gather_max_f32(arr, graph.numpy(), 0.2, 1, False)
+    assert arg.shape == (0, 0, 0)
+    torch.testing.assert_close(torch.from_numpy(out), F_.leaky_relu(gather_max_torch(f, f, graph), 0.2))
