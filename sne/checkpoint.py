@@ -57,3 +57,19 @@ def load_model(path: str | os.PathLike | None = None, device: str | torch.device
     model.load_state_dict(ckpt["state_dict"])
     model.eval().to(device)
     return model, ckpt.get("metadata", {})
+
+
+def export_model(src: str | os.PathLike, dst: str | os.PathLike, extra_metadata: dict | None = None) -> dict:
+    """Write a model-only copy of a training checkpoint (no optimizer state), e.g. for shipping.
+
+    Returns the metadata written.
+    """
+    ckpt = read_checkpoint(src)
+    meta = {**ckpt.get("metadata", {}), **(extra_metadata or {})}
+    payload = {"format": FORMAT, "version": 1, "config": ckpt["config"],
+               "state_dict": {k: v.clone() for k, v in ckpt["state_dict"].items()}, "metadata": meta}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(dst, "wb") as fh:
+        fh.write(buf.getvalue())
+    return meta

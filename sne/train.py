@@ -435,6 +435,10 @@ def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *,
             checkpoint(out / "best.pt", val_meta)
         elif not val_clouds:
             checkpoint(out / "best.pt", val_meta)
+    if (out / "best.pt").exists():
+        from .checkpoint import export_model
+
+        export_model(out / "best.pt", out / "model.pt")  # model-only copy, ready to ship or pass as --weights
     return {**meta_base, "log": state["log"], "best_val": state["best_val"]}
 
 
@@ -455,7 +459,8 @@ def _write_log(out: Path, rows: list[dict]) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="TOML config with [model] and [train] tables (e.g. configs/cpu-default.toml)")
-    p.add_argument("--out", required=True, help="run folder: checkpoints last.pt/best.pt, log.csv, log.json, training.png")
+    p.add_argument("--out", required=True,
+                   help="run folder: checkpoints last.pt/best.pt, model-only model.pt, log.csv, log.json, training.png")
     p.add_argument("--meshes", help="folder of meshes to sample training clouds from (split by shape)")
     p.add_argument("--no-analytic", action="store_true", help="do not add the built-in analytic shapes")
     p.add_argument("--data", help="PCPNet-layout folder to train on instead of meshes")

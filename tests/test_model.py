@@ -120,13 +120,13 @@ def test_config_validation():
         ModelConfig.from_dict({"dim": 8, "colour": 3})
 
 
-@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
 def test_shipped_weights_are_accurate_on_a_noisy_torus():
     # A real quality bar: the shipped model must beat this on a deterministic
     # analytic shape with known normals (0.6% noise, per-point protocol).
     import sne
     from sne import metrics, sampling
 
+    assert DEFAULT_WEIGHTS.exists(), "the package must ship sne/weights/default.pt"
     ckpt = read_checkpoint(None)
     meta = ckpt["metadata"]
     for key in ("model_config", "train_config", "data_recipe", "seed", "commit", "train_seconds", "validation"):
