@@ -270,8 +270,8 @@ def predict_normals(
     progress: Callable[[int, int], None] | None = None,
     drop_invalid: bool = False,
     chunk_size: int | None = None,
-    cover_fraction: float = 0.5,
-    merge_sigma: float = 0.5,
+    cover_fraction: float = 0.3,
+    merge_sigma: float = 1.0,
     return_info: bool = False,
 ):
     """Unoriented unit normals for a whole cloud with an SNEtransformer model.
@@ -298,6 +298,9 @@ def predict_normals(
         aligned with the input).
     cover_fraction: the inner part of a patch (fraction of P nearest the centre) that
         counts as covered. merge_sigma: width of the merge weight (see module doc).
+        Defaults (0.3, 1.0) were chosen on the validation shapes (never the test
+        split): against (0.5, 0.5) they lowered the cover-mode RMSE there by 0.5 deg
+        on average, for about 18 % more patches.
     return_info: also return a dict (patches run, patch size, graph k, timings, ...).
 
     Small clouds: with fewer points than the model's patch size P, patches hold all
