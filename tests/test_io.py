@@ -229,3 +229,16 @@ def test_large_text_is_fast_enough(tmp_path):
     sio.write_cloud(tmp_path / "big.xyz", pts, pts.astype(np.float32))
     c = sio.read_cloud(tmp_path / "big.xyz")
     np.testing.assert_allclose(c.points, pts, rtol=1e-14)
+
+
+def test_atomic_write_uses_normal_file_permissions(tmp_path):
+    import os
+
+    from sne.io import write_xyz
+
+    umask = os.umask(0o022)
+    try:
+        write_xyz(tmp_path / "p.xyz", np.zeros((2, 3)))
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "p.xyz").stat().st_mode & 0o777 == 0o644
