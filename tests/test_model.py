@@ -137,5 +137,5 @@ def test_shipped_weights_are_accurate_on_a_noisy_torus():
     pred = sne.estimate_normals(pts, method="sne", query_indices=q)
     err_sne = metrics.rmse_deg(pred, nrm[q])
     err_pca = metrics.rmse_deg(sne.estimate_normals(pts, method="pca", k=32)[q], nrm[q])
-    assert err_sne < 12.0, err_sne
+    assert err_sne < 7.0, err_sne  # measured 5.1 for the shipped model; PCA k=128 gets 4.9, k=32 15.7
     assert err_sne < err_pca, (err_sne, err_pca)
