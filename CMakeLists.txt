@@ -30,7 +30,6 @@ pybind11_add_module(_core
   csrc/graph.cpp
   csrc/edge.cpp
   csrc/normals.cpp
-  csrc/cover.cpp
 )
 target_link_libraries(_core PRIVATE nanoflann::nanoflann Threads::Threads)
 target_compile_options(_core PRIVATE -O3 -fno-math-errno)

@@ -13,7 +13,6 @@ void register_patches(py::module_& m);
 void register_graph(py::module_& m);
 void register_edge(py::module_& m);
 void register_normals(py::module_& m);
-void register_cover(py::module_& m);
 }  // namespace sne
 
 PYBIND11_MODULE(_core, m) {
@@ -23,7 +22,6 @@ PYBIND11_MODULE(_core, m) {
   sne::register_graph(m);
   sne::register_edge(m);
   sne::register_normals(m);
-  sne::register_cover(m);
 
   py::dict info;
   info["nanoflann_version"] = SNE_NANOFLANN_VERSION_STR;
