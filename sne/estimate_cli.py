@@ -101,45 +101,15 @@ def _check_paths(inp: Path, out: Path, force: bool) -> None:
 
 
 def _read(path: Path, drop_invalid: bool):
-    """sne.io.read_cloud, keeping NaN/inf rows when --drop-invalid asks for them."""
-    import inspect
-
+    """sne.io.read_cloud; with --drop-invalid NaN/inf rows are kept here and dropped downstream."""
     from . import io as sio
 
-    if drop_invalid:
-        params = inspect.signature(sio.read_cloud).parameters
-        for name in ("allow_invalid", "allow_nonfinite", "finite"):
-            if name in params:
-                return sio.read_cloud(path, **{name: name != "finite"})
     try:
-        return sio.read_cloud(path)
+        return sio.read_cloud(path, allow_invalid=drop_invalid)
     except ValueError as exc:
-        if "NaN" not in str(exc):
-            raise
-        if not drop_invalid:
+        if "NaN" in str(exc) and not drop_invalid:
             raise _error(f"{exc} (or pass --drop-invalid)") from None
-        return _read_keeping_invalid(path, exc)
-
-
-def _read_keeping_invalid(path: Path, exc: Exception):
-    """Fallback for --drop-invalid while sne.io.read_cloud rejects NaN rows: plain .xyz / .npy."""
-    from . import io as sio
-
-    ext = path.suffix.lower()
-    if ext == ".xyz":
-        table = sio._parse_table(path, sio._read_bytes(path, ".xyz"), ".xyz")
-        if table.shape[1] < 3:
-            raise _error(f"{path}: line 1 has {table.shape[1]} columns, expected at least 3 (x y z)")
-        props = {f"col{c}": table[:, c].copy() for c in range(3, table.shape[1])} if table.shape[1] != 6 else {}
-        points = table[:, :3]
-    elif ext == ".npy":
-        arr = np.load(path, allow_pickle=False)
-        if arr.dtype.names or arr.ndim != 2 or arr.shape[1] not in (3, 6):
-            raise _error(f"{exc}; --drop-invalid reads only plain (N, 3) / (N, 6) .npy arrays")
-        points, props = arr[:, :3], {}
-    else:
-        raise _error(f"{exc}; --drop-invalid is supported for .xyz and .npy input only in this version")
-    return sio.Cloud(np.ascontiguousarray(points, dtype=np.float64), None, props, {"format": ext}, path)
+        raise
 
 
 def main(args: argparse.Namespace) -> int:

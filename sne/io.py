@@ -21,6 +21,7 @@ Errors name the file, the line or field, and the problem.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import os
 import tempfile
@@ -283,12 +284,16 @@ def _ext(path) -> str:
     return Path(name).suffix
 
 
+# Set by read_cloud(allow_invalid=True) for the duration of one read (per thread/context).
+_ALLOW_INVALID = contextvars.ContextVar("sne_io_allow_invalid", default=False)
+
+
 def _finish(path, points, normals, properties, meta) -> Cloud:
     points = np.asarray(points)
     if points.shape[0] == 0:
         raise ValueError(f"{path}: empty point cloud (0 points)")
     bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
+    if bad.any() and not _ALLOW_INVALID.get():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(
             f"{path}: point {i} has NaN or inf coordinates ({int(bad.sum())} such points); "
@@ -304,8 +309,12 @@ def _finish(path, points, normals, properties, meta) -> Cloud:
     return Cloud(np.ascontiguousarray(points, dtype=np.float64), normals, properties, meta, Path(path))
 
 
-def read_cloud(path) -> Cloud:
+def read_cloud(path, allow_invalid: bool = False) -> Cloud:
     """Read a point cloud; the format comes from the extension (`READ_FORMATS`).
+
+    Points with NaN/inf coordinates raise ValueError (naming the first and the
+    count) unless `allow_invalid=True`, which keeps them so the caller can drop
+    them (as `sne estimate --drop-invalid` does).
 
     `.xyz`: 3 columns, or 6 (x y z nx ny nz); other extra columns become
     properties. A PCPNet sibling `<stem>.normals` is loaded when the `.xyz` has
@@ -313,6 +322,14 @@ def read_cloud(path) -> Cloud:
     x, y, z (and nx, ny, nz) fields. PLY / PCD / LAS: the vertex fields; normals
     from nx ny nz (PCD also normal_x normal_y normal_z).
     """
+    token = _ALLOW_INVALID.set(bool(allow_invalid))
+    try:
+        return _read_cloud_dispatch(path)
+    finally:
+        _ALLOW_INVALID.reset(token)
+
+
+def _read_cloud_dispatch(path) -> Cloud:
     ext = _ext(path)
     if ext == ".xyz":
         return _read_cloud_xyz(path)
@@ -334,7 +351,8 @@ def _read_cloud_xyz(path) -> Cloud:
     table = _parse_table(path, text, ".xyz")
     if table.shape[1] < 3:
         raise ValueError(f"{path}: line 1 has {table.shape[1]} columns, expected at least 3 (x y z)")
-    _check_finite(path, table[:, :3], ".xyz", 1, text)
+    if not _ALLOW_INVALID.get():
+        _check_finite(path, table[:, :3], ".xyz", 1, text)
     normals, props = None, {}
     if table.shape[1] == 6:
         normals = table[:, 3:6]

@@ -243,13 +243,27 @@ def test_cuda_unavailable(tmp_path, pts, tiny_ckpt, capsys):
     assert "CUDA is not available" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("ext", ["xyz", "npy"])
+def _write_with_invalid(path, bad):
+    ext = path.suffix
+    if ext == ".xyz":
+        np.savetxt(path, bad)
+    elif ext == ".npy":
+        np.save(path, bad)
+    else:  # binary PLY through plyfile, which does not validate values
+        from plyfile import PlyData, PlyElement
+
+        v = np.empty(len(bad), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+        v["x"], v["y"], v["z"] = bad[:, 0], bad[:, 1], bad[:, 2]
+        PlyData([PlyElement.describe(v, "vertex")]).write(str(path))
+
+
+@pytest.mark.parametrize("ext", ["xyz", "npy", "ply"])
 def test_drop_invalid(tmp_path, pts, pca_ref, ext, capsys):
     inp = tmp_path / f"in.{ext}"
     bad = pts.copy()
     bad[[3, 30]] = np.nan
     bad[40, 1] = np.inf
-    np.savetxt(inp, bad) if ext == "xyz" else np.save(inp, bad)
+    _write_with_invalid(inp, bad)
     out = tmp_path / "out.xyz"
     assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 2
     assert "--drop-invalid" in capsys.readouterr().err and not out.exists()

@@ -242,3 +242,17 @@ def test_atomic_write_uses_normal_file_permissions(tmp_path):
     finally:
         os.umask(umask)
     assert (tmp_path / "p.xyz").stat().st_mode & 0o777 == 0o644
+
+
+def test_read_cloud_allow_invalid_keeps_nan_rows(tmp_path):
+    from sne.io import read_cloud
+
+    pts = np.arange(30, dtype=np.float64).reshape(10, 3)
+    pts[4, 1] = np.nan
+    np.save(tmp_path / "p.npy", pts)
+    with pytest.raises(ValueError, match="point 4 has NaN"):
+        read_cloud(tmp_path / "p.npy")
+    cloud = read_cloud(tmp_path / "p.npy", allow_invalid=True)
+    assert cloud.points.shape == (10, 3) and np.isnan(cloud.points[4, 1])
+    with pytest.raises(ValueError):  # the flag does not leak into later reads
+        read_cloud(tmp_path / "p.npy")
