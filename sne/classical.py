@@ -45,6 +45,7 @@ import operator
 import numpy as np
 
 from . import _core
+from .knn import coerce_cloud
 
 DEFAULT_K = 30
 METHODS = ("pca", "jet")
@@ -63,15 +64,7 @@ def _as_points(points) -> np.ndarray:
     """`(N, 3)` float32 C-contiguous. float32 C-contiguous input is used as is;
     anything else is converted once (float64 input is first centred on its
     bounding box in float64, so large offsets keep their resolution)."""
-    if type(points).__module__.startswith("torch"):
-        points = points.detach().cpu().numpy()
-    arr = np.asarray(points)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise TypeError(f"points must be a numeric (N, 3) array, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise ValueError("points is empty: expected (N, 3) with N >= 1")
+    arr = coerce_cloud(points)
     if arr.dtype == np.float32 and arr.flags.c_contiguous:
         out = arr
     else:

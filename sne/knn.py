@@ -51,6 +51,23 @@ def as_points(a, name: str, *, ndim: int = 2, allow_empty: bool = False) -> np.n
     return out
 
 
+def coerce_cloud(points, name: str = "points") -> np.ndarray:
+    """The checks every whole-cloud entry point shares: a NumPy array or torch
+    tensor of real numbers with shape `(N, 3)`, N >= 1. Returns the array as
+    given (dtype and layout untouched); each caller applies its own NaN/inf and
+    conversion policy."""
+    if type(points).__module__.startswith("torch"):
+        points = points.detach().cpu().numpy()
+    arr = np.asarray(points)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real numeric (N, 3) array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise ValueError(f"{name} is empty (0 points): expected (N, 3) with N >= 1")
+    return arr
+
+
 def check_workers(workers) -> int:
     """``workers`` must be -1 (all cores) or a positive int."""
     if isinstance(workers, bool) or not isinstance(workers, numbers.Integral):

@@ -39,6 +39,8 @@ from typing import Callable
 import numpy as np
 import torch
 
+from .knn import coerce_cloud
+
 MODES = ("cover", "per-point")
 MIN_POINTS = 3
 
@@ -56,15 +58,7 @@ def check_points(points, drop_invalid: bool = False, name: str = "points"):
     in which case they are set aside.
     Returns `(valid_points (M, 3) float32, valid_mask (N,) bool or None when all rows are valid)`.
     """
-    if isinstance(points, torch.Tensor):
-        points = points.detach().cpu().numpy()
-    arr = np.asarray(points)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise TypeError(f"{name} must be a real numeric (N, 3) array, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise ValueError(f"{name} is empty (0 points)")
+    arr = coerce_cloud(points, name)
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     finite = np.isfinite(arr).all(axis=1)
     n_bad = int(arr.shape[0] - np.count_nonzero(finite))

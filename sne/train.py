@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import dataclass_from_dict
+
 # torch (via .model) is imported inside functions, so `sne --help` stays fast.
 
 
@@ -60,11 +62,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown [train] fields: {sorted(unknown)}")
-        return cls(**d)
+        return dataclass_from_dict(cls, d, "[train]")
 
 
 def load_config(path: str | os.PathLike) -> tuple["ModelConfig", TrainConfig]:
@@ -240,27 +238,19 @@ def validation_queries(clouds: list[Cloud], n_queries: int, seed: int) -> list[n
     return [rng.choice(len(c.points), size=min(n_queries, len(c.points)), replace=False) for c in clouds]
 
 
-def validate(model, clouds: list[Cloud], queries: list[np.ndarray], mcfg: "ModelConfig", device, workers=-1,
-             batch_size=64) -> dict:
-    """Per-point protocol on held-out clouds: per-cloud angle RMSE, mean per variant, average."""
-    import torch
+def validate(model, clouds: list[Cloud], queries: list[np.ndarray], device, batch_size=64) -> dict:
+    """Per-point protocol on held-out clouds: per-cloud angle RMSE, mean per variant, average.
 
-    from . import metrics, patches
+    Uses the predictor's own per-point mode, so validation scores what users run.
+    """
+    from . import metrics
+    from .predict import predict_normals
 
-    model.eval()
     per_variant: dict[str, list[float]] = {}
-    with torch.inference_mode():
-        for c, qi in zip(clouds, queries):
-            preds = []
-            for s in range(0, len(qi), batch_size):
-                p = patches.extract(c.points, c.points[qi[s:s + batch_size]], patch_size=mcfg.patch_size,
-                                    tree=c.tree, workers=workers)
-                g = patches.graph(p.local, k=mcfg.k_graph, workers=workers)
-                out = model(torch.from_numpy(p.local).to(device), torch.from_numpy(g).to(device))
-                preds.append(patches.to_world(out[:, 0].float().cpu().numpy(), p.rotations))
-            rmse = metrics.rmse_deg(np.concatenate(preds), c.normals[qi])
-            per_variant.setdefault(c.variant, []).append(float(rmse))
-    model.train()
+    for c, qi in zip(clouds, queries):
+        pred = predict_normals(c.points, model=model, mode="per-point", query_indices=qi, batch_size=batch_size,
+                               device=device)
+        per_variant.setdefault(c.variant, []).append(float(metrics.rmse_deg(pred, c.normals[qi])))
     cats = {v: float(np.mean(r)) for v, r in per_variant.items()}
     return {"categories": cats, "average": float(np.mean(list(cats.values())))}
 
@@ -414,7 +404,7 @@ def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *,
             bar.close()
         state["elapsed"] += time.time() - last_ckpt
         epoch_seconds = time.time() - t0
-        val = validate(model, val_clouds, val_q, mcfg, device, tcfg.workers) if val_clouds else None
+        val = validate(model, val_clouds, val_q, device) if val_clouds else None
         state["epoch"] += 1
         sched.step()
         row = {"epoch": state["epoch"], "step": state["step"], "train_loss": float(np.mean(losses)),
