@@ -9,6 +9,7 @@
 
 #include "common.h"
 #include "kdtree.h"
+#include "morton.h"
 #include "parallel.h"
 
 namespace sne {
@@ -21,17 +22,6 @@ std::vector<float> copy_points(const farray& pts) {
   std::vector<float> v(3 * n);
   if (n) std::memcpy(v.data(), pts.data(), 3 * n * sizeof(float));
   return v;
-}
-
-// Spread the low 21 bits of x to every third bit (Morton code).
-inline uint64_t spread3(uint64_t x) {
-  x &= 0x1fffff;
-  x = (x | x << 32) & 0x1f00000000ffffULL;
-  x = (x | x << 16) & 0x1f0000ff0000ffULL;
-  x = (x | x << 8) & 0x100f00f00f00f00fULL;
-  x = (x | x << 4) & 0x10c30c30c30c30c3ULL;
-  x = (x | x << 2) & 0x1249249249249249ULL;
-  return x;
 }
 
 }  // namespace
@@ -52,7 +42,7 @@ std::vector<uint32_t> morton_order(const float* q, size_t m) {
     uint64_t c = 0;
     for (int d = 0; d < 3; ++d) {
       uint64_t v = static_cast<uint64_t>((double(q[3 * i + d]) - lo[d]) * scale);
-      c |= spread3(std::min<uint64_t>(v, 1048575)) << d;
+      c |= morton_spread3(std::min<uint64_t>(v, 1048575)) << d;
     }
     key[i] = c;
   }

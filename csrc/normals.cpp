@@ -15,6 +15,7 @@
 #include "common.h"
 #include "eigen3.h"
 #include "kdtree.h"
+#include "morton.h"
 #include "parallel.h"
 
 namespace sne {
@@ -287,21 +288,12 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
       double ext = 0;
       for (int d = 0; d < 3; ++d) ext = std::max(ext, hi[d] - lo[d]);
       const double inv = ext > 0 ? 2097151.0 / ext : 0.0;
-      auto spread = [](uint64_t v) {
-        v &= 0x1fffff;
-        v = (v | v << 32) & 0x1f00000000ffffULL;
-        v = (v | v << 16) & 0x1f0000ff0000ffULL;
-        v = (v | v << 8) & 0x100f00f00f00f00fULL;
-        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
-        v = (v | v << 2) & 0x1249249249249249ULL;
-        return v;
-      };
       parallel_for(n, nthreads, 1 << 14, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
           uint64_t code = 0;
           for (int d = 0; d < 3; ++d) {
             const double t = (static_cast<double>(src[3 * i + d]) - lo[d]) * inv;
-            code |= spread(static_cast<uint64_t>(std::min(std::max(t, 0.0), 2097151.0))) << d;
+            code |= morton_spread3(static_cast<uint64_t>(std::min(std::max(t, 0.0), 2097151.0))) << d;
           }
           keys[i] = {code, static_cast<uint32_t>(i)};
         }

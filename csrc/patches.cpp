@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "common.h"
+#include "eigen3.h"
 #include "kdtree.h"
 #include "parallel.h"
 
@@ -18,60 +19,15 @@ namespace sne {
 
 std::vector<uint32_t> morton_order(const float* q, size_t m);  // knn.cpp
 
-// Cyclic Jacobi eigen-decomposition of a symmetric 3x3 matrix (float64).
-// On return w holds eigenvalues, V's columns the matching unit eigenvectors,
-// sorted by descending eigenvalue.
+// Eigen-decomposition of the symmetric 3x3 patch covariance (float64), with the
+// eigenvalues in DESCENDING order: sne::sym_eig3 (ascending) with columns reversed.
 void eig_sym3(const double A[3][3], double w[3], double V[3][3]) {
-  double a[3][3];
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) {
-      a[i][j] = A[i][j];
-      V[i][j] = (i == j) ? 1.0 : 0.0;
-    }
-  static const int P[3] = {0, 0, 1}, Q[3] = {1, 2, 2};
-  for (int sweep = 0; sweep < 50; ++sweep) {
-    const double off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
-    const double diag = a[0][0] * a[0][0] + a[1][1] * a[1][1] + a[2][2] * a[2][2];
-    if (off == 0.0 || off <= 1e-36 * diag) break;
-    for (int r = 0; r < 3; ++r) {
-      const int p = P[r], q = Q[r];
-      const double apq = a[p][q];
-      if (apq == 0.0) continue;
-      const double theta = (a[q][q] - a[p][p]) / (2.0 * apq);
-      double t;
-      if (std::fabs(theta) > 1e150)
-        t = 0.5 / theta;
-      else
-        t = (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
-      const double c = 1.0 / std::sqrt(t * t + 1.0), s = t * c;
-      for (int k = 0; k < 3; ++k) {  // A <- A J (columns p, q)
-        const double akp = a[k][p], akq = a[k][q];
-        a[k][p] = c * akp - s * akq;
-        a[k][q] = s * akp + c * akq;
-      }
-      for (int k = 0; k < 3; ++k) {  // A <- J^T A (rows p, q)
-        const double apk = a[p][k], aqk = a[q][k];
-        a[p][k] = c * apk - s * aqk;
-        a[q][k] = s * apk + c * aqk;
-      }
-      a[p][q] = a[q][p] = 0.0;
-      for (int k = 0; k < 3; ++k) {  // V <- V J
-        const double vkp = V[k][p], vkq = V[k][q];
-        V[k][p] = c * vkp - s * vkq;
-        V[k][q] = s * vkp + c * vkq;
-      }
-    }
-  }
-  int order[3] = {0, 1, 2};
-  const double d[3] = {a[0][0], a[1][1], a[2][2]};
-  std::stable_sort(order, order + 3, [&](int x, int y) { return d[x] > d[y]; });
-  double Vs[3][3];
+  double wa[3], Va[3][3];
+  sym_eig3(A, wa, Va);
   for (int j = 0; j < 3; ++j) {
-    w[j] = d[order[j]];
-    for (int i = 0; i < 3; ++i) Vs[i][j] = V[i][order[j]];
+    w[j] = wa[2 - j];
+    for (int i = 0; i < 3; ++i) V[i][j] = Va[i][2 - j];
   }
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) V[i][j] = Vs[i][j];
 }
 
 namespace {
