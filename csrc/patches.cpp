@@ -20,13 +20,16 @@ namespace sne {
 std::vector<uint32_t> morton_order(const float* q, size_t m);  // knn.cpp
 
 // Eigen-decomposition of the symmetric 3x3 patch covariance (float64), with the
-// eigenvalues in DESCENDING order: sne::sym_eig3 (ascending) with columns reversed.
+// eigenvalues in DESCENDING order: sne::sym_eig3 (ascending), re-sorted stably so
+// equal eigenvalues keep their order (an all-duplicate patch gets the identity).
 void eig_sym3(const double A[3][3], double w[3], double V[3][3]) {
   double wa[3], Va[3][3];
   sym_eig3(A, wa, Va);
+  int order[3] = {0, 1, 2};
+  std::stable_sort(order, order + 3, [&](int x, int y) { return wa[x] > wa[y]; });
   for (int j = 0; j < 3; ++j) {
-    w[j] = wa[2 - j];
-    for (int i = 0; i < 3; ++i) V[i][j] = Va[i][2 - j];
+    w[j] = wa[order[j]];
+    for (int i = 0; i < 3; ++i) V[i][j] = Va[i][order[j]];
   }
 }
 
