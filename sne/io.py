@@ -72,18 +72,11 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
 
 
 def _read_bytes(path, what: str) -> bytes:
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a directory, expected a {what} file")
-    try:
-        with open(path, "rb") as fh:
+    with _open_check(path, what) as fh:
+        try:
             return fh.read()
-    except PermissionError as exc:
-        raise PermissionError(f"{path}: cannot read the {what} file: permission denied") from exc
-    except OSError as exc:
-        raise OSError(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from exc
+        except OSError as exc:
+            raise OSError(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from exc
 
 
 @contextlib.contextmanager
@@ -97,6 +90,8 @@ def _open_check(path, what: str):
         fh = open(path, "rb")
     except PermissionError as exc:
         raise PermissionError(f"{path}: cannot read the {what} file: permission denied") from exc
+    except OSError as exc:
+        raise OSError(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from exc
     with fh:
         yield fh
 
