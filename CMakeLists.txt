@@ -7,6 +7,7 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
 
+option(SNE_NO_OPENMP "Use std::thread instead of OpenMP for the C++ loops" OFF)
 option(SNE_NATIVE "Tune for the build machine's CPU (-march=native); the wheel then needs that CPU" OFF)
 
 find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
@@ -30,15 +31,27 @@ pybind11_add_module(_core
   csrc/graph.cpp
   csrc/edge.cpp
   csrc/normals.cpp
+  csrc/attention.cpp
 )
 target_link_libraries(_core PRIVATE nanoflann::nanoflann Threads::Threads)
+# OpenMP (libgomp, as torch uses) lets the C++ loops share torch's thread pool;
+# without it they fall back to std::thread, correct but slower next to torch.
+find_package(OpenMP COMPONENTS CXX)
+if(OpenMP_CXX_FOUND AND NOT SNE_NO_OPENMP)
+  target_link_libraries(_core PRIVATE OpenMP::OpenMP_CXX)
+  target_compile_definitions(_core PRIVATE SNE_USE_OPENMP=1)
+  set(SNE_THREADS "openmp")
+else()
+  set(SNE_THREADS "std::thread")
+endif()
 target_compile_options(_core PRIVATE -O3 -fno-math-errno)
 if(SNE_NATIVE)
   target_compile_options(_core PRIVATE -march=native)
 endif()
 target_compile_definitions(_core PRIVATE
   SNE_NANOFLANN_VERSION_STR="${nanoflann_VERSION}"
-  SNE_NATIVE_BUILD=$<BOOL:${SNE_NATIVE}>)
+  SNE_NATIVE_BUILD=$<BOOL:${SNE_NATIVE}>
+  SNE_THREADS_STR="${SNE_THREADS}")
 
 install(TARGETS _core LIBRARY DESTINATION sne)
 

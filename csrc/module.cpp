@@ -13,20 +13,22 @@ void register_patches(py::module_& m);
 void register_graph(py::module_& m);
 void register_edge(py::module_& m);
 void register_normals(py::module_& m);
+void register_attention(py::module_& m);
 }  // namespace sne
 
 PYBIND11_MODULE(_core, m) {
-  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals";
+  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention";
   sne::register_knn(m);
   sne::register_patches(m);
   sne::register_graph(m);
   sne::register_edge(m);
   sne::register_normals(m);
+  sne::register_attention(m);
 
   py::dict info;
   info["nanoflann_version"] = SNE_NANOFLANN_VERSION_STR;
   info["nanoflann_version_macro"] = NANOFLANN_VERSION;
-  info["threads"] = "std::thread";
+  info["threads"] = SNE_THREADS_STR;
   info["hardware_concurrency"] = std::thread::hardware_concurrency();
   info["native_build"] = static_cast<bool>(SNE_NATIVE_BUILD);
   info["compiler"] = __VERSION__;

@@ -7,6 +7,10 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+# torch before the compiled core: _core's OpenMP runtime (libgomp.so.1) then
+# resolves to the one torch loaded, so both share one thread pool.
+import torch  # noqa: F401,E402
+
 try:
     from . import _core  # noqa: F401
 except ImportError as exc:  # pragma: no cover - only on a broken install
