@@ -8,7 +8,7 @@
 // torch's CPU flash kernel spends most of its time in per-block overhead and
 // the layout copies around it. Here a thread owns one (batch, head) pair: K is
 // transposed into a cache-resident buffer once, four query rows share each K/V
-// load, and exp is a vectorised polynomial. An AVX2+FMA path is chosen at run
+// load, and exp is a vectorised polynomial (in base 2). An AVX2+FMA path is chosen at run
 // time (the module itself is built for the baseline ISA); the portable path is
 // plain C++ and is also what the tests compare against.
 #include <algorithm>
@@ -93,22 +93,21 @@ void attend_portable(const float* qkv, float* out, const Shape& sh, float scale,
 // ---------------------------------------------------------------- AVX2 + FMA path
 #ifdef SNE_ATTN_X86
 
-// exp for x <= 0 (Cephes-style: 2^n * p(r), |r| <= ln2/2), about 2 ulp; x < -87 -> ~0.
-__attribute__((target("avx2,fma"))) inline __m256 exp_nonpos(__m256 x) {
-  x = _mm256_max_ps(x, _mm256_set1_ps(-87.0f));
-  __m256 fx = _mm256_fmadd_ps(x, _mm256_set1_ps(1.44269504088896341f), _mm256_set1_ps(0.5f));
-  fx = _mm256_floor_ps(fx);
-  __m256 r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(0.693359375f), x);
-  r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(-2.12194440e-4f), r);
-  __m256 y = _mm256_set1_ps(1.9875691500e-4f);
-  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.3981999507e-3f));
-  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(8.3334519073e-3f));
-  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(4.1665795894e-2f));
-  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.6666665459e-1f));
-  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(5.0000001201e-1f));
-  y = _mm256_fmadd_ps(y, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.0f)));
-  __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(fx), _mm256_set1_epi32(127)), 23);
-  return _mm256_mul_ps(y, _mm256_castsi256_ps(e));
+// 2^x for x <= 0: 2^round(x) * p(f), f = x - round(x) in [-1/2, 1/2], p a degree-5
+// near-minimax fit (relative error < 2e-7); x < -125 -> 2^-125. Scores are kept in log2
+// units (q is pre-scaled by log2 e), which saves the multiply of a natural exp.
+__attribute__((target("avx2,fma"))) inline __m256 exp2_nonpos(__m256 x) {
+  x = _mm256_max_ps(x, _mm256_set1_ps(-125.0f));  // keeps the result a normal float
+  const __m256 n = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  const __m256 f = _mm256_sub_ps(x, n);
+  __m256 y = _mm256_set1_ps(1.3400432653725147e-3f);
+  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(9.676037356257439e-3f));
+  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(5.550327152013779e-2f));
+  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(2.402210682630539e-1f));
+  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(6.931471824645996e-1f));
+  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(1.0000001192092896f));
+  const __m256i e = _mm256_slli_epi32(_mm256_cvtps_epi32(n), 23);
+  return _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(y), e));
 }
 
 __attribute__((target("avx2,fma"))) inline float hmax(__m256 v) {
@@ -137,12 +136,13 @@ __attribute__((target("avx2,fma"))) void attend_avx2(const float* qkv, float* ou
   const float* vv = w.v.data();
   float* s = w.s.data();
   const __m256 neg_inf = _mm256_set1_ps(-std::numeric_limits<float>::infinity());
+  const float scale2 = scale * 1.44269504088896341f;  // scores in log2 units
   for (int64_t i0 = 0; i0 < P; i0 += 4) {
     const int R = static_cast<int>(std::min<int64_t>(4, P - i0));
     float q[4][D];
     for (int r = 0; r < 4; ++r) {
       const float* src = qkv + (b * P + i0 + std::min(r, R - 1)) * row + h * D;
-      for (int d = 0; d < D; ++d) q[r][d] = src[d] * scale;
+      for (int d = 0; d < D; ++d) q[r][d] = src[d] * scale2;
     }
     // Scores, four rows at a time; padded columns -> -inf.
     __m256 mx[4] = {neg_inf, neg_inf, neg_inf, neg_inf};
@@ -180,7 +180,7 @@ __attribute__((target("avx2,fma"))) void attend_avx2(const float* qkv, float* ou
       __m256 sum = _mm256_setzero_ps();
       float* sr = s + r * Pp;
       for (int64_t j = 0; j < Pp; j += 8) {
-        const __m256 p = exp_nonpos(_mm256_sub_ps(_mm256_loadu_ps(sr + j), m));
+        const __m256 p = exp2_nonpos(_mm256_sub_ps(_mm256_loadu_ps(sr + j), m));
         _mm256_storeu_ps(sr + j, p);
         sum = _mm256_add_ps(sum, p);
       }

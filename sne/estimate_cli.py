@@ -56,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("cover", "per-point"), default="cover",
                         help="sne: cover the cloud with patches and merge (default, fast) or "
                              "one patch per point (slow reference)")
+    parser.add_argument("--cover-fraction", type=float, default=None, metavar="F",
+                        help="sne cover: inner share of a patch that counts as covered, in (0, 1]; "
+                             "larger = fewer patches, faster, slightly less accurate "
+                             "(default: predict_normals' own, 0.3)")
     parser.add_argument("--batch-size", type=int, default=16, metavar="B",
                         help="sne: patches per model call (default 16)")
     parser.add_argument("--threads", type=int, default=None, metavar="T",
@@ -120,13 +124,18 @@ def main(args: argparse.Namespace) -> int:
     _check_paths(inp, out, args.force)
     if args.method != "sne":
         for flag, val, default in (("--weights", args.weights, None), ("--mode", args.mode, "cover"),
-                                   ("--device", args.device, "cpu")):
+                                   ("--device", args.device, "cpu"), ("--cover-fraction", args.cover_fraction, None)):
             if val != default:
                 raise _error(f"{flag} applies to --method sne only")
     elif args.k is not None:
         raise _error("--k applies to --method pca/jet only (sne's patch size and graph k come from the model)")
     if args.k is not None and args.k < 1:
         raise _error(f"--k must be a positive integer, got {args.k}")
+    if args.cover_fraction is not None:
+        if not 0.0 < args.cover_fraction <= 1.0:
+            raise _error(f"--cover-fraction must be in (0, 1], got {args.cover_fraction}")
+        if args.mode != "cover":
+            raise _error("--cover-fraction applies to --mode cover only")
     if args.batch_size < 1:
         raise _error(f"--batch-size must be a positive integer, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
@@ -146,6 +155,8 @@ def main(args: argparse.Namespace) -> int:
     if args.method == "sne":
         options.update(weights=args.weights, mode=args.mode, batch_size=args.batch_size,
                        device=args.device, return_info=True)
+        if args.cover_fraction is not None:
+            options["cover_fraction"] = args.cover_fraction
         if not args.quiet:
             from tqdm import tqdm
 

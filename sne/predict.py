@@ -6,10 +6,11 @@ a centre point, normalised and rotated into their PCA frame; see `sne.patches`).
 
 cover (default)
     Pick patch centres so that every point lies in the *inner* part of at
-    least one patch (among the `cover_fraction * P` points nearest to its
-    centre), run the model on those patches only, and merge each point's
-    predictions from all patches that contain it. A cloud needs roughly
-    `2-3 N / (cover_fraction * P)` patches instead of `N`.
+    least one patch (in-plane distance from the centre at most
+    `sqrt(cover_fraction)` patch radii, i.e. about the `cover_fraction * P`
+    points nearest to it; see `select_centers`), run the model on those patches
+    only, and merge each point's predictions from all patches that contain it.
+    A cloud needs roughly `1.7-1.9 N / (cover_fraction * P)` patches instead of `N`.
 
 per-point
     One patch per query point; the point's normal is the prediction for the
@@ -105,54 +106,128 @@ def _positive_int(value, name: str, allow_none: bool = True):
 # ----------------------------------------------------------------------------- cover
 
 
-def select_centers(
-    points: np.ndarray,
-    inner: int,
-    *,
-    tree=None,
-    candidates: np.ndarray | None = None,
-    seed: int = 0,
-    workers: int = -1,
-) -> np.ndarray:
-    """Greedy cover: patch centres such that every candidate is among the `inner`
-    nearest neighbours of at least one centre.
+def _inside(pt, reach2: float) -> np.ndarray:
+    """(B, P) bool: patch points within in-plane distance sqrt(reach2) of the centre."""
+    local = np.asarray(pt.local)
+    return local[:, :, 0] ** 2 + local[:, :, 1] ** 2 <= reach2
 
-    points: `(N, 3)` float32. inner: points each centre covers (its `inner` nearest,
-    itself included). candidates: `(M,)` int64 point indices that must be covered
-    (default all); centres are drawn from them. Candidates are visited in a random
-    order (`seed`); an uncovered one becomes a centre and covers its `inner`
-    neighbours. kNN queries are batched; acceptance stays sequential, so the result
-    equals the one-at-a-time greedy. Returns `(C,)` int64 centre indices.
-    """
-    from .knn import KDTree
 
-    n = points.shape[0]
-    inner = max(1, min(int(inner), n))
-    if tree is None:
-        tree = KDTree(points)
-    order = np.arange(n, dtype=np.int64) if candidates is None else np.unique(np.asarray(candidates, dtype=np.int64))
-    order = np.random.default_rng(seed).permutation(order)
-    covered = np.zeros(n, dtype=bool)
+def _greedy_fill(tree, order, covered, P, reach2, workers, block_size) -> list:
+    """Visits `order`; each still-uncovered point becomes a centre and covers its patch's
+    inner part (updates `covered` in place). Returns the new centres."""
+    from . import patches as _patches
+
     centres: list[int] = []
     pos = 0
-    # Expected centres ~ 2.5 n / inner; query a few per expected remaining centre.
-    block_size = 256
     while pos < order.size:
         block = order[pos : pos + block_size]
         pos += block.size
         block = block[~covered[block]]
         if block.size == 0:
             continue
-        _, nbr = tree.query(points[block], k=inner, workers=workers)
-        nbr = np.asarray(nbr, dtype=np.int64).reshape(block.size, inner)
+        pt = _patches.extract_at(None, block, P, tree=tree, workers=workers, allow_smaller=True)
+        inside = _inside(pt, reach2)
+        idx = np.asarray(pt.indices)
         for i in range(block.size):
             c = block[i]
             if covered[c]:
                 continue
-            covered[nbr[i]] = True
+            covered[idx[i][inside[i]]] = True
             covered[c] = True
             centres.append(int(c))
-    return np.asarray(centres, dtype=np.int64)
+    return centres
+
+
+def _lloyd(points, cand, centres, tree, cand_tree, iterations, workers) -> np.ndarray:
+    """Lloyd steps over the candidate points: each centre moves to the candidate nearest
+    the mean of the candidates closest to it. Spreads the centres evenly. (Means from
+    a random quarter of the candidates were tried: 4 % more patches.)"""
+    from .knn import KDTree
+
+    ps = np.ascontiguousarray(points[cand])
+    pc = ps.astype(np.float64)
+    for _ in range(iterations):
+        _, a = KDTree(points[centres]).query(ps, k=1, workers=workers)
+        a = np.asarray(a, dtype=np.int64).reshape(-1)
+        m = centres.size
+        cnt = np.bincount(a, minlength=m)
+        keep = cnt > 0
+        mean = np.stack([np.bincount(a, weights=pc[:, d], minlength=m) for d in range(3)], axis=1)
+        mean = (mean[keep] / cnt[keep, None]).astype(np.float32)
+        if cand_tree is None:
+            _, snap = tree.query(mean, k=1, workers=workers)
+            centres = np.unique(np.asarray(snap, dtype=np.int64).reshape(-1))
+        else:
+            _, snap = cand_tree.query(mean, k=1, workers=workers)
+            centres = np.unique(cand[np.asarray(snap, dtype=np.int64).reshape(-1)])
+    return centres
+
+
+def select_centers(
+    points: np.ndarray,
+    patch_size: int,
+    cover_fraction: float = 0.3,
+    *,
+    tree=None,
+    candidates: np.ndarray | None = None,
+    seed: int = 0,
+    workers: int = -1,
+    relax_iterations: int = 3,
+    block_size: int = 256,
+) -> np.ndarray:
+    """Patch centres such that every candidate lies in the inner part of at least one
+    centre's patch.
+
+    points: `(N, 3)` float32. patch_size: P, the points per patch (clipped to N).
+    Inner part: a patch covers its points whose in-plane distance from the centre, in
+    the patch's PCA frame (local x, y; the patch radius is 1), is at most
+    `sqrt(cover_fraction)`; on a flat, evenly sampled patch those are the
+    `cover_fraction * P` points nearest the centre. In-plane rather than 3-D distance
+    because on noisy scans a 3-D ball of fixed count is a thick slab that leaves the
+    noise layer's outer points uncovered: the 3-D rule needed ~30 % more patches on
+    the noisy validation clouds for the same in-plane spacing.
+
+    Construction (all steps seeded by `seed`, deterministic):
+    1. greedy seeds at a wider spacing (cover_fraction x 1.3): candidates in random
+       order, an uncovered one becomes a centre;
+    2. `relax_iterations` Lloyd steps over the candidates even out the spacing
+       (random greedy centres cluster; this saved ~11 % of the patches on clean clouds);
+    3. greedy gap filling with the true rule, so the cover is complete.
+    relax_iterations=0 is the plain random greedy.
+
+    candidates: `(M,)` int64 point indices that must be covered (default all); centres
+    are drawn from them. block_size: candidates whose patches are extracted at once
+    (does not change the result). Returns `(C,)` int64 centre indices.
+    """
+    from . import patches as _patches
+    from .knn import KDTree
+
+    n = points.shape[0]
+    P = max(1, min(int(patch_size), n))
+    if tree is None:
+        tree = KDTree(points)
+    if candidates is None:
+        cand = np.arange(n, dtype=np.int64)
+    else:
+        cand = np.unique(np.asarray(candidates, dtype=np.int64))
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(cand)
+    reach2 = float(cover_fraction)  # squared in-plane radius
+    covered = np.zeros(n, dtype=bool)
+    relax_iterations = int(relax_iterations)
+    if relax_iterations <= 0 or cand.size < 8:
+        return np.asarray(_greedy_fill(tree, order, covered, P, reach2, workers, block_size), dtype=np.int64)
+
+    seeds = np.asarray(_greedy_fill(tree, order, covered.copy(), P, min(1.0, 1.3 * reach2), workers, block_size),
+                       dtype=np.int64)
+    cand_tree = None if candidates is None else KDTree(points[cand])
+    centres = _lloyd(points, cand, seeds, tree, cand_tree, relax_iterations, workers)
+    for c0 in range(0, centres.size, 4096):
+        pt = _patches.extract_at(None, centres[c0 : c0 + 4096], P, tree=tree, workers=workers, allow_smaller=True)
+        covered[np.asarray(pt.indices)[_inside(pt, reach2)]] = True
+    covered[centres] = True
+    fill = _greedy_fill(tree, order, covered, P, reach2, workers, block_size)
+    return np.concatenate([centres, np.asarray(fill, dtype=np.int64)])
 
 
 # ----------------------------------------------------------------------------- merge
@@ -349,7 +424,6 @@ def predict_normals(
     cfg = model.config
     P = int(min(cfg.patch_size, n))
     k = int(min(cfg.k_graph, P))
-    inner = max(1, int(round(float(cover_fraction) * P)))
     workers = threads if threads is not None else -1
     if chunk_size is None:
         chunk_size = max(64 * batch_size, 1024)
@@ -365,7 +439,8 @@ def predict_normals(
         tree = KDTree(pts_all)
         t_cover = time.perf_counter()
         if mode == "cover":
-            centres = select_centers(pts_all, inner, tree=tree, candidates=q_local, seed=seed, workers=workers)
+            centres = select_centers(pts_all, P, cover_fraction, tree=tree, candidates=q_local, seed=seed,
+                                         workers=workers)
         else:
             centres = np.arange(n, dtype=np.int64) if q_local is None else q_local
         t_cover = time.perf_counter() - t_cover
@@ -420,7 +495,7 @@ def predict_normals(
             "n_patches": total,
             "patch_size": P,
             "k_graph": k,
-            "inner": inner if mode == "cover" else None,
+            "cover_fraction": float(cover_fraction) if mode == "cover" else None,
             "device": str(dev),
             "threads": torch.get_num_threads(),
             "seconds_cover": t_cover,

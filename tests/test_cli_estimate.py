@@ -223,6 +223,10 @@ def test_bad_inputs_clear_error_no_output(tmp_path, pts, case, needle, capsys):
         (["--method", "pca", "--k", "0"], "--k"),
         (["--batch-size", "0"], "--batch-size"),
         (["--threads", "0"], "--threads"),
+        (["--cover-fraction", "0"], "--cover-fraction must"),
+        (["--cover-fraction", "1.5"], "--cover-fraction must"),
+        (["--method", "pca", "--cover-fraction", "0.5"], "--cover-fraction applies"),
+        (["--mode", "per-point", "--cover-fraction", "0.5"], "--cover-fraction applies"),
         (["--weights", "/nonexistent/w.pt"], "no such"),
     ],
 )
@@ -292,6 +296,6 @@ def test_help_texts(capsys):
         main(["estimate", "--help"])
     assert e.value.code == 0
     text = capsys.readouterr().out
-    for flag in ("--method", "--k", "--batch-size", "--threads", "--device", "--weights", "--mode",
+    for flag in ("--method", "--k", "--batch-size", "--threads", "--device", "--weights", "--mode", "--cover-fraction",
                  "--drop-invalid", "--quiet", "--force", ".normals", "examples"):
         assert flag in text

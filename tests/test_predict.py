@@ -45,32 +45,66 @@ def unit_rows(a):
 # ----------------------------------------------------------------------------- cover
 
 
-@pytest.mark.parametrize("n,inner", [(500, 8), (2000, 32), (3000, 100)])
-def test_cover_reaches_every_point(n, inner):
+def inplane_covered(pts, tree, centres, P, frac):
+    """Brute force from the definition: points with in-plane distance <= sqrt(frac) in a centre's patch."""
+    p = sp.extract_at(pts, centres, P, tree=tree)
+    covered = np.zeros(len(pts), bool)
+    for idx, loc in zip(np.asarray(p.indices), np.asarray(p.local)):
+        r = np.hypot(loc[:, 0], loc[:, 1])
+        covered[idx[r <= np.sqrt(frac)]] = True
+    return covered
+
+
+@pytest.mark.parametrize("n,P,frac", [(500, 32, 0.3), (2000, 64, 0.3), (3000, 200, 0.5), (300, 300, 0.3)])
+def test_cover_reaches_every_point(n, P, frac):
     pts = cloud(n, seed=n)
     tree = KDTree(pts)
-    centres = select_centers(pts, inner, tree=tree, seed=1)
+    centres = select_centers(pts, P, frac, tree=tree, seed=1)
     assert centres.dtype == np.int64 and len(np.unique(centres)) == len(centres)
-    # Each point must be among the `inner` nearest of some centre (the patch's inner part).
-    _, nbr = tree.query(pts[centres], k=inner, workers=1)
-    covered = np.zeros(n, bool)
-    covered[np.asarray(nbr).ravel()] = True
-    assert covered.all()
-    # ... and the patches that predict_normals extracts agree (nearest-first).
-    p = sp.extract_at(pts, centres, 2 * inner, tree=tree)
-    covered[:] = False
-    covered[np.asarray(p.indices)[:, :inner].ravel()] = True
-    assert covered.all()
-    # Far fewer patches than points.
-    assert len(centres) < 4 * n / inner
+    # Every point is in the inner (in-plane) part of some patch that predict_normals extracts.
+    assert inplane_covered(pts, tree, centres, min(P, n), frac).all()
+    # Far fewer patches than points: a flat patch's inner part holds ~frac * P points.
+    if P < n:
+        assert len(centres) < 4 * n / (frac * P)
+
+
+def test_cover_on_noisy_slab_needs_fewer_patches_than_3d_balls():
+    # The reason for the in-plane rule: a noisy sheet, whose 3-D kNN balls miss the
+    # layer's outer points, still gets a 2-D-like cover.
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (20000, 2)), rng.normal(0, 0.02, 20000)].astype(np.float32)
+    tree = KDTree(pts)
+    centres = select_centers(pts, 256, 0.3, tree=tree)
+    assert inplane_covered(pts, tree, centres, 256, 0.3).all()
+    # Measured: 1.86 x N / (0.3 P) here; the 3-D 77-nearest rule needed 2.33 x.
+    assert len(centres) < 2.1 * 20000 / (0.3 * 256)
+
+
+def test_lloyd_relaxation_needs_fewer_patches():
+    # Random greedy centres cluster; the Lloyd steps even them out (measured -11 % on a torus).
+    pts = cloud(20000, seed=3)
+    tree = KDTree(pts)
+    plain = select_centers(pts, 256, 0.3, tree=tree, relax_iterations=0)
+    relaxed = select_centers(pts, 256, 0.3, tree=tree, relax_iterations=4)
+    assert inplane_covered(pts, tree, plain, 256, 0.3).all()
+    assert inplane_covered(pts, tree, relaxed, 256, 0.3).all()
+    assert len(relaxed) < 0.95 * len(plain)
+
+
+def test_cover_block_size_does_not_change_result():
+    pts = cloud(3000, seed=5)
+    for relax in (0, 4):
+        a = select_centers(pts, 64, 0.3, seed=2, block_size=7, relax_iterations=relax)
+        b = select_centers(pts, 64, 0.3, seed=2, block_size=1000, relax_iterations=relax)
+        np.testing.assert_array_equal(a, b)
 
 
 def test_cover_candidates_subset():
     pts = cloud(2000)
     cand = np.random.default_rng(0).choice(2000, 50, replace=False)
-    centres = select_centers(pts, 16, candidates=cand)
-    _, nbr = KDTree(pts).query(pts[centres], k=16, workers=1)
-    assert np.isin(cand, np.asarray(nbr).ravel()).all()
+    tree = KDTree(pts)
+    centres = select_centers(pts, 64, 0.3, tree=tree, candidates=cand)
+    assert inplane_covered(pts, tree, centres, 64, 0.3)[cand].all()
     assert np.isin(centres, cand).all() and len(centres) <= 50
 
 
