@@ -40,6 +40,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from . import _core
 from .knn import coerce_cloud
 
 MODES = ("cover", "per-point")
@@ -232,55 +233,34 @@ def select_centers(
 
 # ----------------------------------------------------------------------------- merge
 
-_UPPER = (np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2]))
-
-
 class _Merger:
-    """Sign-invariant weighted merge of per-point normal contributions."""
+    """Sign-invariant weighted merge of per-point normal contributions.
 
-    def __init__(self, n: int):
+    Accumulators `(N, 6)` float64 (upper triangle of `sum w n n^T`) and the
+    largest-weight contribution per point; the loops are `sne._core.merge_add` /
+    `merge_finish` (sequential adds, so the result does not depend on chunking).
+    """
+
+    def __init__(self, n: int, workers: int = -1):
         self.acc = np.zeros((n, 6), dtype=np.float64)
         self.best_w = np.full(n, -1.0, dtype=np.float64)
         self.best_n = np.zeros((n, 3), dtype=np.float64)
+        self.workers = workers
 
     def add(self, indices: np.ndarray, normals: np.ndarray, weights: np.ndarray) -> None:
         """indices `(E,)` int64, normals `(E, 3)`, weights `(E,)`; non-finite normals are skipped."""
-        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
-        normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        weights = np.asarray(weights, dtype=np.float64).reshape(-1)
-        ok = np.isfinite(normals).all(axis=1) & np.isfinite(weights) & (weights > 0)
-        if not ok.all():
-            indices, normals, weights = indices[ok], normals[ok], weights[ok]
-        if indices.size == 0:
-            return
-        outer = normals[:, _UPPER[0]] * normals[:, _UPPER[1]] * weights[:, None]
-        np.add.at(self.acc, indices, outer)
-        # Best contribution: the largest weight; among equal weights the last one (any chunking).
-        np.maximum.at(self.best_w, indices, weights)
-        win = weights >= self.best_w[indices]
-        self.best_n[indices[win]] = normals[win]
+        indices = np.ascontiguousarray(indices, dtype=np.int64).reshape(-1)
+        normals = np.ascontiguousarray(normals, dtype=np.float32).reshape(-1, 3)
+        weights = np.ascontiguousarray(weights, dtype=np.float64).reshape(-1)
+        if not (indices.size == normals.shape[0] == weights.size):
+            raise ValueError(
+                f"indices, normals and weights must have matching lengths, got "
+                f"{indices.size}, {normals.shape[0]}, {weights.size}"
+            )
+        _core.merge_add(self.acc, self.best_w, self.best_n, indices, normals, weights)
 
-    def result(self, block: int = 1 << 18) -> np.ndarray:
-        n = self.acc.shape[0]
-        out = np.full((n, 3), np.nan, dtype=np.float32)
-        for lo in range(0, n, block):
-            hi = min(n, lo + block)
-            a = self.acc[lo:hi]
-            m = np.empty((hi - lo, 3, 3), dtype=np.float64)
-            m[:, _UPPER[0], _UPPER[1]] = a
-            m[:, _UPPER[1], _UPPER[0]] = a
-            has = self.best_w[lo:hi] > 0
-            vec = np.zeros((hi - lo, 3), dtype=np.float64)
-            if has.any():
-                _, v = np.linalg.eigh(m[has])
-                vec[has] = v[:, :, -1]
-            ref = self.best_n[lo:hi]
-            sign = np.where(np.einsum("ij,ij->i", vec, ref) < 0, -1.0, 1.0)
-            vec *= sign[:, None]
-            vec /= np.maximum(np.linalg.norm(vec, axis=1, keepdims=True), 1e-30)
-            vec[~has] = np.nan
-            out[lo:hi] = vec
-        return out
+    def result(self) -> np.ndarray:
+        return _core.merge_finish(self.acc, self.best_w, self.best_n, self.workers)
 
 
 def merge_normals(n_points: int, indices, normals, weights) -> np.ndarray:
@@ -445,7 +425,7 @@ def predict_normals(
             centres = np.arange(n, dtype=np.int64) if q_local is None else q_local
         t_cover = time.perf_counter() - t_cover
         total = int(centres.size)
-        merger = _Merger(n) if mode == "cover" else None
+        merger = _Merger(n, workers) if mode == "cover" else None
         centre_out = np.full((total, 3), np.nan, dtype=np.float32) if mode == "per-point" else None
         done = 0
         t_model = 0.0

@@ -145,6 +145,18 @@ def test_merge_matches_reference_and_ignores_sign_flips():
     np.testing.assert_allclose(one, nrm[:3], atol=1e-6)
 
 
+def test_merge_bad_input_and_skips():
+    with pytest.raises(ValueError, match="indices must lie in"):
+        merge_normals(3, np.array([0, 3]), np.eye(3)[:2], np.ones(2))
+    with pytest.raises(ValueError, match="matching lengths"):
+        merge_normals(3, np.array([0, 1]), np.eye(3), np.ones(2))
+    # NaN normals and non-positive weights contribute nothing.
+    nrm = np.array([[np.nan, 0, 0], [0, 0, 1.0], [1.0, 0, 0]])
+    got = merge_normals(2, np.array([0, 0, 1]), nrm, np.array([1.0, 0.5, 0.0]))
+    np.testing.assert_allclose(got[0], [0, 0, 1], atol=1e-6)
+    assert np.isnan(got[1]).all()
+
+
 def test_merge_prefers_heavy_contributions():
     a = np.array([[0, 0, 1.0], [1.0, 0, 0]])
     got = merge_normals(1, np.array([0, 0]), a, np.array([0.9, 0.1]))
