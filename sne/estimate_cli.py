@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cover-fraction", type=float, default=None, metavar="F",
                         help="sne cover: inner share of a patch that counts as covered, in (0, 1]; "
                              "larger = fewer patches, faster, slightly less accurate "
-                             "(default: predict_normals' own, 0.3)")
+                             "(default 0.35; 0.3 is ~0.06 deg better for ~15 %% more time)")
     parser.add_argument("--batch-size", type=int, default=16, metavar="B",
                         help="sne: patches per model call (default 16)")
     parser.add_argument("--threads", type=int, default=None, metavar="T",

@@ -319,7 +319,7 @@ def predict_normals(
     progress: Callable[[int, int], None] | None = None,
     drop_invalid: bool = False,
     chunk_size: int | None = None,
-    cover_fraction: float = 0.3,
+    cover_fraction: float = 0.35,
     merge_sigma: float = 1.0,
     return_info: bool = False,
 ):
@@ -345,11 +345,15 @@ def predict_normals(
     drop_invalid: rows with NaN/inf raise ValueError by default; with True they are
         left out of the computation and their output rows are NaN (so rows stay
         aligned with the input).
-    cover_fraction: the inner part of a patch (fraction of P nearest the centre) that
-        counts as covered. merge_sigma: width of the merge weight (see module doc).
-        Defaults (0.3, 1.0) were chosen on the validation shapes (never the test
-        split): against (0.5, 0.5) they lowered the cover-mode RMSE there by 0.5 deg
-        on average, for about 18 % more patches.
+    cover_fraction: the inner part of a patch that counts as covered (in-plane radius
+        sqrt(cover_fraction), about that share of its P points; see `select_centers`).
+        Larger = fewer patches, faster, a little less accurate: more patches mean more
+        predictions per point to merge. merge_sigma: width of the merge weight (see
+        module doc). Defaults (0.35, 1.0) were chosen on the validation shapes (never
+        the test split; 30 clouds of 100k points, whole-cloud cover): 0.35 ran 27 %
+        fewer patches than the earlier 3-D-rank greedy cover at 0.3, for +0.06 deg
+        RMSE (12.88 vs 12.82); 0.3 with this cover matched the old accuracy exactly
+        with 16 % fewer patches. merge_sigma 1.5 made no difference (12.877).
     return_info: also return a dict (patches run, patch size, graph k, timings, ...).
 
     Small clouds: with fewer points than the model's patch size P, patches hold all
