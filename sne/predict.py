@@ -167,7 +167,7 @@ def _lloyd(points, cand, centres, tree, cand_tree, iterations, workers) -> np.nd
 def select_centers(
     points: np.ndarray,
     patch_size: int,
-    cover_fraction: float = 0.3,
+    cover_fraction: float = 0.35,
     *,
     tree=None,
     candidates: np.ndarray | None = None,
@@ -203,10 +203,16 @@ def select_centers(
     from . import patches as _patches
     from .knn import KDTree
 
+    points = coerce_cloud(points, "points")
     n = points.shape[0]
-    P = max(1, min(int(patch_size), n))
+    P = _positive_int(patch_size, "patch_size", allow_none=False)
+    P = min(P, n)
+    if not (0.0 < float(cover_fraction) <= 1.0):
+        raise ValueError(f"cover_fraction must be in (0, 1], got {cover_fraction!r}")
     if tree is None:
         tree = KDTree(points)
+    elif tree.n != n:
+        raise ValueError(f"tree holds {tree.n} points but points has {n}")
     if candidates is None:
         cand = np.arange(n, dtype=np.int64)
     else:

@@ -99,6 +99,18 @@ def test_cover_block_size_does_not_change_result():
         np.testing.assert_array_equal(a, b)
 
 
+def test_cover_bad_arguments():
+    pts = cloud(500)
+    with pytest.raises(ValueError, match="cover_fraction"):
+        select_centers(pts, 32, 0.0)
+    with pytest.raises(ValueError, match="patch_size"):
+        select_centers(pts, 0)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        select_centers(pts[:, :2], 32)
+    with pytest.raises(ValueError, match="tree holds"):
+        select_centers(pts, 32, tree=KDTree(pts[:100]))
+
+
 def test_cover_candidates_subset():
     pts = cloud(2000)
     cand = np.random.default_rng(0).choice(2000, 50, replace=False)
