@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, help="threads for --method (-1: all cores)")
     p.add_argument("--mode", choices=("cover", "per-point"), default=None,
                    help="--method sne only: patch cover (default) or one patch per query point")
+    p.add_argument("--queries-only", action="store_true",
+                   help="--method sne cover only: cover just the .pidx points (faster) instead of the "
+                        "whole cloud as `sne estimate` does (the default, and the number to report)")
     p.add_argument("--device", default=None, help="--method sne only: torch device, e.g. cuda")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG", help="write PGP curves to this PNG")
@@ -148,11 +151,16 @@ def evaluate_normals_fn(data_dir, lists, fn: Callable, label: str = "custom", _p
     return res if _private else _public(res)
 
 
-def _method_fn(method: str, k, weights=None, workers=None, **opts) -> Callable:
-    """fn(points, pidx) for `sne.estimate_normals`: pca/jet on the whole cloud; sne for the queries only."""
+def _method_fn(method: str, k, weights=None, workers=None, queries_only: bool = False, **opts) -> Callable:
+    """fn(points, pidx) for `sne.estimate_normals`. pca/jet and the sne cover run on the whole
+    cloud, as `sne estimate` does, and are scored at the .pidx points; with `queries_only` the
+    sne cover covers the .pidx points only (fewer patches, slightly different normals), and
+    per-point mode always runs one patch per .pidx point."""
     from . import estimate_normals
 
     kw = dict(opts)
+    if queries_only and method != "sne":
+        raise ValueError("queries_only applies to method 'sne' only")
     if method == "sne":
         if k is not None:
             raise ValueError("k is not used by method 'sne' (the model fixes its patch size)")
@@ -160,7 +168,9 @@ def _method_fn(method: str, k, weights=None, workers=None, **opts) -> Callable:
             kw["weights"] = weights
         if workers is not None:
             kw["threads"] = None if workers == -1 else workers
-        return lambda points, pidx: estimate_normals(points, method="sne", query_indices=pidx, **kw)
+        if queries_only or kw.get("mode", "cover") == "per-point":
+            return lambda points, pidx: estimate_normals(points, method="sne", query_indices=pidx, **kw)
+        return lambda points, pidx: estimate_normals(points, method="sne", **kw)
     if workers is not None:
         kw["workers"] = workers
     return lambda points, pidx: estimate_normals(points, method=method, k=k, **kw)
@@ -254,6 +264,10 @@ def main(args) -> int:
             if args.method != "sne":
                 raise CLIError(f"--{opt} applies to --method sne only")
             opts[opt] = getattr(args, opt)
+    if args.queries_only:
+        if args.method != "sne" or args.mode == "per-point":
+            raise CLIError("--queries-only applies to --method sne in cover mode only")
+        opts["queries_only"] = True
     if args.method == "sne" and args.k is not None:
         raise CLIError("--k does not apply to --method sne (the model fixes its patch size)")
     res = evaluate(args.data, args.lists, method=args.method, k=args.k, pred_dir=args.pred,

@@ -203,8 +203,16 @@ def test_eval_sne_with_weights(bench, tmp_path, capsys):
     nm = (bench / "testset_no_noise.txt").read_text().split()[0]
     p = io.read_xyz(bench / f"{nm}.xyz")
     idx = io.read_pidx(bench / f"{nm}.pidx")
-    pred = sne.estimate_normals(p, method="sne", weights=ckpt, query_indices=idx, threads=1)
     gt = io.read_normals(bench / f"{nm}.normals")[idx]
-    assert res["per_shape"][nm] == pytest.approx(metrics.rmse_deg(pred, gt), rel=1e-5)
+    # Default: the whole-cloud cover (what `sne estimate` writes), scored at the .pidx points.
+    whole = sne.estimate_normals(p, method="sne", weights=ckpt, threads=1)[idx]
+    assert res["per_shape"][nm] == pytest.approx(metrics.rmse_deg(whole, gt), rel=1e-5)
+    # --queries-only covers the .pidx points only.
+    res_q = _eval_json(capsys, "--data", str(bench), "--list", "testset_no_noise", "--method", "sne",
+                       "--weights", str(ckpt), "--workers", "1", "--queries-only")
+    pred = sne.estimate_normals(p, method="sne", weights=ckpt, query_indices=idx, threads=1)
+    assert res_q["per_shape"][nm] == pytest.approx(metrics.rmse_deg(pred, gt), rel=1e-5)
+    assert cli.main(["eval", "--data", str(bench), "--method", "pca", "--queries-only"]) == 2
+    assert cli.main(["eval", "--data", str(bench), "--method", "sne", "--mode", "per-point", "--queries-only"]) == 2
     assert cli.main(["eval", "--data", str(bench), "--method", "sne", "--k", "8"]) == 2
     assert cli.main(["eval", "--data", str(bench), "--method", "pca", "--mode", "per-point"]) == 2
