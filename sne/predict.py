@@ -104,6 +104,35 @@ def _positive_int(value, name: str, allow_none: bool = True):
     return int(value)
 
 
+# ----------------------------------------------------------------------------- duplicates
+
+
+def _dedupe(points: np.ndarray):
+    """Exact duplicate rows: None when all rows are distinct, else `(keep, inverse)` with
+    `keep` (U,) ascending row indices of one representative per distinct point and
+    `inverse` (N,) int64 such that `points[keep][inverse] == points`.
+
+    Why: a kNN patch cannot tell tied points apart, so a pile of copies fills patches
+    with one location and leaves copies outside every patch; each distinct location is
+    predicted once and its normal goes to all of its copies.
+    """
+    key = points + np.float32(0.0)  # -0.0 -> +0.0: equal coordinates compare equal
+    order = np.lexsort((key[:, 2], key[:, 1], key[:, 0]))
+    srt = key[order]
+    new = np.ones(len(srt), dtype=bool)
+    new[1:] = np.any(srt[1:] != srt[:-1], axis=1)
+    if new.all():
+        return None
+    group = np.cumsum(new) - 1  # group id per sorted row
+    first = order[new]  # representative row per group (the first in sorted order)
+    keep = np.sort(first)
+    rank = np.empty(first.size, dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(first.size)
+    inverse = np.empty(len(points), dtype=np.int64)
+    inverse[order] = rank[group]
+    return keep, inverse
+
+
 # ----------------------------------------------------------------------------- cover
 
 
@@ -364,7 +393,10 @@ def predict_normals(
 
     Small clouds: with fewer points than the model's patch size P, patches hold all
     N points (P = N) and the graph uses k = min(k_graph, N); fewer than 3 valid points
-    raise ValueError. Duplicate points are fine.
+    raise ValueError. Exact duplicate points are predicted once per distinct location
+    and every copy gets that normal (a kNN patch cannot tell copies apart, so a pile
+    of them would otherwise fill patches and leave copies outside every patch); P
+    and k are then capped by the number of distinct points.
 
     Returns `(N, 3)` float32 (or `(M, 3)` with query_indices), plus the info dict
     when `return_info`.
@@ -407,12 +439,22 @@ def predict_normals(
         q_valid = None
         q_local = None
 
+    # Exact duplicates are predicted once (see _dedupe); `expand` maps results back.
+    dup = _dedupe(pts_all)
+    expand = None
+    if dup is not None:
+        keep, expand = dup
+        pts_all = np.ascontiguousarray(pts_all[keep])
+        if q_local is not None:
+            q_local = expand[q_local]
+    n_unique = pts_all.shape[0]
+
     model = _resolve_model(model, weights, dev)
     from . import patches as _patches
     from .knn import KDTree
 
     cfg = model.config
-    P = int(min(cfg.patch_size, n))
+    P = int(min(cfg.patch_size, n_unique))
     k = int(min(cfg.k_graph, P))
     workers = threads if threads is not None else -1
     if chunk_size is None:
@@ -432,10 +474,10 @@ def predict_normals(
             centres = select_centers(pts_all, P, cover_fraction, tree=tree, candidates=q_local, seed=seed,
                                          workers=workers)
         else:
-            centres = np.arange(n, dtype=np.int64) if q_local is None else q_local
+            centres = np.arange(n_unique, dtype=np.int64) if q_local is None else q_local
         t_cover = time.perf_counter() - t_cover
         total = int(centres.size)
-        merger = _Merger(n, workers) if mode == "cover" else None
+        merger = _Merger(n_unique, workers) if mode == "cover" else None
         centre_out = np.full((total, 3), np.nan, dtype=np.float32) if mode == "per-point" else None
         done = 0
         t_model = 0.0
@@ -477,11 +519,14 @@ def predict_normals(
                 merged = merged[q_local]
         else:
             merged = centre_out
+        if expand is not None and q_local is None:
+            merged = merged[expand]
         info = {
             "mode": mode,
             "n_points": n_total,
             "n_valid": n,
             "n_invalid": n_total - n,
+            "n_unique": n_unique,
             "n_patches": total,
             "patch_size": P,
             "k_graph": k,

@@ -9,7 +9,7 @@ from torch import nn
 from sne import KDTree, estimate_normals
 from sne import patches as sp
 from sne.model import ModelConfig, SNETransformer
-from sne.predict import check_points, merge_normals, predict_normals, select_centers
+from sne.predict import _dedupe, check_points, merge_normals, predict_normals, select_centers
 from sne.shapes import sample_analytic
 
 
@@ -118,6 +118,45 @@ def test_cover_candidates_subset():
     centres = select_centers(pts, 64, 0.3, tree=tree, candidates=cand)
     assert inplane_covered(pts, tree, centres, 64, 0.3)[cand].all()
     assert np.isin(centres, cand).all() and len(centres) <= 50
+
+
+# ----------------------------------------------------------------------------- duplicates
+
+
+def test_dedupe_matches_numpy_unique():
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(200, 3)).astype(np.float32)
+    base[0] = [0.0, -0.0, 1.0]
+    pts = np.r_[base, base[rng.integers(0, 200, 300)], [[-0.0, 0.0, 1.0]]].astype(np.float32)
+    keep, inverse = _dedupe(pts)
+    np.testing.assert_array_equal(pts[keep][inverse], pts + np.float32(0))
+    assert len(keep) == len(np.unique(pts + np.float32(0), axis=0)) == 200
+    assert np.all(np.diff(keep) > 0)
+    assert _dedupe(base) is None
+
+
+def test_duplicates_share_the_distinct_points_prediction():
+    model = tiny_model()
+    rng = np.random.default_rng(1)
+    uniq = cloud(600, seed=4)
+    copies = rng.integers(0, 600, 1400)  # a heavy pile of exact copies
+    pts = np.r_[uniq, uniq[copies]]
+    got, info = predict_normals(pts, model=model, threads=1, return_info=True)
+    ref = predict_normals(uniq, model=model, threads=1)
+    assert info["n_unique"] == 600 and np.isfinite(got).all()
+    np.testing.assert_allclose(got, np.r_[ref, ref[copies]], atol=1e-6)
+    q = np.array([0, 650, 1999])
+    got_q = predict_normals(pts, model=model, mode="per-point", query_indices=q, threads=1)
+    ref_q = predict_normals(uniq, model=model, mode="per-point",
+                            query_indices=np.r_[0, copies[[50, 1399]]], threads=1)
+    np.testing.assert_allclose(got_q, ref_q, atol=1e-6)
+
+
+def test_all_duplicates():
+    pts = np.ones((300, 3), np.float32)
+    n = predict_normals(pts, model=tiny_model(), threads=1)
+    assert np.isfinite(n).all() and unit_rows(n)
+    assert np.allclose(n, n[0])
 
 
 # ----------------------------------------------------------------------------- merge
