@@ -356,6 +356,7 @@ def predict_normals(
     chunk_size: int | None = None,
     cover_fraction: float = 0.35,
     merge_sigma: float = 1.0,
+    outlier_ratio: float | None = 1.5,
     return_info: bool = False,
 ):
     """Unoriented unit normals for a whole cloud with an SNEtransformer model.
@@ -389,6 +390,16 @@ def predict_normals(
         fewer patches than the earlier 3-D-rank greedy cover at 0.3, for +0.06 deg
         RMSE (12.88 vs 12.82); 0.3 with this cover matched the old accuracy exactly
         with 16 % fewer patches. merge_sigma 1.5 made no difference (12.877).
+    outlier_ratio: a patch's contribution to a point is scaled by
+        `min(1, outlier_ratio * r_min / r)^4`, with `r` the patch radius and `r_min`
+        the smallest radius of any cover patch holding the point. A patch centred on a
+        stray point far off the surface reaches the surface with a radius many times
+        the surface patches' and would otherwise pass its (meaningless) prediction to
+        ~P surface points; patches of ordinary size (r < outlier_ratio * r_min) are
+        untouched. None disables it. The default 1.5 was checked on the validation
+        shapes (12.87 vs 12.88 without it, same patches); on a torus with 1 % stray
+        points in its bounding box it cut the surface RMSE from 2.74 to 1.44 deg
+        (clean: 1.05).
     return_info: also return a dict (patches run, patch size, graph k, timings, ...).
 
     Small clouds: with fewer points than the model's patch size P, patches hold all
@@ -411,6 +422,8 @@ def predict_normals(
         raise ValueError(f"cover_fraction must be in (0, 1], got {cover_fraction!r}")
     if not (float(merge_sigma) > 0.0 and math.isfinite(float(merge_sigma))):
         raise ValueError(f"merge_sigma must be a positive number, got {merge_sigma!r}")
+    if outlier_ratio is not None and not (float(outlier_ratio) > 0.0 and math.isfinite(float(outlier_ratio))):
+        raise ValueError(f"outlier_ratio must be a positive number or None, got {outlier_ratio!r}")
     if progress is not None and not callable(progress):
         raise TypeError("progress must be a callable progress(done, total)")
     dev = _check_device(device)
@@ -481,6 +494,15 @@ def predict_normals(
         centre_out = np.full((total, 3), np.nan, dtype=np.float32) if mode == "per-point" else None
         done = 0
         t_model = 0.0
+        # Smallest radius of any cover patch holding each point: a patch much wider than
+        # that (one centred on an outlier far from the surface) is not local to the point.
+        r_min = None
+        if mode == "cover" and outlier_ratio is not None:
+            r_min = np.full(n_unique, np.inf, dtype=np.float64)
+            for c0 in range(0, total, chunk_size):
+                pt = _patches.extract_at(None, centres[c0 : c0 + chunk_size], P, tree=tree, workers=workers)
+                rad = np.repeat(_as_numpy(pt.radii).astype(np.float64), P)
+                np.minimum.at(r_min, _as_numpy(pt.indices).reshape(-1), rad)
         with torch.inference_mode():
             for c0 in range(0, total, chunk_size):
                 ctr = centres[c0 : c0 + chunk_size]
@@ -509,6 +531,12 @@ def predict_normals(
                         # the patch radius (0 for a radius-0 patch of duplicates).
                         d = np.linalg.norm(local_b.astype(np.float64), axis=-1)
                         w = np.exp(-np.square(d / float(merge_sigma)))
+                        if r_min is not None:
+                            ib = idx_chunk[b0:b1]
+                            rad_b = _as_numpy(pt.radii)[b0:b1].astype(np.float64)[:, None]
+                            with np.errstate(divide="ignore", invalid="ignore"):
+                                ratio = np.where(rad_b > 0, outlier_ratio * r_min[ib] / rad_b, 1.0)
+                            w *= np.minimum(1.0, ratio) ** 4
                         merger.add(idx_chunk[b0:b1], nw, w)
                     done += b1 - b0
                     if progress is not None:

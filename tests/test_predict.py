@@ -152,6 +152,30 @@ def test_duplicates_share_the_distinct_points_prediction():
     np.testing.assert_allclose(got_q, ref_q, atol=1e-6)
 
 
+def test_far_outliers_do_not_pollute_the_surface():
+    # PlaneModel answers each patch's PCA normal, so a patch centred on a stray point far
+    # off a plane predicts a wrong normal for the plane points it reaches.
+    rng = np.random.default_rng(2)
+    plane = np.c_[rng.uniform(-1, 1, (4000, 2)), np.zeros(4000)].astype(np.float32)
+    stray = np.c_[rng.uniform(-1, 1, (40, 2)), rng.uniform(0.3, 0.6, 40)].astype(np.float32)
+    pts = np.r_[plane, stray]
+    model = PlaneModel(patch_size=32)
+
+    def err(ratio):
+        n = predict_normals(pts, model=model, threads=1, outlier_ratio=ratio)[:4000]
+        return np.degrees(np.arccos(np.clip(np.abs(n[:, 2]), 0, 1)))
+
+    plain, guarded = err(None), err(1.5)
+    assert np.sqrt(np.mean(guarded**2)) < 0.5 * np.sqrt(np.mean(plain**2))
+    # An evenly sampled cloud has patches of about one size: the guard changes nothing
+    # at a ratio of 3, and next to nothing at 1.5 (small P = 32 patches vary in radius).
+    sph = cloud(3000, name="sphere", seed=1)
+    ref = predict_normals(sph, model=model, threads=1, outlier_ratio=None)
+    np.testing.assert_array_equal(ref, predict_normals(sph, model=model, threads=1, outlier_ratio=3.0))
+    near = predict_normals(sph, model=model, threads=1, outlier_ratio=1.5)
+    assert np.degrees(np.arccos(np.clip(np.abs(np.sum(ref * near, axis=1)), 0, 1))).max() < 2.0
+
+
 def test_all_duplicates():
     pts = np.ones((300, 3), np.float32)
     n = predict_normals(pts, model=tiny_model(), threads=1)
@@ -339,6 +363,8 @@ def test_options_validated_and_restored():
         (dict(threads=0), "threads"),
         (dict(chunk_size=-1), "chunk_size"),
         (dict(cover_fraction=0), "cover_fraction"),
+        (dict(outlier_ratio=0), "outlier_ratio"),
+        (dict(outlier_ratio=float("nan")), "outlier_ratio"),
         (dict(device="tpu"), "device"),
         (dict(weights="x.pt"), "not both"),
     ]:
