@@ -40,6 +40,7 @@ struct Shape {
 // Per-thread scratch: K^T (D x Pp), V (Pp x D), four score rows (4 x Pp).
 struct Scratch {
   std::vector<float> kt, v, s;
+  // Zero-filled: the padding columns/rows past P must read as 0 (load_kv writes the rest).
   void resize(int64_t D, int64_t Pp) {
     kt.assign(static_cast<size_t>(D * Pp), 0.f);
     v.assign(static_cast<size_t>(Pp * D), 0.f);
@@ -250,7 +251,8 @@ carray attention(carray qkv, double scale, int workers, bool portable) {
   {
     py::gil_scoped_release release;
     parallel_for(static_cast<size_t>(sh.B * sh.H), nw, 1, [&](size_t lo, size_t hi) {
-      Scratch w;
+      // One scratch per thread, reused across (batch, head) tasks and calls.
+      thread_local Scratch w;
       w.resize(sh.D, Pp);
       for (size_t t = lo; t < hi; ++t)
         kernel(src, dst, sh, sc, static_cast<int64_t>(t) / sh.H, static_cast<int64_t>(t) % sh.H, w);

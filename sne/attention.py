@@ -11,8 +11,8 @@ Inference on CPU in float32 runs the C++ kernel ``sne._core.attention_f32``
 threads; an AVX2+FMA path is picked at run time for head dims 8/16/24/32). It
 reads ``qkv`` in place, so the permute/transpose copies around SDPA disappear;
 on the shipped model's shapes it is about 1.2x faster than SDPA on a 2-core
-Zen1 CPU (see bench/RESULTS.md). Anything that needs autograd, another dtype or
-a GPU goes to ``F.scaled_dot_product_attention`` (``impl="sdpa"`` forces it).
+Zen1 CPU (see bench/RESULTS.md). Anything that needs autograd, dropout, another dtype
+or a GPU goes to ``F.scaled_dot_product_attention`` (``impl="sdpa"`` forces it).
 """
 from __future__ import annotations
 
@@ -26,12 +26,12 @@ __all__ = ["attention", "attention_sdpa", "kernel_name", "IMPLS"]
 IMPLS = ("auto", "core", "sdpa")
 
 
-def attention_sdpa(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+def attention_sdpa(qkv: torch.Tensor, heads: int, dropout_p: float = 0.0) -> torch.Tensor:
     """The torch reference: `(B, P, 3C)` -> `(B, P, C)` via `F.scaled_dot_product_attention`."""
     B, P, C3 = qkv.shape
     C = C3 // 3
     q, k, v = qkv.view(B, P, 3, heads, C // heads).permute(2, 0, 3, 1, 4)
-    return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, P, C)
+    return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p).transpose(1, 2).reshape(B, P, C)
 
 
 def _core_ok(qkv: torch.Tensor) -> bool:
@@ -42,7 +42,8 @@ def _core_ok(qkv: torch.Tensor) -> bool:
     )
 
 
-def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bool = False) -> torch.Tensor:
+def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bool = False,
+              dropout_p: float = 0.0) -> torch.Tensor:
     """Self-attention of every patch point over all points of its patch.
 
     qkv: `(B, P, 3 * C)` float tensor, the fused projection laid out as
@@ -50,6 +51,7 @@ def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bo
     impl: "auto" (C++ kernel when no gradient is needed, CPU float32; SDPA otherwise),
         "core" (C++ kernel; TypeError when it cannot run), "sdpa" (always torch).
     portable: with the C++ kernel, use its plain-C++ path even on an AVX2 CPU (tests).
+    dropout_p: attention dropout (training); > 0 always runs SDPA.
     Returns `(B, P, C)` with qkv's dtype and device.
     """
     if impl not in IMPLS:
@@ -61,9 +63,11 @@ def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bo
         raise ValueError(f"heads must be a positive int, got {heads!r}")
     if C3 % (3 * heads):
         raise ValueError(f"qkv's last dimension ({C3}) must be 3 * heads * head_dim with heads={heads}")
-    use_core = impl == "core" or (impl == "auto" and _core_ok(qkv))
+    if dropout_p and impl == "core":
+        raise TypeError("impl='core' has no dropout (inference only)")
+    use_core = impl == "core" or (impl == "auto" and _core_ok(qkv) and not dropout_p)
     if not use_core or B == 0 or P == 0:
-        return attention_sdpa(qkv, heads)
+        return attention_sdpa(qkv, heads, dropout_p)
     if not _core_ok(qkv):
         raise TypeError("impl='core' needs a CPU float32 tensor and no gradient (inference)")
     D = C3 // (3 * heads)

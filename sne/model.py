@@ -67,18 +67,13 @@ class TransformerLayer(nn.Module):
         hidden = int(round(dim * ffn_ratio))
         self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.dropout = dropout
-        # "auto": the C++ kernel for CPU inference, SDPA whenever autograd or a GPU is involved.
+        # "auto": the C++ kernel for CPU inference, SDPA whenever autograd, dropout or a GPU is involved.
         self.attention_impl = "auto"
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        B, P, C = h.shape
         qkv = self.qkv(self.norm1(h))  # (B, P, 3C) = (B, P, 3, heads, C/heads)
         drop = self.dropout if self.training else 0.0
-        if drop:
-            q, k, v = qkv.view(B, P, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
-            a = F.scaled_dot_product_attention(q, k, v, dropout_p=drop).transpose(1, 2).reshape(B, P, C)
-        else:
-            a = attention(qkv, self.heads, impl=self.attention_impl)  # (B, P, C)
+        a = attention(qkv, self.heads, impl=self.attention_impl, dropout_p=drop)  # (B, P, C)
         h = h + F.dropout(self.proj(a), drop, self.training)
         return h + F.dropout(self.ffn(self.norm2(h)), drop, self.training)
 

@@ -45,6 +45,8 @@ from .knn import coerce_cloud
 
 MODES = ("cover", "per-point")
 MIN_POINTS = 3
+RELAX_ITERATIONS = 3  # Lloyd steps of the cover (select_centers)
+COVER_BLOCK = 256  # cover candidates whose patches are extracted at once
 
 __all__ = ["predict_normals", "select_centers", "merge_normals", "check_points", "MODES", "MIN_POINTS"]
 
@@ -142,9 +144,10 @@ def _inside(pt, reach2: float) -> np.ndarray:
     return local[:, :, 0] ** 2 + local[:, :, 1] ** 2 <= reach2
 
 
-def _greedy_fill(tree, order, covered, P, reach2, workers, block_size) -> list:
+def _greedy_fill(tree, order, covered, P, reach2, workers, block_size, r_min=None) -> list:
     """Visits `order`; each still-uncovered point becomes a centre and covers its patch's
-    inner part (updates `covered` in place). Returns the new centres."""
+    inner part (updates `covered` in place; with `r_min`, also the narrowest radius of
+    an accepted patch holding each point). Returns the new centres."""
     from . import patches as _patches
 
     centres: list[int] = []
@@ -158,6 +161,7 @@ def _greedy_fill(tree, order, covered, P, reach2, workers, block_size) -> list:
         pt = _patches.extract_at(None, block, P, tree=tree, workers=workers, allow_smaller=True)
         inside = _inside(pt, reach2)
         idx = np.asarray(pt.indices)
+        radii = np.asarray(pt.radii)
         for i in range(block.size):
             c = block[i]
             if covered[c]:
@@ -165,6 +169,8 @@ def _greedy_fill(tree, order, covered, P, reach2, workers, block_size) -> list:
             covered[idx[i][inside[i]]] = True
             covered[c] = True
             centres.append(int(c))
+            if r_min is not None:  # a patch's indices are distinct: no .at needed
+                r_min[idx[i]] = np.minimum(r_min[idx[i]], radii[i])
     return centres
 
 
@@ -184,12 +190,10 @@ def _lloyd(points, cand, centres, tree, cand_tree, iterations, workers) -> np.nd
         keep = cnt > 0
         mean = np.stack([np.bincount(a, weights=pc[:, d], minlength=m) for d in range(3)], axis=1)
         mean = (mean[keep] / cnt[keep, None]).astype(np.float32)
-        if cand_tree is None:
-            _, snap = tree.query(mean, k=1, workers=workers)
-            centres = np.unique(np.asarray(snap, dtype=np.int64).reshape(-1))
-        else:
-            _, snap = cand_tree.query(mean, k=1, workers=workers)
-            centres = np.unique(cand[np.asarray(snap, dtype=np.int64).reshape(-1)])
+        # Snap to the nearest candidate (all points, when every point is a candidate).
+        _, snap = (tree if cand_tree is None else cand_tree).query(mean, k=1, workers=workers)
+        snap = np.asarray(snap, dtype=np.int64).reshape(-1)
+        centres = np.unique(snap if cand_tree is None else cand[snap])
     return centres
 
 
@@ -202,8 +206,8 @@ def select_centers(
     candidates: np.ndarray | None = None,
     seed: int = 0,
     workers: int = -1,
-    relax_iterations: int = 3,
-    block_size: int = 256,
+    relax_iterations: int = RELAX_ITERATIONS,
+    block_size: int = COVER_BLOCK,
 ) -> np.ndarray:
     """Patch centres such that every candidate lies in the inner part of at least one
     centre's patch.
@@ -229,6 +233,15 @@ def select_centers(
     are drawn from them. block_size: candidates whose patches are extracted at once
     (does not change the result). Returns `(C,)` int64 centre indices.
     """
+    return _cover(points, patch_size, cover_fraction, tree=tree, candidates=candidates, seed=seed,
+                  workers=workers, relax_iterations=relax_iterations, block_size=block_size)[0]
+
+
+def _cover(points, patch_size, cover_fraction, *, tree=None, candidates=None, seed=0, workers=-1,
+           relax_iterations=RELAX_ITERATIONS, block_size=COVER_BLOCK, min_radius: bool = False):
+    """`select_centers`, plus (with `min_radius`) the narrowest radius of any cover patch
+    holding each point, `(N,)` float64, taken from the patches the cover extracts anyway
+    (inf for points in no patch). Returns `(centres, r_min or None)`."""
     from . import patches as _patches
     from .knn import KDTree
 
@@ -250,9 +263,11 @@ def select_centers(
     order = rng.permutation(cand)
     reach2 = float(cover_fraction)  # squared in-plane radius
     covered = np.zeros(n, dtype=bool)
+    r_min = np.full(n, np.inf, dtype=np.float64) if min_radius else None
     relax_iterations = int(relax_iterations)
     if relax_iterations <= 0 or cand.size < 8:
-        return np.asarray(_greedy_fill(tree, order, covered, P, reach2, workers, block_size), dtype=np.int64)
+        centres = _greedy_fill(tree, order, covered, P, reach2, workers, block_size, r_min)
+        return np.asarray(centres, dtype=np.int64), r_min
 
     seeds = np.asarray(_greedy_fill(tree, order, covered.copy(), P, min(1.0, 1.3 * reach2), workers, block_size),
                        dtype=np.int64)
@@ -260,10 +275,13 @@ def select_centers(
     centres = _lloyd(points, cand, seeds, tree, cand_tree, relax_iterations, workers)
     for c0 in range(0, centres.size, 4096):
         pt = _patches.extract_at(None, centres[c0 : c0 + 4096], P, tree=tree, workers=workers, allow_smaller=True)
-        covered[np.asarray(pt.indices)[_inside(pt, reach2)]] = True
+        idx = np.asarray(pt.indices)
+        covered[idx[_inside(pt, reach2)]] = True
+        if r_min is not None:
+            np.minimum.at(r_min, idx.reshape(-1), np.repeat(np.asarray(pt.radii, dtype=np.float64), idx.shape[1]))
     covered[centres] = True
-    fill = _greedy_fill(tree, order, covered, P, reach2, workers, block_size)
-    return np.concatenate([centres, np.asarray(fill, dtype=np.int64)])
+    fill = _greedy_fill(tree, order, covered, P, reach2, workers, block_size, r_min)
+    return np.concatenate([centres, np.asarray(fill, dtype=np.int64)]), r_min
 
 
 # ----------------------------------------------------------------------------- merge
@@ -483,9 +501,11 @@ def predict_normals(
         model.to(dev)
         tree = KDTree(pts_all)
         t_cover = time.perf_counter()
+        r_min = None
         if mode == "cover":
-            centres = select_centers(pts_all, P, cover_fraction, tree=tree, candidates=q_local, seed=seed,
-                                         workers=workers)
+            # r_min: narrowest cover patch holding each point, for the outlier guard below.
+            centres, r_min = _cover(pts_all, P, cover_fraction, tree=tree, candidates=q_local, seed=seed,
+                                    workers=workers, min_radius=outlier_ratio is not None)
         else:
             centres = np.arange(n_unique, dtype=np.int64) if q_local is None else q_local
         t_cover = time.perf_counter() - t_cover
@@ -494,15 +514,6 @@ def predict_normals(
         centre_out = np.full((total, 3), np.nan, dtype=np.float32) if mode == "per-point" else None
         done = 0
         t_model = 0.0
-        # Smallest radius of any cover patch holding each point: a patch much wider than
-        # that (one centred on an outlier far from the surface) is not local to the point.
-        r_min = None
-        if mode == "cover" and outlier_ratio is not None:
-            r_min = np.full(n_unique, np.inf, dtype=np.float64)
-            for c0 in range(0, total, chunk_size):
-                pt = _patches.extract_at(None, centres[c0 : c0 + chunk_size], P, tree=tree, workers=workers)
-                rad = np.repeat(_as_numpy(pt.radii).astype(np.float64), P)
-                np.minimum.at(r_min, _as_numpy(pt.indices).reshape(-1), rad)
         with torch.inference_mode():
             for c0 in range(0, total, chunk_size):
                 ctr = centres[c0 : c0 + chunk_size]
@@ -532,6 +543,8 @@ def predict_normals(
                         d = np.linalg.norm(local_b.astype(np.float64), axis=-1)
                         w = np.exp(-np.square(d / float(merge_sigma)))
                         if r_min is not None:
+                            # A patch much wider than the narrowest one holding a point (one
+                            # centred on a stray point off the surface) is not local to it.
                             ib = idx_chunk[b0:b1]
                             rad_b = _as_numpy(pt.radii)[b0:b1].astype(np.float64)[:, None]
                             with np.errstate(divide="ignore", invalid="ignore"):

@@ -66,6 +66,17 @@ def test_matches_sdpa_and_non_contiguous_input():
     torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-4)
 
 
+def test_dropout_goes_to_sdpa():
+    qkv = make_qkv(2, 17, 2, 8)
+    torch.manual_seed(0)
+    a = attention(qkv, 2, dropout_p=0.5)
+    torch.manual_seed(0)
+    b = attention_sdpa(qkv, 2, dropout_p=0.5)
+    torch.testing.assert_close(a, b)
+    with pytest.raises(TypeError, match="no dropout"):
+        attention(qkv, 2, impl="core", dropout_p=0.5)
+
+
 def test_kernel_dispatch_names():
     assert kernel_name(12) == "portable"  # no AVX2 path for D % 8 != 0
     assert kernel_name(16) in ("avx2", "portable")

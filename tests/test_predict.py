@@ -99,6 +99,23 @@ def test_cover_block_size_does_not_change_result():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("relax", [0, 3])
+def test_cover_min_radius_matches_its_patches(relax):
+    # The outlier guard's r_min: the narrowest final cover patch holding each point.
+    from sne.predict import _cover
+
+    pts = cloud(3000, seed=6)
+    tree = KDTree(pts)
+    centres, r_min = _cover(pts, 64, 0.35, tree=tree, relax_iterations=relax, min_radius=True)
+    np.testing.assert_array_equal(centres, select_centers(pts, 64, 0.35, tree=tree, relax_iterations=relax))
+    p = sp.extract_at(pts, centres, 64, tree=tree)
+    ref = np.full(len(pts), np.inf)
+    for idx, r in zip(np.asarray(p.indices), np.asarray(p.radii)):
+        ref[idx] = np.minimum(ref[idx], r)
+    np.testing.assert_array_equal(r_min, ref)
+    assert _cover(pts, 64, 0.35, tree=tree)[1] is None
+
+
 def test_cover_bad_arguments():
     pts = cloud(500)
     with pytest.raises(ValueError, match="cover_fraction"):
