@@ -29,7 +29,7 @@ import numpy as np
 
 __all__ = [
     "MESH_EXTENSIONS", "load_mesh", "normalize_vertices", "sample_mesh", "add_gaussian_noise",
-    "striped_density", "gradient_density", "Variant", "VARIANTS", "make_variant",
+    "striped_density", "gradient_density", "Variant", "VARIANTS", "TRAIN_VARIANTS", "make_variant",
     "split_shapes", "list_meshes", "mesh_names", "is_flat", "shape_catalog",
 ]
 
@@ -244,6 +244,17 @@ VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
 )
 
 
+# Training-only variants (not benchmark categories): make_variant accepts these names too.
+TRAIN_VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
+    (v.name, v)
+    for v in (
+        # sigma log-uniform in [0.0005, 1.5] % of the diagonal, 10 % of clouds exactly clean:
+        # covers the noise between and beyond the four PCPNet levels.
+        Variant("noise_range", "", "noise_range", {"lo": 5e-6, "hi": 0.015, "clean_fraction": 0.1}),
+    )
+)
+
+
 def _source_fn(source) -> Callable:
     """(n, rng) -> (points, normals) for a callable, a (vertices, faces) pair or an analytic name."""
     if callable(source):
@@ -271,11 +282,19 @@ def make_variant(source, variant: str | Variant, n_points: int, rng=None, oversa
     """
     n_points = _check_n(n_points, "n_points")
     if isinstance(variant, str):
-        if variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
-        variant = VARIANTS[variant]
+        known = {**VARIANTS, **TRAIN_VARIANTS}
+        if variant not in known:
+            raise ValueError(f"variant must be one of {', '.join(known)}, got {variant!r}")
+        variant = known[variant]
     rng = np.random.default_rng(rng)
     fn = _source_fn(source)
+    if variant.kind == "noise_range":
+        p, nr = fn(n_points, rng)
+        prm = variant.params
+        if rng.random() < prm["clean_fraction"]:
+            return np.asarray(p, dtype=np.float32), np.asarray(nr, dtype=np.float32)
+        sigma = float(np.exp(rng.uniform(np.log(prm["lo"]), np.log(prm["hi"]))))
+        return add_gaussian_noise(p, sigma, rng), np.asarray(nr, dtype=np.float32)
     if variant.kind == "clean":
         p, nr = fn(n_points, rng)
         return np.asarray(p, dtype=np.float32), np.asarray(nr, dtype=np.float32)
