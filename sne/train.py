@@ -23,14 +23,18 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .config import dataclass_from_dict
 
 # torch (via .model) is imported inside functions, so `sne --help` stays fast.
+if TYPE_CHECKING:
+    from .model import ModelConfig
 
 
 @dataclass
@@ -50,6 +54,7 @@ class TrainConfig:
     points_per_cloud: int = 100_000
     variants: list = field(default_factory=lambda: [
         "no_noise", "low_noise", "med_noise", "high_noise", "vardensity_striped", "vardensity_gradient"])
+    val_variants: list = field(default_factory=list)  # validation categories (empty: the training variants)
     analytic: bool = True  # add the package's analytic shapes to the training shapes
     split_seed: int = 0  # seed of sne.sampling.split_shapes: must match the benchmark's
     augment_flips: bool = True  # random sign flips of the local axes
@@ -61,11 +66,11 @@ class TrainConfig:
     workers: int = -1
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         return dataclass_from_dict(cls, d, "[train]")
 
 
-def load_config(path: str | os.PathLike) -> tuple["ModelConfig", TrainConfig]:
+def load_config(path: str | os.PathLike) -> tuple[ModelConfig, TrainConfig]:
     """Read a TOML config with `[model]` and `[train]` tables."""
     import tomllib
 
@@ -127,13 +132,26 @@ def discover_shapes(meshes: str | None, analytic: bool, split_seed: int) -> dict
     return {split: [ShapeSource(name, src) for name, src in items] for split, items in catalog.items()}
 
 
-def build_clouds(sources, variants, n, rng) -> list[Cloud]:
+def _seed(*parts) -> np.random.Generator:
+    """A generator that is a pure function of `parts` (ints or str names).
+
+    Every random stream of training is derived this way from (seed, generation
+    or epoch, step, name), so a resumed run needs no generator state: it re-derives
+    the stream at the point where it stopped, and adding a variant or a shape
+    does not change the other clouds' samples.
+    """
+    ints = [zlib.crc32(x.encode()) if isinstance(x, str) else int(x) for x in parts]
+    return np.random.default_rng(np.random.SeedSequence(ints))
+
+
+def build_clouds(sources, variants, n, seed: int, generation: int) -> list[Cloud]:
+    """One cloud per (source, variant), each sampled from its own `(seed, generation, name, variant)` stream."""
     from .knn import KDTree
 
     clouds = []
     for src in sources:
         for v in variants:
-            pts, nrm = src.make(v, n, rng)
+            pts, nrm = src.make(v, n, _seed(seed, generation, src.name, v))
             clouds.append(Cloud(src.name, v, np.ascontiguousarray(pts, np.float32),
                                 np.ascontiguousarray(nrm, np.float32), KDTree(pts)))
     return clouds
@@ -159,7 +177,7 @@ def load_pcpnet_clouds(data_dir: str, list_files: list[str]) -> list[Cloud]:
     return clouds
 
 
-def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: "ModelConfig", center_weight: float, workers: int,
+def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: ModelConfig, center_weight: float, workers: int,
                rng: np.random.Generator | None = None):
     """One training batch: (local (B,P,3), graph (B,P,k), target (B,P,3), weight (B,P) | None).
 
@@ -186,23 +204,28 @@ def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: "ModelConfig", center_we
 
 
 class BatchProducer:
-    """Background thread producing training batches into a bounded queue."""
+    """Background thread producing the batches `start..n_batches-1` of one epoch into a bounded queue.
 
-    def __init__(self, clouds: list[Cloud], mcfg: "ModelConfig", tcfg: TrainConfig, n_batches: int, seed: int):
+    Batch b of epoch e is a pure function of (seed, e, b) and the clouds, so an
+    epoch resumed at step b continues with exactly the batches it would have seen.
+    """
+
+    def __init__(self, clouds: list[Cloud], mcfg: ModelConfig, tcfg: TrainConfig, n_batches: int, epoch: int,
+                 start: int = 0):
         self.q: queue.Queue = queue.Queue(maxsize=4)
         self.error: BaseException | None = None
         self._stop = threading.Event()
-        self._args = (clouds, mcfg, tcfg, n_batches, seed)
+        self._args = (clouds, mcfg, tcfg, n_batches, epoch, start)
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
     def _run(self):
-        clouds, mcfg, tcfg, n_batches, seed = self._args
-        rng = np.random.default_rng(seed)
+        clouds, mcfg, tcfg, n_batches, epoch, start = self._args
         try:
-            for _ in range(n_batches):
+            for b in range(start, n_batches):
                 if self._stop.is_set():
                     return
+                rng = _seed(tcfg.seed, 1, epoch, b)
                 c = clouds[rng.integers(len(clouds))]
                 centers = rng.integers(0, len(c.points), size=tcfg.batch_size)
                 self.q.put(make_batch(c, centers, mcfg, tcfg.center_weight, tcfg.workers,
@@ -274,7 +297,7 @@ def plot_log(log_rows: list[dict], path: Path) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    from .io import atomic_write
+    from ._atomic import atomic_write
 
     ep = [r["epoch"] for r in log_rows]
     fig, ax1 = plt.subplots(figsize=(7, 4))
@@ -290,10 +313,55 @@ def plot_log(log_rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *, meshes: str | None = None,
-          data: str | None = None, lists: list[str] | None = None, resume: bool = False, device: str = "cpu",
-          threads: int | None = None, quiet: bool = False, config_path: str | None = None) -> dict:
-    """Train (or resume) a model; returns the final metadata. Checkpoints go to out_dir."""
+def _warm_start_base(path: str | os.PathLike, mcfg: ModelConfig) -> tuple[dict, dict]:
+    """(state_dict, {"path", "train_seconds", "patches"}) of a model to start from; its config must match."""
+    from .checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    if ckpt["config"] != mcfg.to_dict():
+        raise ValueError(f"--init-weights {path}: model config {ckpt['config']} differs from the requested "
+                         f"{mcfg.to_dict()}")
+    meta = ckpt.get("metadata", {}) or {}
+    seconds = meta.get("train_seconds_total", meta.get("train_seconds", 0.0))
+    patches = meta.get("patches_seen_total")
+    if patches is None:  # older checkpoints: optimizer steps x batch size
+        tc = meta.get("train_config") or {}
+        patches = int(meta.get("step", 0)) * int(tc.get("batch_size", 0) if isinstance(tc, dict) else 0)
+    return ckpt["state_dict"], {"path": str(path), "train_seconds": float(seconds or 0.0), "patches": int(patches)}
+
+
+def _schedulers(opt, tcfg: TrainConfig) -> dict:
+    """LR schedule: linear warm-up over `warmup_steps` optimizer steps (stepped per step), times
+    `lr_decay` per epoch (stepped per epoch). Both are chainable, so their factors multiply."""
+    import torch
+
+    scheds = {}
+    if tcfg.warmup_steps:
+        scheds["warmup"] = torch.optim.lr_scheduler.LinearLR(opt, start_factor=1.0 / tcfg.warmup_steps,
+                                                             end_factor=1.0, total_iters=tcfg.warmup_steps)
+    scheds["decay"] = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
+    return scheds
+
+
+def _generation(epoch: int, resample_every: int) -> int:
+    """Which set of training clouds epoch `epoch` uses (new noise and samples every `resample_every` epochs)."""
+    return epoch // resample_every if resample_every else 0
+
+
+def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, meshes: str | None = None,
+          data: str | None = None, lists: list[str] | None = None, resume: bool | str | os.PathLike = False,
+          init_weights: str | os.PathLike | None = None, device: str = "cpu", threads: int | None = None,
+          quiet: bool = False, config_path: str | None = None, max_steps: int | None = None) -> dict:
+    """Train (or resume) a model; returns the final metadata. Checkpoints go to out_dir.
+
+    resume: True resumes from OUT/last.pt, a path from that checkpoint. A resumed run
+    equals the uninterrupted one (same batches, same weights to float tolerance), also
+    when it stopped mid-epoch. The data recipe (variants, val_variants) is read from the
+    current config, so it may change between stretches; the optimisation state does not.
+    init_weights: start from this model's weights (config must match); its training time
+    and patches are carried into the cumulative totals.
+    max_steps: stop cleanly (mid-epoch checkpoint) once this many optimizer steps are done.
+    """
     import torch
     from tqdm import tqdm
 
@@ -302,18 +370,23 @@ def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *,
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but no CUDA device is available")
+    if resume and init_weights:
+        raise ValueError("--init-weights starts a new run; it cannot be combined with --resume")
     if threads:
         torch.set_num_threads(threads)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    resume_path = (last if resume is True or resume == "" else Path(resume)) if resume else None
+    ckpt = read_checkpoint(resume_path) if resume_path else None  # fail before building any data
     torch.manual_seed(tcfg.seed)
-    rng = np.random.default_rng(tcfg.seed)
 
     # Data.
+    val_variants = list(tcfg.val_variants or tcfg.variants)
     if data:
         if not lists:
             raise ValueError("--data needs at least one --list FILE")
-        train_clouds = load_pcpnet_clouds(data, lists)
+        fixed_clouds = load_pcpnet_clouds(data, lists)
         val_clouds: list[Cloud] = []
         sources = None
         recipe = {"data": str(data), "lists": list(lists)}
@@ -322,62 +395,92 @@ def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *,
         sources = splits["train"]
         if not sources:
             raise ValueError("no training shapes: give --meshes DIR and/or enable analytic shapes")
-        train_clouds = build_clouds(sources, tcfg.variants, tcfg.points_per_cloud, rng)
-        val_clouds = build_clouds(splits["val"], tcfg.variants, tcfg.val_points, np.random.default_rng(12345))
+        val_clouds = build_clouds(splits["val"], val_variants, tcfg.val_points, 12345, 0)
         recipe = {"meshes": str(meshes) if meshes else None, "analytic": tcfg.analytic,
                   "train_shapes": [s.name for s in splits["train"]], "val_shapes": [s.name for s in splits["val"]],
                   "test_shapes": [s.name for s in splits["test"]], "variants": tcfg.variants,
-                  "split_seed": tcfg.split_seed}
+                  "val_variants": val_variants, "split_seed": tcfg.split_seed}
     val_q = validation_queries(val_clouds, tcfg.val_queries, seed=1)
 
     model = SNETransformer(mcfg).to(device)
+    state = {"epoch": 0, "step": 0, "epoch_step": 0, "epoch_loss_sum": 0.0, "data_crc": 0, "elapsed": 0.0,
+             "patches": 0, "best_val": math.inf, "log": [], "base": {"path": None, "train_seconds": 0.0, "patches": 0}}
+    if init_weights:
+        sd, state["base"] = _warm_start_base(init_weights, mcfg)
+        model.load_state_dict(sd)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tcfg.lr_decay)
-    state = {"epoch": 0, "step": 0, "elapsed": 0.0, "best_val": math.inf, "log": []}
-    last = out / "last.pt"
-    if resume:
-        ckpt = read_checkpoint(last)
+    scheds = _schedulers(opt, tcfg)
+    if ckpt is not None:
         if ckpt["config"] != mcfg.to_dict():
-            raise ValueError(f"{last}: checkpoint model config differs from the requested config")
+            raise ValueError(f"{resume_path}: checkpoint model config differs from the requested config")
+        if "train_state" not in ckpt:
+            raise ValueError(f"{resume_path}: a model-only checkpoint cannot be resumed (use --init-weights)")
+        state = json.loads(ckpt["train_state"])
+        old = (ckpt.get("metadata") or {}).get("train_config") or {}
+        for key in ("batch_size", "seed", "warmup_steps", "lr", "lr_decay") + (
+                ("patches_per_epoch",) if state["epoch_step"] else ()):
+            if key in old and old[key] != getattr(tcfg, key):
+                raise ValueError(f"{resume_path}: [train] {key} = {getattr(tcfg, key)!r} differs from the "
+                                 f"checkpoint's {old[key]!r}; resuming needs the same optimisation recipe")
         model.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        state = json.loads(ckpt["train_state"])
+        for name, sched in scheds.items():
+            sched.load_state_dict(ckpt["scheduler"][name])
         torch.set_rng_state(ckpt["torch_rng"])
-        rng = np.random.default_rng(tcfg.seed + 1000 * state["epoch"])
+        if device.startswith("cuda") and ckpt.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state_all(ckpt["cuda_rng"])
         if not quiet:
-            print(f"resumed from {last} at epoch {state['epoch']}", file=sys.stderr)
+            print(f"resumed from {resume_path} at epoch {state['epoch']} step {state['epoch_step']}", file=sys.stderr)
 
     n_batches = max(1, tcfg.patches_per_epoch // tcfg.batch_size)
     meta_base = {"model_config": mcfg.to_dict(), "train_config": dataclasses.asdict(tcfg), "data_recipe": recipe,
                  "seed": tcfg.seed, "commit": _git_commit(), "config_file": config_path,
                  "torch": str(torch.__version__), "device": device}
 
-    def checkpoint(path: Path, extra_meta: dict | None = None):
-        meta = {**meta_base, "epoch": state["epoch"], "step": state["step"], "train_seconds": state["elapsed"],
-                **(extra_meta or {})}
-        save_checkpoint(path, model, meta, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                        train_state=json.dumps(state), torch_rng=torch.get_rng_state())
+    def totals() -> dict:
+        return {"train_seconds": state["elapsed"], "patches_seen": state["patches"],
+                "train_seconds_total": state["base"]["train_seconds"] + state["elapsed"],
+                "patches_seen_total": state["base"]["patches"] + state["patches"], "init_weights": state["base"]}
+
+    def checkpoint(path: Path, extra_meta: dict | None = None, model_only: bool = False):
+        meta = {**meta_base, "epoch": state["epoch"], "step": state["step"], **totals(), **(extra_meta or {})}
+        if model_only:
+            save_checkpoint(path, model, meta)
+            return
+        save_checkpoint(path, model, meta, optimizer=opt.state_dict(),
+                        scheduler={k: v.state_dict() for k, v in scheds.items()}, train_state=json.dumps(state),
+                        torch_rng=torch.get_rng_state(),
+                        cuda_rng=torch.cuda.get_rng_state_all() if device.startswith("cuda") else None)
+
+    t_mark = time.time()  # wall time up to here is already in state["elapsed"]
+
+    def tick():
+        nonlocal t_mark
+        now = time.time()
+        state["elapsed"] += now - t_mark
+        t_mark = now
 
     t_session = time.time()
+    last_ckpt = time.time()
+    cloud_key = None
+    train_clouds: list[Cloud] = []
     stop = False
     while state["epoch"] < tcfg.epochs and not stop:
         epoch = state["epoch"]
-        if sources is not None and epoch > 0 and tcfg.resample_every and epoch % tcfg.resample_every == 0:
-            train_clouds = build_clouds(sources, tcfg.variants, tcfg.points_per_cloud,
-                                        np.random.default_rng(tcfg.seed + 7919 * epoch))
-        producer = BatchProducer(train_clouds, mcfg, tcfg, n_batches, seed=tcfg.seed * 100003 + epoch)
+        if sources is None:
+            train_clouds = fixed_clouds
+        elif cloud_key != (gen := _generation(epoch, tcfg.resample_every), tuple(tcfg.variants)):
+            cloud_key = (gen, tuple(tcfg.variants))
+            train_clouds = build_clouds(sources, tcfg.variants, tcfg.points_per_cloud, tcfg.seed, gen)
+        producer = BatchProducer(train_clouds, mcfg, tcfg, n_batches, epoch, start=state["epoch_step"])
         model.train()
-        losses = []
-        t0 = time.time()
-        last_ckpt = time.time()
-        bar = tqdm(total=n_batches, desc=f"epoch {epoch + 1}/{tcfg.epochs}", disable=quiet, file=sys.stderr,
-                   dynamic_ncols=True)
+        t0, steps0 = time.time(), state["epoch_step"]
+        bar = tqdm(total=n_batches, initial=steps0, desc=f"epoch {epoch + 1}/{tcfg.epochs}", disable=quiet,
+                   file=sys.stderr, dynamic_ncols=True)
+        recent: list[float] = []
         try:
             for local, g, target, w in producer:
-                if tcfg.warmup_steps and state["step"] < tcfg.warmup_steps:
-                    for pg in opt.param_groups:
-                        pg["lr"] = sched.get_last_lr()[0] * (state["step"] + 1) / tcfg.warmup_steps
+                state["data_crc"] = zlib.crc32(local.tobytes(), state["data_crc"])
                 local_t = torch.from_numpy(local).to(device)
                 pred = model(local_t, torch.from_numpy(g).to(device))
                 loss = sin_loss(pred, torch.from_numpy(target).to(device),
@@ -387,53 +490,76 @@ def train(mcfg: "ModelConfig", tcfg: TrainConfig, out_dir: str | os.PathLike, *,
                 if tcfg.grad_clip:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
                 opt.step()
+                if "warmup" in scheds and state["step"] < tcfg.warmup_steps:
+                    scheds["warmup"].step()
                 state["step"] += 1
-                losses.append(loss.item())
-                done = len(losses) * tcfg.batch_size
-                bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", pps=f"{done / (time.time() - t0):.0f}")
+                state["epoch_step"] += 1
+                state["patches"] += tcfg.batch_size
+                lv = loss.item()
+                state["epoch_loss_sum"] += lv
+                recent = (recent + [lv])[-50:]
+                done = (state["epoch_step"] - steps0) * tcfg.batch_size
+                bar.set_postfix(loss=f"{np.mean(recent):.4f}", pps=f"{done / (time.time() - t0):.0f}")
                 bar.update(1)
-                if time.time() - last_ckpt > 60 * tcfg.checkpoint_minutes:
-                    state["elapsed"] += time.time() - last_ckpt
+                limit_hit = (tcfg.time_limit_minutes and time.time() - t_session > 60 * tcfg.time_limit_minutes) \
+                    or (max_steps is not None and state["step"] >= max_steps)
+                if state["epoch_step"] < n_batches and (
+                        limit_hit or time.time() - last_ckpt > 60 * tcfg.checkpoint_minutes):
+                    tick()
+                    checkpoint(last)  # mid-epoch: a resume continues at this step
                     last_ckpt = time.time()
-                    checkpoint(last)  # mid-epoch safety copy; the epoch restarts on resume
-                if tcfg.time_limit_minutes and time.time() - t_session > 60 * tcfg.time_limit_minutes:
+                if limit_hit:
                     stop = True
                     break
         finally:
             producer.close()
             bar.close()
-        state["elapsed"] += time.time() - last_ckpt
+        if state["epoch_step"] < n_batches:
+            break  # stopped mid-epoch; last.pt holds the exact position
         epoch_seconds = time.time() - t0
         val = validate(model, val_clouds, val_q, device) if val_clouds else None
         state["epoch"] += 1
-        sched.step()
-        row = {"epoch": state["epoch"], "step": state["step"], "train_loss": float(np.mean(losses)),
+        scheds["decay"].step()
+        tick()
+        tot = totals()
+        row = {"epoch": state["epoch"], "step": state["step"], "train_loss": state["epoch_loss_sum"] / n_batches,
                "val_rmse": val["average"] if val else float("nan"),
                **({f"val_{k}": v for k, v in val["categories"].items()} if val else {}),
                "lr": opt.param_groups[0]["lr"], "epoch_seconds": epoch_seconds,
-               "patches_per_second": len(losses) * tcfg.batch_size / epoch_seconds, "elapsed": state["elapsed"]}
+               "patches_per_second": (n_batches - steps0) * tcfg.batch_size / epoch_seconds,
+               "elapsed": state["elapsed"], "train_hours_total": tot["train_seconds_total"] / 3600,
+               "patches_total": tot["patches_seen_total"], "variants": "+".join(tcfg.variants),
+               "data_crc": f"{state['data_crc']:08x}"}
+        state["epoch_step"], state["epoch_loss_sum"], state["data_crc"] = 0, 0.0, 0
         state["log"].append(row)
         _write_log(out, state["log"])
         plot_log(state["log"], out / "training.png")
         if not quiet:
             print(f"epoch {state['epoch']}: loss {row['train_loss']:.4f} val RMSE {row['val_rmse']:.2f} deg "
-                  f"({row['patches_per_second']:.0f} patches/s)", file=sys.stderr)
+                  f"({row['patches_per_second']:.0f} patches/s, {row['train_hours_total']:.2f} h and "
+                  f"{row['patches_total']} patches in total)", file=sys.stderr, flush=True)
         val_meta = {"validation": val}
-        checkpoint(last, val_meta)
-        if val and val["average"] < state["best_val"]:
+        improved = val is not None and val["average"] < state["best_val"]
+        if improved:
             state["best_val"] = val["average"]
-            checkpoint(out / "best.pt", val_meta)
-        elif not val_clouds:
-            checkpoint(out / "best.pt", val_meta)
+        checkpoint(last, val_meta)
+        last_ckpt = time.time()
+        if improved or not val_clouds:
+            checkpoint(out / "best.pt", val_meta, model_only=True)  # small: weights + metadata only
+        if tcfg.time_limit_minutes and time.time() - t_session > 60 * tcfg.time_limit_minutes:
+            stop = True
+        if max_steps is not None and state["step"] >= max_steps:
+            stop = True
     if (out / "best.pt").exists():
         from .checkpoint import export_model
 
         export_model(out / "best.pt", out / "model.pt")  # model-only copy, ready to ship or pass as --weights
-    return {**meta_base, "log": state["log"], "best_val": state["best_val"]}
+    return {**meta_base, **totals(), "log": state["log"], "best_val": state["best_val"], "epoch": state["epoch"],
+            "epoch_step": state["epoch_step"], "step": state["step"]}
 
 
 def _write_log(out: Path, rows: list[dict]) -> None:
-    from .io import atomic_write
+    from ._atomic import atomic_write
 
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with atomic_write(out / "log.csv", "w") as fh:
@@ -455,7 +581,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-analytic", action="store_true", help="do not add the built-in analytic shapes")
     p.add_argument("--data", help="PCPNet-layout folder to train on instead of meshes")
     p.add_argument("--list", action="append", dest="lists", help="list file of --data shapes (repeatable)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="CKPT",
+                   help="continue exactly from a resumable checkpoint (default OUT/last.pt); the config's "
+                        "variants may change, the optimisation recipe may not")
+    p.add_argument("--init-weights", metavar="PATH",
+                   help="start from this model's weights (same model config), e.g. sne/weights/default.pt")
+    p.add_argument("--max-steps", type=int, help="stop cleanly after this many optimizer steps in total")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     p.add_argument("--epochs", type=int, help="override [train] epochs")
@@ -476,7 +607,9 @@ def main(args) -> int:
     if args.no_analytic:
         tcfg.analytic = False
     result = train(mcfg, tcfg, args.out, meshes=args.meshes, data=args.data, lists=args.lists,
-                   resume=args.resume, device=args.device, threads=args.threads, quiet=args.quiet,
-                   config_path=args.config)
-    print(json.dumps({"best_val_rmse": result["best_val"], "epochs": len(result["log"])}))
+                   resume=args.resume, init_weights=args.init_weights, device=args.device, threads=args.threads,
+                   quiet=args.quiet, config_path=args.config, max_steps=args.max_steps)
+    print(json.dumps({"best_val_rmse": result["best_val"], "epochs": len(result["log"]), "epoch": result["epoch"],
+                      "epoch_step": result["epoch_step"], "train_seconds_total": result["train_seconds_total"],
+                      "patches_seen_total": result["patches_seen_total"]}))
     return 0

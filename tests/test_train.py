@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sne import cli
@@ -57,3 +58,126 @@ def test_resume_without_checkpoint_fails_cleanly(tmp_path, capsys):
     rc = cli.main(["train", "--config", str(TINY), "--out", str(tmp_path / "none"), "--resume", "--quiet"])
     assert rc != 0
     assert "last.pt" in capsys.readouterr().err
+
+
+RESUME_TOML = """
+[model]
+patch_size = 64
+k_graph = 8
+dim = 16
+layers = 1
+heads = 2
+[train]
+batch_size = 8
+epochs = 4
+patches_per_epoch = 48
+points_per_cloud = 3000
+val_points = 3000
+val_queries = 10
+resample_every = 2
+warmup_steps = 5
+lr_decay = 0.9
+variants = ["no_noise", "noise_range"]
+"""
+
+
+def _weights(path):
+    return read_checkpoint(path)["state_dict"]
+
+
+def test_interrupted_runs_equal_the_uninterrupted_run(tmp_path):
+    """Resumed mid-epoch and at an odd epoch with resample_every=2: same batches, same weights.
+
+    The data_crc column is a CRC of every batch's patch coordinates, so equal columns mean the
+    resumed run saw the same clouds (the epoch-3 resume needs the generation-1 clouds) in the same order.
+    """
+    import torch
+
+    cfg = tmp_path / "resume.toml"
+    cfg.write_text(RESUME_TOML)
+    base = ["train", "--config", str(cfg), "--quiet"]
+    full, parts = tmp_path / "full", tmp_path / "parts"
+    assert cli.main(base + ["--out", str(full)]) == 0
+    # stop mid-epoch 2 (step 9 of 24), then at the end of epoch 3, then finish epoch 4
+    assert cli.main(base + ["--out", str(parts), "--max-steps", "9"]) == 0
+    state = json.loads(read_checkpoint(parts / "last.pt")["train_state"])
+    assert (state["epoch"], state["epoch_step"]) == (1, 3)
+    assert cli.main(base + ["--out", str(parts), "--epochs", "3", "--resume"]) == 0
+    assert json.loads(read_checkpoint(parts / "last.pt")["train_state"])["epoch"] == 3
+    assert cli.main(base + ["--out", str(parts), "--resume", str(parts / "last.pt")]) == 0
+    log_a = json.loads((full / "log.json").read_text())
+    log_b = json.loads((parts / "log.json").read_text())
+    assert [r["epoch"] for r in log_b] == [1, 2, 3, 4]
+    assert [r["data_crc"] for r in log_a] == [r["data_crc"] for r in log_b]
+    assert len({r["data_crc"] for r in log_a}) == 4  # each epoch saw different batches
+    for ra, rb in zip(log_a, log_b):
+        assert rb["train_loss"] == pytest.approx(ra["train_loss"], rel=1e-5)
+        assert rb["lr"] == pytest.approx(ra["lr"], rel=1e-12)
+        assert rb["val_rmse"] == pytest.approx(ra["val_rmse"], abs=1e-3)
+    wa, wb = _weights(full / "last.pt"), _weights(parts / "last.pt")
+    for k in wa:
+        torch.testing.assert_close(wb[k], wa[k], rtol=1e-5, atol=1e-6)
+    assert read_checkpoint(parts / "last.pt")["metadata"]["patches_seen_total"] == 4 * 48
+
+
+def test_changed_recipe_on_resume_is_refused_but_variants_may_change(tmp_path, capsys):
+    cfg = tmp_path / "resume.toml"
+    cfg.write_text(RESUME_TOML)
+    out = tmp_path / "run"
+    assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--quiet", "--max-steps", "3"]) == 0
+    cfg.write_text(RESUME_TOML.replace("lr_decay = 0.9", "lr_decay = 0.5"))
+    assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--quiet", "--resume"]) == 2
+    assert "lr_decay" in capsys.readouterr().err
+    cfg.write_text(RESUME_TOML.replace('"noise_range"]', '"med_noise"]').replace("epochs = 4", "epochs = 1"))
+    assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--quiet", "--resume"]) == 0
+    log = json.loads((out / "log.json").read_text())
+    assert log[0]["variants"] == "no_noise+med_noise" and "val_med_noise" in log[0]
+
+
+def test_warm_start_carries_the_training_totals(tmp_path, capsys):
+    cfg = tmp_path / "resume.toml"
+    cfg.write_text(RESUME_TOML.replace("epochs = 4", "epochs = 1"))
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert cli.main(["train", "--config", str(cfg), "--out", str(first), "--quiet"]) == 0
+    m1 = read_checkpoint(first / "model.pt")["metadata"]
+    assert cli.main(["train", "--config", str(cfg), "--out", str(second), "--quiet",
+                     "--init-weights", str(first / "model.pt"), "--max-steps", "2"]) == 0
+    m2 = read_checkpoint(second / "last.pt")["metadata"]
+    assert m2["init_weights"]["patches"] == m1["patches_seen_total"] == 48
+    assert m2["patches_seen_total"] == 48 + 2 * 8
+    assert m2["train_seconds_total"] == pytest.approx(m1["train_seconds_total"] + m2["train_seconds"])
+    # the starting weights were loaded: the first step starts from model.pt, not a fresh init
+    fresh = tmp_path / "fresh"
+    assert cli.main(["train", "--config", str(cfg), "--out", str(fresh), "--quiet", "--max-steps", "1"]) == 0
+    warm1 = tmp_path / "warm1"
+    assert cli.main(["train", "--config", str(cfg), "--out", str(warm1), "--quiet", "--max-steps", "1",
+                     "--init-weights", str(first / "model.pt")]) == 0
+    w0, wf, ww = _weights(first / "model.pt"), _weights(fresh / "last.pt"), _weights(warm1 / "last.pt")
+    k = next(iter(w0))
+    assert (ww[k] - w0[k]).abs().max() < (wf[k] - w0[k]).abs().max()
+    # a different model config is refused, naming the option
+    cfg.write_text(RESUME_TOML.replace("dim = 16", "dim = 8"))
+    assert cli.main(["train", "--config", str(cfg), "--out", str(tmp_path / "bad"), "--quiet",
+                     "--init-weights", str(first / "model.pt")]) == 2
+    assert "--init-weights" in capsys.readouterr().err
+
+
+def test_noise_range_variant_draws_log_uniform_sigma():
+    from sne import sampling
+
+    prm = sampling.TRAIN_VARIANTS["noise_range"].params
+    sigmas = []
+    for seed in range(300):
+        clean, _ = sampling.make_variant("sphere", "no_noise", 400, seed)
+        noisy, nrm = sampling.make_variant("sphere", "noise_range", 400, seed)
+        clean_ref, nrm_ref = sampling.make_variant("sphere", "no_noise", 400, seed)
+        assert np.array_equal(nrm, nrm_ref)  # ground truth stays the clean normal
+        diag = np.linalg.norm(clean.max(0) - clean.min(0))
+        sigmas.append(np.std(noisy - clean) / diag)
+    sigmas = np.array(sigmas)
+    clean_frac = np.mean(sigmas == 0)
+    assert 0.05 < clean_frac < 0.17
+    s = np.log(sigmas[sigmas > 0])
+    assert s.min() > np.log(prm["lo"]) - 0.2 and s.max() < np.log(prm["hi"]) + 0.2
+    # log-uniform: the mean of log sigma is the midpoint of the log range
+    assert abs(s.mean() - 0.5 * (np.log(prm["lo"]) + np.log(prm["hi"]))) < 0.5
