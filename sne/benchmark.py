@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from . import sampling
-from .io import atomic_write
+from ._atomic import atomic_write
 
 SPLITS = ("test", "train", "val", "all")
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from .io import atomic_write
+from ._atomic import atomic_write
 from .model import ModelConfig, SNETransformer
 
 FORMAT = "sne-checkpoint"

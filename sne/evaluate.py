@@ -226,7 +226,7 @@ def plot_pgp(result: dict, path: Path, alphas=metrics.DEFAULT_ALPHAS) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .io import atomic_write
+    from ._atomic import atomic_write
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for c, d in result["categories"].items():

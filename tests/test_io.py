@@ -213,7 +213,7 @@ def test_write_is_atomic(tmp_path, cloud, monkeypatch):
         yield b"partial line\n"
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(sio, "_format_rows", failing)
+    monkeypatch.setattr(sio.text, "format_rows", failing)
     with pytest.raises(RuntimeError, match="disk full"):
         sio.write_cloud(f, pts, nrm)
     assert f.read_bytes() == before

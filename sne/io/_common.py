@@ -1,0 +1,174 @@
+"""Shared pieces of the format modules: the `Cloud` record, file opening, the
+NaN policy and the structured-array <-> cloud conversion.
+
+In: paths, raw structured arrays from a format reader. Out: a `Cloud`
+(`points` `(N, 3)` float64, `normals` `(N, 3)` float32 or None, `properties`,
+`meta`), or the structured array a format writer serialises.
+"""
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+NORMAL_NAMES = ("nx", "ny", "nz")
+PCD_NORMAL_NAMES = ("normal_x", "normal_y", "normal_z")
+
+
+@dataclasses.dataclass
+class Cloud:
+    """A point cloud as read from a file.
+
+    points: `(N, 3)` float64 coordinates (losslessly promoted from the stored
+        dtype, which is ``meta["point_dtype"]``).
+    normals: `(N, 3)` float32, or None when the file has none.
+    properties: every other per-point field by name, `(N,)` or `(N, C)`, in
+        file order and stored dtype (PLY, PCD, LAS; extra `.xyz` columns as
+        ``"col3"``, ``"col4"``, ...).
+    meta: format details for ``write_cloud(..., like=cloud)``.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None = None
+    properties: dict = dataclasses.field(default_factory=dict)
+    meta: dict = dataclasses.field(default_factory=dict)
+    path: Path | None = None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def ext_of(path) -> str:
+    name = Path(path).name.lower()
+    return Path(name).suffix
+
+
+def read_bytes(path, what: str) -> bytes:
+    with open_check(path, what) as fh:
+        try:
+            return fh.read()
+        except OSError as exc:
+            raise OSError(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from exc
+
+
+@contextlib.contextmanager
+def open_check(path, what: str):
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a directory, expected a {what} file")
+    try:
+        fh = open(path, "rb")
+    except PermissionError as exc:
+        raise PermissionError(f"{path}: cannot read the {what} file: permission denied") from exc
+    except OSError as exc:
+        raise OSError(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from exc
+    with fh:
+        yield fh
+
+
+# Set by read_cloud(allow_invalid=True) for the duration of one read (per thread/context).
+ALLOW_INVALID = contextvars.ContextVar("sne_io_allow_invalid", default=False)
+
+
+def finish(path, points, normals, properties, meta) -> Cloud:
+    points = np.asarray(points)
+    if points.shape[0] == 0:
+        raise ValueError(f"{path}: empty point cloud (0 points)")
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any() and not ALLOW_INVALID.get():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{path}: point {i} has NaN or inf coordinates ({int(bad.sum())} such points); "
+            "remove invalid points first"
+        )
+    meta.setdefault("point_dtype", points.dtype)
+    if normals is not None:
+        normals = np.ascontiguousarray(normals, dtype=np.float32)
+        badn = ~np.isfinite(normals).all(axis=1)
+        if badn.any():
+            i = int(np.flatnonzero(badn)[0])
+            raise ValueError(f"{path}: normal of point {i} is NaN or inf ({int(badn.sum())} such points)")
+    return Cloud(np.ascontiguousarray(points, dtype=np.float64), normals, properties, meta, Path(path))
+
+
+def from_structured(path, data: np.ndarray, meta: dict, normal_names) -> Cloud:
+    names = list(data.dtype.names)
+    for f in ("x", "y", "z"):
+        if f not in names:
+            raise ValueError(f"{path}: no {f!r} field among the per-point fields {names}")
+    normals = None
+    found = [nn for nn in (normal_names, NORMAL_NAMES) if all(f in names for f in nn)]
+    used = {"x", "y", "z"}
+    if found:
+        nn = found[0]
+        normals = np.stack([np.asarray(data[f], dtype=np.float32) for f in nn], axis=1)
+        used.update(nn)
+    pdt = np.result_type(*(data.dtype[f] for f in ("x", "y", "z")))
+    points = np.stack([np.asarray(data[f], dtype=np.float64) for f in ("x", "y", "z")], axis=1)
+    props = {f: np.ascontiguousarray(data[f]) for f in names if f not in used and f != "_"}
+    meta.setdefault("point_dtype", pdt)
+    return finish(path, points, normals, props, meta)
+
+
+# --------------------------------------------------------------------------- #
+# Writing
+
+
+def float_fmt(dtype) -> str:
+    # Enough digits to round-trip the stored precision.
+    return "%.9g" if np.dtype(dtype).itemsize <= 4 else "%.17g"
+
+
+def check_write_inputs(path, points, normals, properties):
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{path}: points must have shape (N, 3), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.number):
+        raise TypeError(f"{path}: points must be numeric, got dtype {points.dtype}")
+    n = points.shape[0]
+    if normals is not None:
+        normals = np.asarray(normals)
+        if normals.shape != (n, 3):
+            raise ValueError(f"{path}: normals must have shape ({n}, 3) like points, got {normals.shape}")
+    props = {}
+    for name, v in (properties or {}).items():
+        v = np.asarray(v)
+        if v.ndim not in (1, 2) or v.shape[0] != n:
+            raise ValueError(f"{path}: property {name!r} must have {n} rows (shape ({n},) or ({n}, C)), got {v.shape}")
+        if not (np.issubdtype(v.dtype, np.number) or v.dtype == np.bool_):
+            raise TypeError(f"{path}: property {name!r} must be numeric, got dtype {v.dtype}")
+        props[str(name)] = v
+    return points, normals, props
+
+
+def point_dtype(points, meta) -> np.dtype:
+    dt = meta.get("point_dtype")
+    if dt is not None and np.issubdtype(np.dtype(dt), np.floating):
+        return np.dtype(dt)
+    return np.dtype(np.float32) if points.dtype == np.float32 else np.dtype(np.float64)
+
+
+def structured(points, normals, props, pdt, normal_names, little=True) -> np.ndarray:
+    bo = "<" if little else ">"
+    fields = [(f, bo + pdt.str[1:]) for f in ("x", "y", "z")]
+    skip = {"x", "y", "z", *NORMAL_NAMES, *PCD_NORMAL_NAMES} if normals is not None else {"x", "y", "z"}
+    extra = [(k, v) for k, v in props.items() if k not in skip]
+    for k, v in extra:
+        dt = np.dtype(np.uint8) if v.dtype == np.bool_ else v.dtype
+        fields.append((k, bo + dt.str[1:], v.shape[1:]) if v.ndim == 2 else (k, bo + dt.str[1:]))
+    if normals is not None:
+        fields += [(f, bo + "f4") for f in normal_names]
+    out = np.empty(points.shape[0], dtype=fields)
+    for i, f in enumerate(("x", "y", "z")):
+        out[f] = points[:, i]
+    for k, v in extra:
+        out[k] = v
+    if normals is not None:
+        for i, f in enumerate(normal_names):
+            out[f] = normals[:, i]
+    return out
