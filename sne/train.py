@@ -297,7 +297,7 @@ def plot_log(log_rows: list[dict], path: Path) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    from ._atomic import atomic_write
+    from .io import atomic_write
 
     ep = [r["epoch"] for r in log_rows]
     fig, ax1 = plt.subplots(figsize=(7, 4))
@@ -460,6 +460,26 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
         state["elapsed"] += now - t_mark
         t_mark = now
 
+    if state.get("val_variants", val_variants) != val_variants:
+        # a different validation set: the best so far is no longer comparable
+        if not quiet:
+            print(f"validation variants changed to {val_variants}: best_val restarts", file=sys.stderr)
+        state["best_val"] = math.inf
+    state["val_variants"] = val_variants
+    if init_weights and val_clouds:
+        # the starting point's own validation: the campaign's best.pt must beat it
+        val = validate(model, val_clouds, val_q, device)
+        state["best_val"] = val["average"]
+        tick()
+        state["log"].append({"epoch": 0, "step": 0, "train_loss": float("nan"), "val_rmse": val["average"],
+                             **{f"val_{k}": v for k, v in val["categories"].items()},
+                             "lr": opt.param_groups[0]["lr"], "elapsed": state["elapsed"],
+                             "train_hours_total": totals()["train_seconds_total"] / 3600,
+                             "patches_total": totals()["patches_seen_total"], "variants": "+".join(tcfg.variants)})
+        _write_log(out, state["log"])
+        if not quiet:
+            print(f"start ({init_weights}): val RMSE {val['average']:.2f} deg", file=sys.stderr, flush=True)
+
     t_session = time.time()
     last_ckpt = time.time()
     cloud_key = None
@@ -559,7 +579,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
 
 
 def _write_log(out: Path, rows: list[dict]) -> None:
-    from ._atomic import atomic_write
+    from .io import atomic_write
 
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with atomic_write(out / "log.csv", "w") as fh:

@@ -16,7 +16,7 @@ TINY = ROOT / "configs" / "tiny-test.toml"
 
 
 def test_shipped_configs_parse():
-    for name in ("cpu-default", "paper", "tiny-test"):
+    for name in ("cpu-default", "paper", "tiny-test", "campaign"):
         mcfg, tcfg = load_config(ROOT / "configs" / f"{name}.toml")
         mcfg.validate()
         assert tcfg.batch_size > 0
@@ -143,6 +143,8 @@ def test_warm_start_carries_the_training_totals(tmp_path, capsys):
     assert cli.main(["train", "--config", str(cfg), "--out", str(second), "--quiet",
                      "--init-weights", str(first / "model.pt"), "--max-steps", "2"]) == 0
     m2 = read_checkpoint(second / "last.pt")["metadata"]
+    start_row = json.loads((second / "log.json").read_text())[0]  # the starting model's own validation
+    assert start_row["epoch"] == 0 and start_row["val_rmse"] == pytest.approx(m1["validation"]["average"], abs=1e-3)
     assert m2["init_weights"]["patches"] == m1["patches_seen_total"] == 48
     assert m2["patches_seen_total"] == 48 + 2 * 8
     assert m2["train_seconds_total"] == pytest.approx(m1["train_seconds_total"] + m2["train_seconds"])
