@@ -297,7 +297,7 @@ def plot_log(log_rows: list[dict], path: Path) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    from .io import atomic_write
+    from ._atomic import atomic_write
 
     ep = [r["epoch"] for r in log_rows]
     fig, ax1 = plt.subplots(figsize=(7, 4))
@@ -579,7 +579,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
 
 
 def _write_log(out: Path, rows: list[dict]) -> None:
-    from .io import atomic_write
+    from ._atomic import atomic_write
 
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with atomic_write(out / "log.csv", "w") as fh:
