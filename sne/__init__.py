@@ -2,26 +2,78 @@
 
 The learned SNEtransformer model, plus classical PCA and n-jet baselines, over a
 compiled C++ core (kd-tree kNN, patches, graphs, classical fits).
+
+Importing `sne` is cheap: torch is loaded only when the model (or a torch input)
+is used, and the compiled core on first use of `KDTree`, `estimate_normals` or
+`build_info`.
 """
 from __future__ import annotations
 
+import ctypes
+import importlib.util
+import os
+
 __version__ = "0.1.0"
 
-# torch before the compiled core: _core's OpenMP runtime (libgomp.so.1) then
-# resolves to the one torch loaded, so both share one thread pool.
-import torch  # noqa: F401,E402
-
-try:
-    from . import _core  # noqa: F401
-except ImportError as exc:  # pragma: no cover - only on a broken install
-    raise ImportError(
-        "sne's compiled core (sne._core) is missing. Install the package with "
-        "`pip install .`, or for a checkout run `scripts/dev-build.sh`."
-    ) from exc
-
-from .knn import KDTree  # noqa: E402
-from .api import estimate_normals  # noqa: E402
-
-build_info = dict(_core.build_info)
-
 __all__ = ["KDTree", "estimate_normals", "build_info", "__version__"]
+
+
+def _preload_torch_openmp() -> str | None:
+    """Load torch's OpenMP runtime (torch/lib/libgomp.so.1) globally, without importing torch.
+
+    `_core` needs `libgomp.so.1`. If that name is already loaded, the dynamic loader
+    reuses it, so `_core` and torch (whenever it is imported) share one OpenMP runtime
+    and one thread pool; two runtimes would each spin up a pool and fight for the
+    cores. Returns the path loaded, or None (no torch, or a torch without its own
+    libgomp: then `_core` gets the system's, as torch does).
+    """
+    try:
+        spec = importlib.util.find_spec("torch")
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    for folder in spec.submodule_search_locations:
+        lib = os.path.join(folder, "lib", "libgomp.so.1")
+        if os.path.isfile(lib):
+            try:
+                ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
+            except OSError:
+                return None
+            return lib
+    return None
+
+
+# Before anything can import `_core` (every submodule that needs it goes through here).
+_OPENMP_LIB = _preload_torch_openmp()
+
+
+def _load_core():
+    try:
+        from . import _core
+    except ImportError as exc:  # pragma: no cover - only on a broken install
+        raise ImportError(
+            "sne's compiled core (sne._core) is missing. Install the package with "
+            "`pip install .`, or for a checkout run `scripts/dev-build.sh`."
+        ) from exc
+    return _core
+
+
+def __getattr__(name: str):
+    # Lazy public names (PEP 562): `import sne` stays cheap for `sne --help`.
+    if name == "KDTree":
+        _load_core()
+        from .knn import KDTree as value
+    elif name == "estimate_normals":
+        _load_core()
+        from .api import estimate_normals as value
+    elif name == "build_info":
+        value = dict(_load_core().build_info)
+    else:
+        raise AttributeError(f"module 'sne' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
