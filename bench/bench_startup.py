@@ -26,7 +26,7 @@ def _time(cmd: list[str], runs: int) -> list[float]:
     out = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
         out.append(time.perf_counter() - t0)
         if proc.returncode != 0:
             raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
@@ -51,7 +51,7 @@ def main() -> None:
                 [py, "-m", "sne", "estimate", str(inp), "-o", str(out), "--method", "pca", "-q"],
             "python -c 'import sne'": [py, "-c", "import sne"],
         }
-        help_text = subprocess.run(cases["python -m sne --help"], cwd=ROOT, capture_output=True, text=True).stdout
+        help_text = subprocess.run(cases["python -m sne --help"], cwd=ROOT, capture_output=True, text=True, check=False).stdout
         assert "usage: sne" in help_text, help_text
         for name, cmd in cases.items():
             times = _time(cmd, args.runs)

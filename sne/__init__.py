@@ -15,7 +15,7 @@ import os
 
 __version__ = "0.1.0"
 
-__all__ = ["KDTree", "estimate_normals", "build_info", "__version__"]
+__all__ = ["KDTree", "__version__", "build_info", "estimate_normals"]
 
 
 def _preload_torch_openmp() -> str | None:

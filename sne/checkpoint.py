@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import io
 import os
+import pickle
+import re
+import warnings
+import zipfile
 from pathlib import Path
 
 import torch
@@ -36,25 +40,71 @@ def save_checkpoint(path: str | os.PathLike, model: SNETransformer, metadata: di
         fh.write(buf.getvalue())
 
 
+def _check_container(path: Path) -> None:
+    """ValueError naming `path` when it cannot be a torch.save file at all (cheap, before unpickling)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, expected an sne checkpoint file") from None
+    except OSError as exc:
+        raise OSError(f"{path}: cannot read the weights file: {exc.strerror or exc}") from None
+    if size == 0:
+        raise ValueError(f"{path}: empty file, not an sne checkpoint")
+    if head.startswith(b"PK"):
+        # torch.save writes a zip archive; a copy cut short loses the central directory at its end.
+        if not zipfile.is_zipfile(path):
+            raise ValueError(f"{path}: truncated or damaged sne checkpoint (incomplete zip archive, {size} bytes)")
+    elif not head.startswith(b"\x80"):   # torch's legacy format is a plain pickle stream
+        raise ValueError(f"{path}: not an sne checkpoint (not a PyTorch file: sne checkpoints are "
+                         "torch.save archives, e.g. sne/weights/default.pt)")
+
+
 def read_checkpoint(path: str | os.PathLike | None = None) -> dict:
-    """Load the raw checkpoint dict (weights_only, safe). `None` means the shipped default."""
+    """Load the raw checkpoint dict (weights_only, safe). `None` means the shipped default.
+
+    Raises FileNotFoundError for a missing file and ValueError naming the file and what is
+    wrong with it: not a PyTorch file, truncated or damaged, or a PyTorch file that is not
+    an sne model.
+    """
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such weights file")
+    _check_container(path)
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable sne checkpoint ({exc})") from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's pickle-protocol notes: the errors below say it all
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: not an sne checkpoint (a pickle that is not a torch.save file of tensors "
+                         "and plain values; not loading it)") from None
+    except (RuntimeError, EOFError, KeyError, ValueError, OSError, IndexError, TypeError) as exc:
+        text = re.sub(r"^\[enforce fail at [^\]]*\]\s*\.?\s*", "", " ".join(str(exc).split()))
+        first = text.split(". ")[0].strip() or type(exc).__name__
+        raise ValueError(f"{path}: truncated or damaged checkpoint ({first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an sne checkpoint (missing format tag {FORMAT!r})")
+        raise ValueError(f"{path}: a PyTorch file but not an sne model (no {FORMAT!r} format tag; "
+                         f"it holds {'a dict' if isinstance(ckpt, dict) else type(ckpt).__name__})")
+    if not all(isinstance(ckpt.get(key), dict) for key in ("config", "state_dict")):
+        raise ValueError(f"{path}: damaged sne checkpoint (no model config or no weights)")
     return ckpt
 
 
 def load_model(path: str | os.PathLike | None = None, device: str | torch.device = "cpu") -> tuple[SNETransformer, dict]:
-    """Build the model from a checkpoint; returns (model in eval mode, metadata)."""
+    """Build the model from a checkpoint; returns (model in eval mode, metadata).
+
+    ValueError naming the file when its weights do not fit its model config.
+    """
     ckpt = read_checkpoint(path)
+    where = Path(path) if path is not None else DEFAULT_WEIGHTS
     model = SNETransformer(ModelConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:
+        detail = " ".join(str(exc).split())
+        raise ValueError(f"{where}: damaged sne checkpoint (its weights do not fit its model config: "
+                         f"{detail[:200]})") from None
     model.eval().to(device)
     return model, ckpt.get("metadata", {})
 

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def run_py(code: str, timeout: float = 60) -> dict:
     """Run `code` in a fresh interpreter on the checkout; it prints one JSON line."""
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False,
                           env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -105,7 +105,7 @@ def test_main_module_catches_ctrl_c_during_imports(tmp_path):
                     "sys.meta_path.insert(0, _Interrupt())\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
     proc = subprocess.run([sys.executable, "-m", "sne", "--help"], cwd=ROOT, capture_output=True, text=True,
-                          env=env, timeout=60)
+                          env=env, timeout=60, check=False)
     assert proc.returncode == 130
     assert proc.stderr.strip() == "sne: interrupted"
     assert "Traceback" not in proc.stderr
@@ -122,6 +122,6 @@ def test_ctrl_c_while_a_command_module_loads(tmp_path):
                     "sys.meta_path.insert(0, _Interrupt())\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
     proc = subprocess.run([sys.executable, "-m", "sne", "estimate", "in.xyz", "-o", "out.xyz"], cwd=tmp_path,
-                          capture_output=True, text=True, env=env, timeout=60)
+                          capture_output=True, text=True, env=env, timeout=60, check=False)
     assert proc.returncode == 130
     assert proc.stderr.strip() == "sne: interrupted"
