@@ -29,7 +29,8 @@ import numpy as np
 
 __all__ = [
     "MESH_EXTENSIONS", "load_mesh", "normalize_vertices", "sample_mesh", "add_gaussian_noise",
-    "striped_density", "gradient_density", "Variant", "VARIANTS", "TRAIN_VARIANTS", "make_variant",
+    "striped_density", "gradient_density", "Variant", "VARIANTS", "TRAIN_VARIANTS", "SCAN_VARIANT",
+    "make_variant",
     "split_shapes", "list_meshes", "mesh_names", "is_flat", "shape_catalog",
 ]
 
@@ -255,6 +256,11 @@ TRAIN_VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
 )
 
 
+#: The virtual range scanner (`sne.scanner.scan`): the benchmark's `scan` category and a
+#: training variant. It ray-casts, so it needs a (vertices, faces) pair or an analytic name.
+SCAN_VARIANT = Variant("scan", "_scan", "scan")
+
+
 def _source_fn(source) -> Callable:
     """(n, rng) -> (points, normals) for a callable, a (vertices, faces) pair or an analytic name."""
     if callable(source):
@@ -282,11 +288,19 @@ def make_variant(source, variant: str | Variant, n_points: int, rng=None, oversa
     """
     n_points = _check_n(n_points, "n_points")
     if isinstance(variant, str):
-        known = {**VARIANTS, **TRAIN_VARIANTS}
+        known = {**VARIANTS, **TRAIN_VARIANTS, SCAN_VARIANT.name: SCAN_VARIANT}
         if variant not in known:
             raise ValueError(f"variant must be one of {', '.join(known)}, got {variant!r}")
         variant = known[variant]
     rng = np.random.default_rng(rng)
+    if variant.kind == "scan":
+        if callable(source):
+            raise TypeError("the scan variant needs a (vertices, faces) pair or an analytic shape name, "
+                            "not a sampler")
+        from .scanner import scan
+
+        s = scan(source, n_points, rng, **variant.params)
+        return s.points, s.normals
     fn = _source_fn(source)
     if variant.kind == "noise_range":
         p, nr = fn(n_points, rng)
