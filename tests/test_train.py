@@ -183,3 +183,21 @@ def test_noise_range_variant_draws_log_uniform_sigma():
     assert s.min() > np.log(prm["lo"]) - 0.2 and s.max() < np.log(prm["hi"]) + 0.2
     # log-uniform: the mean of log sigma is the midpoint of the log range
     assert abs(s.mean() - 0.5 * (np.log(prm["lo"]) + np.log(prm["hi"]))) < 0.5
+
+
+def test_train_device_script_dry_run_on_cpu(tmp_path):
+    """scripts/train-device.sh with the tiny config on the CPU: the GPU path minus the GPU."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "CONFIG": str(TINY), "DEVICE": "cpu", "MESHES": "", "INIT": "", "OUT": str(tmp_path),
+           "MINUTES": "5", "PYTHON": sys.executable, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "train-device.sh"), "--epochs", "1"], env=env,
+                       capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "device-run"
+    assert json.loads(r.stdout.strip().splitlines()[-1])["epochs"] == 1
+    meta = read_checkpoint(run / "last.pt")["metadata"]
+    assert meta["device"] == "cpu" and meta["patches_seen_total"] == 160
+    assert (run / "model.pt").exists()
