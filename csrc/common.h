@@ -4,6 +4,8 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include <cmath>
+#include <cstdint>
 #include <stdexcept>
 #include <string>
 
@@ -27,6 +29,27 @@ inline void require_shape(const py::array& a, const char* name, std::initializer
                                   std::to_string(s) + ", got " + std::to_string(a.shape(i)));
     ++i;
   }
+}
+
+// Points and queries are indexed with uint32 inside the kd-tree and Morton orders.
+constexpr size_t kMaxPoints = 0xFFFFFFFEu;
+
+// Largest |coordinate| the kernels accept: squared distances of points this far
+// apart (3 * (2e18)^2 ~ 1.2e37) still fit in float32. Beyond it distances overflow
+// to inf, and a k-NN search could then not fill its result slots. Python brings
+// every cloud into a unit box first (sne/_validate.py), so only direct callers of
+// _core can hit this.
+constexpr float kMaxCoordinate = 1e18f;
+
+inline void require_coordinates(const float* p, size_t n, const char* name) {
+  if (n > kMaxPoints)
+    throw std::invalid_argument(std::string(name) + ": " + std::to_string(n) +
+                                " points exceed the 32-bit index limit (" + std::to_string(kMaxPoints) + ")");
+  for (size_t i = 0; i < 3 * n; ++i)
+    if (!(std::fabs(p[i]) <= kMaxCoordinate))
+      throw std::invalid_argument(std::string(name) + ": coordinate " + std::to_string(i / 3) +
+                                  " is NaN, inf or beyond 1e18 in magnitude; bring the cloud into a "
+                                  "unit box first (sne's Python API does)");
 }
 
 }  // namespace sne

@@ -177,6 +177,7 @@ class KDTree {
   // original order, and data() returns the original order.
   KDTree(std::vector<float> points, size_t leaf_size) : pts_(std::move(points)), leaf_size_(leaf_size) {
     const size_t n = pts_.size() / 3;
+    require_coordinates(pts_.data(), n, "points");
     adaptor_.pts = pts_.data();
     adaptor_.n = n;
     index_ = std::make_unique<Index>(3, adaptor_, nanoflann::KDTreeSingleIndexAdaptorParams(leaf_size));
@@ -223,12 +224,23 @@ class KDTree {
         if (out_sqdist) out_sqdist[i] = d[i];
       }
       fix_ties(d, out_idx, n);
+      pad(out_idx, out_sqdist, n, k);
       return;
     }
     HeapKNNResult res(k, scratch);
     index_->findNeighbors(res, q, SearchParams());
     res.sort();
     emit(scratch, out_idx, out_sqdist);
+    pad(out_idx, out_sqdist, scratch.size(), k);
+  }
+
+  // Every result slot is written: slots a search could not fill (only possible
+  // with non-finite distances, which the coordinate checks rule out) get -1 / inf.
+  static void pad(int64_t* out_idx, float* out_sqdist, size_t filled, size_t k) {
+    for (size_t i = filled; i < k; ++i) {
+      out_idx[i] = -1;
+      if (out_sqdist) out_sqdist[i] = std::numeric_limits<float>::infinity();
+    }
   }
 
   // knn() that also writes the neighbours' coordinates to out_xyz (k, 3),

@@ -60,6 +60,7 @@ py::tuple knn_query(const KDTree& tree, const farray& q, size_t k, int workers, 
     throw std::invalid_argument("k must be in [1, n_points], got " + std::to_string(k));
   const int nw = resolve_workers(workers);
   const size_t m = static_cast<size_t>(q.shape(0));
+  require_coordinates(q.data(), m, "queries");
   py::array_t<float> dist({static_cast<py::ssize_t>(m), static_cast<py::ssize_t>(k)});
   py::array_t<int64_t> idx({static_cast<py::ssize_t>(m), static_cast<py::ssize_t>(k)});
   const float* qp = q.data();
@@ -87,6 +88,7 @@ py::tuple hybrid_query(const KDTree& tree, const farray& q, float r, size_t max_
   if (!(r >= 0.0f)) throw std::invalid_argument("r must be >= 0");
   const int nw = resolve_workers(workers);
   const size_t m = static_cast<size_t>(q.shape(0));
+  require_coordinates(q.data(), m, "queries");
   const size_t k = std::min(max_nn, tree.size());
   py::array_t<float> dist({static_cast<py::ssize_t>(m), static_cast<py::ssize_t>(max_nn)});
   py::array_t<int64_t> idx({static_cast<py::ssize_t>(m), static_cast<py::ssize_t>(max_nn)});

@@ -112,7 +112,9 @@ py::array_t<float> merge_finish(din acc, din best_w, din best_n, int workers) {
 
 void register_merge(py::module_& m) {
   using namespace pybind11::literals;
-  m.def("merge_add", &merge_add, "acc"_a, "best_w"_a, "best_n"_a, "indices"_a, "normals"_a, "weights"_a,
+  // The accumulators are written in place: noconvert() so that a float32 or
+  // Fortran-order array is refused instead of silently updating a temporary copy.
+  m.def("merge_add", &merge_add, "acc"_a.noconvert(), "best_w"_a.noconvert(), "best_n"_a.noconvert(), "indices"_a, "normals"_a, "weights"_a,
         "in place: acc[i] += w n n^T (xx xy xz yy yz zz), best_* keep the largest-weight contribution");
   m.def("merge_finish", &merge_finish, "acc"_a, "best_w"_a, "best_n"_a, "workers"_a = -1,
         "(N,3) f32: principal eigenvector of acc per point, signed like best_n; NaN where best_w <= 0");

@@ -110,6 +110,7 @@ void frame_patch(const float* xyz, size_t P, const float* c, float* local, float
 
 py::tuple extract_patches(const KDTree& tree, const farray& centers, size_t P, int workers) {
   require_shape(centers, "centers", {-1, 3});
+  require_coordinates(centers.data(), static_cast<size_t>(centers.shape(0)), "centers");
   if (P < 1 || P > tree.size())
     throw std::invalid_argument("patch_size must be in [1, n_points], got " + std::to_string(P));
   const int nw = resolve_workers(workers);

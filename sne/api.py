@@ -1,20 +1,17 @@
-"""`sne.estimate_normals`: one entry point for every method, shared with the CLI."""
+"""`sne.estimate_normals`: one entry point for every method, shared with the CLI.
+
+Stage: the library's front door. In: a cloud (NumPy, torch, open3d; any real dtype).
+It crosses the boundary once (`sne._validate.as_cloud`), then goes to the model
+(`sne.predict`) or the classical fits (`sne.classical`). Out: `(N, 3)` float32 unit
+normals, row for row with the input (NaN rows for dropped invalid points).
+"""
 from __future__ import annotations
 
 import numpy as np
 
+from ._validate import as_cloud
+
 METHODS = ("sne", "pca", "jet")
-
-
-def _as_points(points):
-    """Accept a NumPy array, a torch tensor or an open3d PointCloud; return (array, o3d_cloud|None)."""
-    cloud = None
-    if type(points).__module__.startswith("open3d"):
-        cloud = points
-        points = np.asarray(cloud.points)
-    elif type(points).__module__.startswith("torch"):
-        points = points.detach().cpu().numpy()
-    return points, cloud
 
 
 def estimate_normals(
@@ -29,6 +26,8 @@ def estimate_normals(
 
     points: `(N, 3)` array-like (NumPy of any real dtype, torch tensor) or an
         `open3d.geometry.PointCloud`, whose `normals` are filled in as well.
+        Georeferenced coordinates (UTM, 1e6 m; float64 or scaled integers) are fine:
+        the cloud is centred in float64 before anything goes to float32.
     method: "sne" (the shipped SNEtransformer model, default), "pca" or "jet".
     k: neighbourhood size for "pca"/"jet" (None: that method's default). "sne" takes
         its patch size and graph k from the model, so `k` must be None there.
@@ -41,43 +40,41 @@ def estimate_normals(
     `return_info=True` returns `(normals, info)` (info from the method, plus
     n_points / n_valid / n_invalid).
     """
-    from .predict import check_points
-
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    points, cloud = _as_points(points)
+    o3d_cloud = points if type(points).__module__.startswith("open3d") else None
     if method == "sne":
         if k is not None:
             raise ValueError("k is not used by method 'sne' (the model fixes its patch size and graph k)")
-        from .predict import predict_normals
+        from .predict import MIN_POINTS, predict_normals
 
-        result = predict_normals(points, drop_invalid=drop_invalid, **options)
+        cloud = as_cloud(points, "points", allow_invalid=drop_invalid, min_points=MIN_POINTS)
+        result = predict_normals(cloud, drop_invalid=drop_invalid, **options)
         normals = result[0] if isinstance(result, tuple) else result
     else:
         from .classical import classical_normals
 
-        valid_pts, mask = check_points(points, drop_invalid=drop_invalid)
+        cloud = as_cloud(points, "points", allow_invalid=drop_invalid, min_points=1)
         if k is not None:
             options["k"] = k
         threads = options.pop("threads", None)
         if threads is not None:
             options["workers"] = threads
         want_info = bool(options.pop("return_info", False))
-        est, cinfo = classical_normals(valid_pts, method=method, return_info=True, **options)
+        est, cinfo = classical_normals(cloud, method=method, return_info=True, **options)
         est = np.asarray(est, dtype=np.float32)
-        if mask is not None:
-            normals = np.full((mask.shape[0], 3), np.nan, dtype=np.float32)
-            normals[mask] = est
+        if cloud.valid is not None:
+            normals = np.full((cloud.n_input, 3), np.nan, dtype=np.float32)
+            normals[cloud.valid] = est
         else:
             normals = est
         result = normals
         if want_info:
             cinfo = dict(cinfo)
-            n_all = mask.shape[0] if mask is not None else est.shape[0]
-            cinfo.update(n_points=n_all, n_valid=est.shape[0], n_invalid=n_all - est.shape[0])
+            cinfo.update(n_points=cloud.n_input, n_valid=est.shape[0], n_invalid=cloud.n_input - est.shape[0])
             result = (normals, cinfo)
-    if cloud is not None:
+    if o3d_cloud is not None:
         import open3d as o3d
 
-        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+        o3d_cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     return result

@@ -40,47 +40,17 @@ Degenerate neighbourhoods
 from __future__ import annotations
 
 import numbers
-import operator
 
 import numpy as np
 
 from . import _core
-from .knn import coerce_cloud
+from ._validate import as_cloud, check_int, resolve_workers
 
 DEFAULT_K = 30
 METHODS = ("pca", "jet")
 STATUS = {0: "ok", 1: "jet_fallback", 2: "collinear", 3: "identical"}
 
 __all__ = ["classical_normals", "DEFAULT_K", "METHODS", "STATUS"]
-
-
-def _check_int(value, name: str) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
-    return operator.index(value)
-
-
-def _as_points(points) -> np.ndarray:
-    """`(N, 3)` float32 C-contiguous. float32 C-contiguous input is used as is;
-    anything else is converted once (float64 input is first centred on its
-    bounding box in float64, so large offsets keep their resolution)."""
-    arr = coerce_cloud(points)
-    if arr.dtype == np.float32 and arr.flags.c_contiguous:
-        out = arr
-    else:
-        a64 = np.asarray(arr, dtype=np.float64)
-        if np.isfinite(a64).all():
-            a64 = a64 - 0.5 * (a64.min(axis=0) + a64.max(axis=0))
-        out = np.ascontiguousarray(a64, dtype=np.float32)
-        if np.isfinite(a64).all() and not np.isfinite(out).all():
-            raise ValueError("points: coordinates overflow float32")
-    finite = np.isfinite(out).all(axis=1)
-    if not finite.all():
-        bad = np.flatnonzero(~finite)
-        raise ValueError(
-            f"points has {bad.size} row(s) with NaN or inf, first at row {int(bad[0])}: {arr[bad[0]].tolist()}"
-        )
-    return out
 
 
 def classical_normals(
@@ -94,16 +64,17 @@ def classical_normals(
 ):
     """PCA or n-jet normals of a point cloud.
 
-    points: `(N, 3)` array-like (NumPy, torch tensor); float32 C-contiguous
-        input crosses without a copy, anything else is converted once.
+    points: `(N, 3)` array-like of any real dtype (NumPy, torch tensor); brought
+        into the internal frame once (`sne._validate.as_cloud`: float64 centring and
+        power-of-two scaling, so georeferenced coordinates keep their resolution).
     method: "pca" (plane fit) or "jet" (n-jet of order `order`).
     k: neighbours per point, the point itself included; default 30 when
         `radius` is None. With `radius`, the cap on the neighbour count
         (None: no cap). Must satisfy 3 <= k <= N.
-    radius: neighbourhood radius (> 0), or None for pure kNN.
+    radius: neighbourhood radius (> 0, in the points' units), or None for pure kNN.
     order: jet order 1..4 (method="jet" only); needs (order+1)(order+2)/2
         neighbours, so with pure kNN `k` must be at least that.
-    workers: threads; -1 = all cores.
+    workers: threads; -1 = the CPUs this process may use.
     return_info: also return a dict of diagnostics.
 
     Returns `(N, 3)` float32 unit normals (unoriented; see the module docstring
@@ -115,7 +86,8 @@ def classical_normals(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    pts = _as_points(points)
+    cloud = as_cloud(points, "points")
+    pts = cloud.points
     n = pts.shape[0]
     if radius is not None:
         if isinstance(radius, (bool, np.bool_)) or not isinstance(radius, (numbers.Real, np.floating, np.integer)):
@@ -130,23 +102,18 @@ def classical_normals(
                 f"points has N={n} rows, fewer than the default k={DEFAULT_K} neighbours; pass a smaller k"
             )
     else:
-        k = _check_int(k, "k")
-        if k < 3:
-            raise ValueError(f"k must be >= 3 (a plane needs three points), got {k}")
+        k = check_int(k, "k", lo=3)  # a plane needs three points
         if k > n:
             raise ValueError(f"k={k} exceeds the number of points N={n}")
-    order = _check_int(order, "order")
-    if not 1 <= order <= 4:
-        raise ValueError(f"order must be in 1..4, got {order}")
+    order = check_int(order, "order", lo=1, hi=4)
     need = (order + 1) * (order + 2) // 2
     if method == "jet" and radius is None and k < need:
         raise ValueError(f"k={k} is too small for a jet of order {order}, which needs at least {need} neighbours")
-    workers = _check_int(workers, "workers")
-    if workers == 0 or workers < -1:
-        raise ValueError(f"workers must be -1 (all cores) or >= 1, got {workers}")
+    workers = resolve_workers(workers)
+    radius_internal = float(radius) / cloud.frame.scale if radius is not None else 0.0
 
     normals, status, counts = _core.classical_normals(
-        pts, METHODS.index(method), int(k), float(radius or 0.0), int(order), int(workers)
+        pts, METHODS.index(method), int(k), radius_internal, int(order), int(workers)
     )
     if not return_info:
         return normals

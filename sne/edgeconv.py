@@ -44,6 +44,7 @@ import torch.nn.functional as F_
 from torch import nn
 
 from . import _core
+from ._validate import check_workers, resolve_workers
 
 __all__ = [
     "EdgeConv",
@@ -60,15 +61,6 @@ _FLOATS = {torch.float32: "f32", torch.float64: "f64"}
 
 # --------------------------------------------------------------------------
 # validation
-
-
-def _check_workers(workers) -> int:
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)):
-        raise TypeError(f"workers must be an int (-1 for all cores), got {type(workers).__name__}")
-    workers = int(workers)
-    if workers == 0 or workers < -1:
-        raise ValueError(f"workers must be -1 (all cores) or a positive integer, got {workers}")
-    return workers
 
 
 def _check_float(name: str, t, ndim: int) -> None:
@@ -216,7 +208,7 @@ def edge_features(x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor, *, work
     in the C++ core (GIL released, ``workers`` threads, -1 = all cores); on
     other devices it runs :func:`edge_features_torch`.
     """
-    workers = _check_workers(workers)
+    workers = resolve_workers(workers)
     _check_xf(x, f)
     if not isinstance(graph, torch.Tensor) or graph.device != x.device:
         raise ValueError(f"graph must be a tensor on the same device as x ({x.device})")
@@ -241,7 +233,7 @@ def gather_max(a: torch.Tensor, centre: torch.Tensor, graph: torch.Tensor, *,
     array, the layout the kernel reads); other devices run
     :func:`gather_max_torch`.
     """
-    workers = _check_workers(workers)
+    workers = resolve_workers(workers)
     slope = _check_slope(negative_slope)
     _check_float("a", a, 3)
     _check_float("centre", centre, 3)
@@ -307,7 +299,7 @@ class EdgeConv(nn.Module):
         self.out_features = int(out_features)
         self.negative_slope = float(negative_slope)
         self.impl = impl
-        self.workers = _check_workers(workers)
+        self.workers = check_workers(workers)
         self.linear = nn.Linear(9 + 2 * self.in_features, self.out_features)
 
     @property

@@ -4,9 +4,11 @@ A thin policy layer over the compiled ``sne._core.KDTree`` (nanoflann): input
 validation and dtype conversion happen here, the threaded search in C++ with
 the GIL released.
 
-Input conversion: float32 C-contiguous ``(N, 3)`` arrays are used without a
-copy; anything else (float64, non-contiguous, integer, lists) is converted
-once to float32 C-contiguous.
+Input conversion goes through the boundary (`sne._validate.as_cloud`): any real
+dtype, torch tensors included, is centred in float64 and scaled by a power of two
+into the tree's internal float32 frame. Queries are brought into the same frame,
+and distances are returned in the caller's units, so georeferenced coordinates
+(UTM, 1e6 m) keep their resolution.
 """
 from __future__ import annotations
 
@@ -16,75 +18,11 @@ from typing import Tuple
 import numpy as np
 
 from . import _core
+from ._validate import Frame, as_cloud, check_int, resolve_workers
 
-__all__ = ["KDTree", "as_points", "check_workers"]
+__all__ = ["KDTree"]
 
 DEFAULT_LEAF_SIZE = 16
-
-
-def as_points(a, name: str, *, ndim: int = 2, allow_empty: bool = False) -> np.ndarray:
-    """Validate ``a`` as finite 3-D coordinates with ``ndim`` dims, last dim 3.
-
-    Returns a float32 C-contiguous array (no copy when it already is one).
-    Raises TypeError for non-numeric input, ValueError for a wrong shape,
-    emptiness or NaN/inf.
-    """
-    try:
-        arr = np.asarray(a)
-    except Exception as exc:  # pragma: no cover - exotic objects
-        raise TypeError(f"{name}: expected an array of shape (..., 3), got {type(a).__name__}") from exc
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
-        raise TypeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.complexfloating) or arr.dtype == bool:
-        raise TypeError(f"{name}: expected real coordinates, got dtype {arr.dtype}")
-    shape_txt = {2: "(N, 3)", 3: "(B, P, 3)"}.get(ndim, f"{ndim}-d (..., 3)")
-    if arr.ndim != ndim or arr.shape[-1] != 3:
-        raise ValueError(f"{name}: expected shape {shape_txt}, got {arr.shape}")
-    if arr.size == 0 and not allow_empty:
-        raise ValueError(f"{name}: expected at least one point, got shape {arr.shape}")
-    with np.errstate(over="ignore", invalid="ignore"):
-        out = np.ascontiguousarray(arr, dtype=np.float32)
-    if not np.isfinite(out).all():
-        if np.isfinite(arr).all():
-            raise ValueError(f"{name}: values overflow float32 (|x| > 3.4e38)")
-        raise ValueError(f"{name}: contains NaN or inf")
-    return out
-
-
-def coerce_cloud(points, name: str = "points") -> np.ndarray:
-    """The checks every whole-cloud entry point shares: a NumPy array or torch
-    tensor of real numbers with shape `(N, 3)`, N >= 1. Returns the array as
-    given (dtype and layout untouched); each caller applies its own NaN/inf and
-    conversion policy."""
-    if type(points).__module__.startswith("torch"):
-        points = points.detach().cpu().numpy()
-    arr = np.asarray(points)
-    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise TypeError(f"{name} must be a real numeric (N, 3) array, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise ValueError(f"{name} is empty (0 points): expected (N, 3) with N >= 1")
-    return arr
-
-
-def check_workers(workers) -> int:
-    """``workers`` must be -1 (all cores) or a positive int."""
-    if isinstance(workers, bool) or not isinstance(workers, numbers.Integral):
-        raise TypeError(f"workers: expected an int (-1 = all cores, or >= 1), got {workers!r}")
-    workers = int(workers)
-    if workers == 0 or workers < -1:
-        raise ValueError(f"workers: expected -1 (all cores) or a positive int, got {workers}")
-    return workers
-
-
-def check_count(value, name: str, lo: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name}: expected an int, got {value!r}")
-    value = int(value)
-    if value < lo:
-        raise ValueError(f"{name}: expected an int >= {lo}, got {value}")
-    return value
 
 
 class KDTree:
@@ -93,7 +31,8 @@ class KDTree:
     Parameters
     ----------
     points : array_like, shape (N, 3)
-        Finite coordinates. The tree keeps its own float32 copy, so later
+        Finite coordinates of any real dtype (NumPy, lists, torch tensors). The tree
+        keeps its own float32 copy in an internal frame (see the module doc), so later
         changes to ``points`` do not affect it.
     leaf_size : int, default 16
         Maximum number of points per leaf.
@@ -102,14 +41,27 @@ class KDTree:
     ----------
     n : int
         Number of points N.
-    data : ndarray, shape (N, 3), float32
-        Read-only view of the tree's copy of the points (original order).
+    frame : sne._validate.Frame
+        ``user = internal * frame.scale + frame.center``.
+    data : ndarray, shape (N, 3), float64
+        The tree's points in the caller's coordinates (original order), as stored
+        (float32 resolution relative to the cloud's extent).
     """
 
     def __init__(self, points, leaf_size: int = DEFAULT_LEAF_SIZE):
-        pts = as_points(points, "points")
-        leaf_size = check_count(leaf_size, "leaf_size")
-        self._tree = _core.KDTree(pts, leaf_size)
+        cloud = as_cloud(points, "points")
+        leaf_size = check_int(leaf_size, "leaf_size")
+        self.frame: Frame = cloud.frame
+        self._tree = _core.KDTree(cloud.points, leaf_size)
+
+    @classmethod
+    def _from_internal(cls, internal: np.ndarray, frame: Frame, leaf_size: int = DEFAULT_LEAF_SIZE) -> "KDTree":
+        """A tree over points already in the internal frame `(N, 3)` float32 (no copy or checks
+        beyond the core's): for the pipeline stages behind the boundary."""
+        self = cls.__new__(cls)
+        self.frame = frame
+        self._tree = _core.KDTree(np.ascontiguousarray(internal, dtype=np.float32), leaf_size)
+        return self
 
     @property
     def n(self) -> int:
@@ -120,8 +72,15 @@ class KDTree:
         return self._tree.leaf_size
 
     @property
-    def data(self) -> np.ndarray:
+    def internal(self) -> np.ndarray:
+        """`(N, 3)` float32 read-only view of the points in the internal frame."""
         return self._tree.data
+
+    @property
+    def data(self) -> np.ndarray:
+        out = self.frame.to_user(self._tree.data)
+        out.flags.writeable = False
+        return out
 
     def __len__(self) -> int:
         return self._tree.n
@@ -129,32 +88,36 @@ class KDTree:
     def __repr__(self) -> str:
         return f"sne.KDTree(n={self.n}, leaf_size={self.leaf_size})"
 
+    def _queries(self, queries, name: str = "queries") -> np.ndarray:
+        """`(M, 3)` query coordinates -> float32 in this tree's internal frame."""
+        return as_cloud(queries, name, min_points=0, frame=self.frame).points
+
     def query(self, queries, k: int = 1, workers: int = -1) -> Tuple[np.ndarray, np.ndarray]:
         """The k nearest tree points of each query point.
 
         Parameters
         ----------
         queries : array_like, shape (M, 3)
-            Finite query coordinates (M may be 0).
+            Finite query coordinates (M may be 0), in the same coordinates as the tree.
         k : int
             Number of neighbours, 1 <= k <= n.
         workers : int
-            Threads: -1 = all cores, or a positive count.
+            Threads: -1 = the CPUs this process may use, or a positive count.
 
         Returns
         -------
         distances : ndarray, shape (M, k), float32
-            Euclidean distances, ascending along each row.
+            Euclidean distances in the caller's units, ascending along each row.
         indices : ndarray, shape (M, k), int64
             Indices into the tree's points. Equal distances are ordered by
             index. Unlike scipy, the shape is always (M, k), also for k = 1.
         """
-        q = as_points(queries, "queries", allow_empty=True)
-        k = check_count(k, "k")
+        q = self._queries(queries)
+        k = check_int(k, "k")
         if k > self.n:
             raise ValueError(f"k: expected k <= number of points ({self.n}), got {k}")
-        workers = check_workers(workers)
-        return self._tree.query(q, k, workers)
+        d, i = self._tree.query(q, k, resolve_workers(workers))
+        return self._scale(d), i
 
     def query_radius(self, queries, r: float, max_nn: int, workers: int = -1):
         """Hybrid search: up to ``max_nn`` nearest points within distance ``r``.
@@ -162,18 +125,24 @@ class KDTree:
         Returns
         -------
         distances : ndarray, shape (M, max_nn), float32
-            Ascending; padded with ``inf`` past ``counts``.
+            Ascending, in the caller's units; padded with ``inf`` past ``counts``.
         indices : ndarray, shape (M, max_nn), int64
             Padded with -1 past ``counts``.
         counts : ndarray, shape (M,), int64
             Number of valid neighbours per query, ``<= min(max_nn, n)``.
         """
-        q = as_points(queries, "queries", allow_empty=True)
-        max_nn = check_count(max_nn, "max_nn")
-        if isinstance(r, bool) or not isinstance(r, numbers.Real):
+        q = self._queries(queries)
+        max_nn = check_int(max_nn, "max_nn")
+        if isinstance(r, (bool, np.bool_)) or not isinstance(r, numbers.Real):
             raise TypeError(f"r: expected a real number, got {r!r}")
         r = float(r)
         if not np.isfinite(r) or r < 0:
             raise ValueError(f"r: expected a finite radius >= 0, got {r}")
-        workers = check_workers(workers)
-        return self._tree.query_hybrid(q, np.float32(r), max_nn, workers)
+        d, i, c = self._tree.query_hybrid(q, np.float32(r / self.frame.scale), max_nn, resolve_workers(workers))
+        return self._scale(d), i, c
+
+    def _scale(self, d: np.ndarray) -> np.ndarray:
+        if self.frame.scale != 1.0:
+            d = (d.astype(np.float64) * self.frame.scale).astype(np.float32)
+        return d
+

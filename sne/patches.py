@@ -39,7 +39,8 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from . import _core
-from .knn import KDTree, as_points, check_count, check_workers
+from ._validate import as_array3, check_int, resolve_workers
+from .knn import KDTree
 
 __all__ = ["Patches", "extract", "extract_at", "graph", "to_world", "to_local"]
 
@@ -50,7 +51,7 @@ class Patches(NamedTuple):
     indices: np.ndarray  #: (B, P) int64 indices into the points, nearest first
     local: np.ndarray  #: (B, P, 3) float32 (p - c) @ R / r
     rotations: np.ndarray  #: (B, 3, 3) float32 R, columns = PCA axes (desc. variance)
-    radii: np.ndarray  #: (B,) float32 r
+    radii: np.ndarray  #: (B,) float32 r, in the caller's units
 
 
 def _resolve_tree(points, tree: Optional[KDTree]) -> KDTree:
@@ -94,16 +95,21 @@ def extract(points, centers, patch_size: int = 700, *, tree: Optional[KDTree] = 
             rotations (B, 3, 3) float32, radii (B,) float32)
     """
     tree = _resolve_tree(points, tree)
-    c = as_points(centers, "centers", allow_empty=True)
-    P = check_count(patch_size, "patch_size")
+    return _extract(tree, tree._queries(centers, "centers"), patch_size, workers, allow_smaller)
+
+
+def _extract(tree: KDTree, centers_internal: np.ndarray, patch_size, workers, allow_smaller) -> Patches:
+    """`extract` with `(B, 3)` float32 centres already in the tree's internal frame."""
+    P = check_int(patch_size, "patch_size")
     if P > tree.n:
         if not allow_smaller:
             raise ValueError(
                 f"patch_size: {P} exceeds the number of points ({tree.n}); "
                 "pass allow_smaller=True to use P = N")
         P = tree.n
-    workers = check_workers(workers)
-    idx, local, rot, rad = _core.extract_patches(tree._tree, c, P, workers)
+    idx, local, rot, rad = _core.extract_patches(tree._tree, centers_internal, P, resolve_workers(workers))
+    if tree.frame.scale != 1.0:
+        rad = (rad.astype(np.float64) * tree.frame.scale).astype(np.float32)
     return Patches(idx, local, rot, rad)
 
 
@@ -119,8 +125,7 @@ def extract_at(points, center_indices, patch_size: int = 700, *, tree: Optional[
     if ci.size and (ci.min() < 0 or ci.max() >= tree.n):
         raise ValueError(f"center_indices: values must be in [0, {tree.n}), got "
                          f"[{ci.min()}, {ci.max()}]")
-    return extract(None, tree.data[ci], patch_size, tree=tree, workers=workers,
-                   allow_smaller=allow_smaller)
+    return _extract(tree, np.ascontiguousarray(tree.internal[ci]), patch_size, workers, allow_smaller)
 
 
 def _is_torch(x) -> bool:
@@ -139,14 +144,13 @@ def graph(local, k: int = 16, *, workers: int = -1):
     if _is_torch(local):
         device = local.device
         local = local.detach().cpu().numpy()
-    x = as_points(local, "local", ndim=3, allow_empty=True)
-    k = check_count(k, "k")
+    x = as_array3(local, "local", ndim=3, allow_empty=True)
+    k = check_int(k, "k")
     if x.shape[1] == 0:
         raise ValueError(f"local: expected P >= 1 points per patch, got shape {x.shape}")
     if k > x.shape[1]:
         raise ValueError(f"k: expected k <= P ({x.shape[1]}), got {k}")
-    workers = check_workers(workers)
-    out = _core.patch_graph(x, k, workers)
+    out = _core.patch_graph(x, k, resolve_workers(workers))
     if device is not None:
         import torch
 

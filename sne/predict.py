@@ -41,43 +41,26 @@ import numpy as np
 import torch
 
 from . import _core
-from .knn import coerce_cloud
+from ._validate import Frame, as_cloud, check_int
 
 MODES = ("cover", "per-point")
 MIN_POINTS = 3
+# Below this the cover degenerates into ~one patch per point (0.0001 took 76 s for 2k points).
+MIN_COVER_FRACTION = 0.05
 RELAX_ITERATIONS = 3  # Lloyd steps of the cover (select_centers)
 COVER_BLOCK = 256  # cover candidates whose patches are extracted at once
 
-__all__ = ["predict_normals", "select_centers", "merge_normals", "check_points", "MODES", "MIN_POINTS"]
+__all__ = ["predict_normals", "select_centers", "merge_normals", "MODES", "MIN_POINTS", "MIN_COVER_FRACTION"]
+
+_IDENTITY = Frame(np.zeros(3), 1.0)  # the frame of points already behind the boundary
 
 
 # ----------------------------------------------------------------------------- validation
 
 
-def check_points(points, drop_invalid: bool = False, name: str = "points"):
-    """Validate a cloud at the boundary; shared by `sne.api.estimate_normals` and the CLI.
-
-    points: `(N, 3)` array-like of any real dtype (converted once to float32 C-contiguous).
-    Rows with NaN or inf raise ValueError (giving their count) unless `drop_invalid`,
-    in which case they are set aside.
-    Returns `(valid_points (M, 3) float32, valid_mask (N,) bool or None when all rows are valid)`.
-    """
-    arr = coerce_cloud(points, name)
-    arr = np.ascontiguousarray(arr, dtype=np.float32)
-    finite = np.isfinite(arr).all(axis=1)
-    n_bad = int(arr.shape[0] - np.count_nonzero(finite))
-    mask = None
-    if n_bad:
-        if not drop_invalid:
-            raise ValueError(
-                f"{name} has {n_bad} row(s) with NaN or inf coordinates (first at row {int(np.argmin(finite))}); "
-                "remove them or pass drop_invalid=True (CLI: --drop-invalid)"
-            )
-        mask = finite
-        arr = np.ascontiguousarray(arr[finite])
-    if arr.shape[0] < MIN_POINTS:
-        raise ValueError(f"{name} has {arr.shape[0]} valid point(s); at least {MIN_POINTS} are needed")
-    return arr, mask
+def _check_cover_fraction(cover_fraction) -> None:
+    if not (MIN_COVER_FRACTION <= float(cover_fraction) <= 1.0):
+        raise ValueError(f"cover_fraction must be in [{MIN_COVER_FRACTION}, 1], got {cover_fraction!r}")
 
 
 def _check_device(device) -> torch.device:
@@ -96,14 +79,6 @@ def _check_device(device) -> torch.device:
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise ValueError(f"device={device!r}: only {torch.cuda.device_count()} CUDA device(s) present")
     return dev
-
-
-def _positive_int(value, name: str, allow_none: bool = True):
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
 
 
 # ----------------------------------------------------------------------------- duplicates
@@ -183,7 +158,7 @@ def _lloyd(points, cand, centres, tree, cand_tree, iterations, workers) -> np.nd
     ps = np.ascontiguousarray(points[cand])
     pc = ps.astype(np.float64)
     for _ in range(iterations):
-        _, a = KDTree(points[centres]).query(ps, k=1, workers=workers)
+        _, a = KDTree._from_internal(points[centres], _IDENTITY).query(ps, k=1, workers=workers)
         a = np.asarray(a, dtype=np.int64).reshape(-1)
         m = centres.size
         cnt = np.bincount(a, minlength=m)
@@ -245,15 +220,16 @@ def _cover(points, patch_size, cover_fraction, *, tree=None, candidates=None, se
     from . import patches as _patches
     from .knn import KDTree
 
-    points = coerce_cloud(points, "points")
-    n = points.shape[0]
-    P = _positive_int(patch_size, "patch_size", allow_none=False)
-    P = min(P, n)
-    if not (0.0 < float(cover_fraction) <= 1.0):
-        raise ValueError(f"cover_fraction must be in (0, 1], got {cover_fraction!r}")
     if tree is None:
-        tree = KDTree(points)
-    elif tree.n != n:
+        points = as_cloud(points, "points").points
+        tree = KDTree._from_internal(points, _IDENTITY)
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points: expected shape (N, 3), got {points.shape}")
+    n = points.shape[0]
+    P = min(check_int(patch_size, "patch_size"), n)
+    _check_cover_fraction(cover_fraction)
+    if tree.n != n:
         raise ValueError(f"tree holds {tree.n} points but points has {n}")
     if candidates is None:
         cand = np.arange(n, dtype=np.int64)
@@ -271,7 +247,7 @@ def _cover(points, patch_size, cover_fraction, *, tree=None, candidates=None, se
 
     seeds = np.asarray(_greedy_fill(tree, order, covered.copy(), P, min(1.0, 1.3 * reach2), workers, block_size),
                        dtype=np.int64)
-    cand_tree = None if candidates is None else KDTree(points[cand])
+    cand_tree = None if candidates is None else KDTree._from_internal(points[cand], _IDENTITY)
     centres = _lloyd(points, cand, seeds, tree, cand_tree, relax_iterations, workers)
     for c0 in range(0, centres.size, 4096):
         pt = _patches.extract_at(None, centres[c0 : c0 + 4096], P, tree=tree, workers=workers, allow_smaller=True)
@@ -433,11 +409,10 @@ def predict_normals(
     t0 = time.perf_counter()
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    batch_size = _positive_int(batch_size, "batch_size", allow_none=False)
-    chunk_size = _positive_int(chunk_size, "chunk_size")
-    threads = _positive_int(threads, "threads")
-    if not (0.0 < float(cover_fraction) <= 1.0):
-        raise ValueError(f"cover_fraction must be in (0, 1], got {cover_fraction!r}")
+    batch_size = check_int(batch_size, "batch_size")
+    chunk_size = check_int(chunk_size, "chunk_size", allow_none=True)
+    threads = check_int(threads, "threads", allow_none=True)
+    _check_cover_fraction(cover_fraction)
     if not (float(merge_sigma) > 0.0 and math.isfinite(float(merge_sigma))):
         raise ValueError(f"merge_sigma must be a positive number, got {merge_sigma!r}")
     if outlier_ratio is not None and not (float(outlier_ratio) > 0.0 and math.isfinite(float(outlier_ratio))):
@@ -446,8 +421,9 @@ def predict_normals(
         raise TypeError("progress must be a callable progress(done, total)")
     dev = _check_device(device)
 
-    pts_all, valid = check_points(points, drop_invalid=drop_invalid)
-    n_total = valid.shape[0] if valid is not None else pts_all.shape[0]
+    cloud = as_cloud(points, "points", allow_invalid=drop_invalid, min_points=MIN_POINTS)
+    pts_all, valid = cloud.points, cloud.valid
+    n_total = cloud.n_input
     n = pts_all.shape[0]
 
     # Query indices refer to the caller's rows; map them onto the valid subset.
@@ -499,7 +475,7 @@ def predict_normals(
             torch.set_num_threads(threads)
         model.eval()
         model.to(dev)
-        tree = KDTree(pts_all)
+        tree = KDTree._from_internal(pts_all, _IDENTITY)
         t_cover = time.perf_counter()
         r_min = None
         if mode == "cover":

@@ -101,8 +101,9 @@ def test_dtype_and_layout_conversion():
     assert not X64.flags.c_contiguous
     Q = np.asfortranarray(rng.random((40, 3)))
     tree = KDTree(X64)
-    assert tree.data.dtype == np.float32 and tree.data.shape == (500, 3)
-    np.testing.assert_array_equal(tree.data, X64.astype(np.float32))
+    # data: the caller's coordinates (float64), at float32 resolution of the extent
+    assert tree.data.dtype == np.float64 and tree.data.shape == (500, 3)
+    np.testing.assert_allclose(tree.data, X64, atol=1e-7)
     d, i = tree.query(Q, 10)
     check_against_brute(X64, Q, 10, d, i)
     # integer and list input
@@ -180,7 +181,6 @@ def test_query_radius_zero_radius_finds_duplicates():
         (np.zeros((2, 5, 3)), ValueError),
         (np.array([[0, 0, np.nan]]), ValueError),
         (np.array([[0, 0, np.inf]]), ValueError),
-        (np.array([[0, 0, 1e300]]), ValueError),
         (np.array([["a", "b", "c"]]), TypeError),
         (np.zeros((4, 3), complex), TypeError),
     ],

@@ -9,7 +9,8 @@ from torch import nn
 from sne import KDTree, estimate_normals
 from sne import patches as sp
 from sne.model import ModelConfig, SNETransformer
-from sne.predict import _dedupe, check_points, merge_normals, predict_normals, select_centers
+from sne._validate import as_cloud
+from sne.predict import _dedupe, merge_normals, predict_normals, select_centers
 from sne.shapes import sample_analytic
 
 
@@ -427,9 +428,10 @@ def test_api_classical_nan_handling():
     assert unit_rows(np.delete(out, 7, axis=0))
 
 
-def test_check_points_conversion():
+def test_boundary_conversion():
     a = np.arange(30, dtype=np.int32).reshape(10, 3)[::1]
-    pts, mask = check_points(a)
-    assert pts.dtype == np.float32 and pts.flags.c_contiguous and mask is None
+    cloud = as_cloud(a)
+    assert cloud.points.dtype == np.float32 and cloud.points.flags.c_contiguous and cloud.valid is None
+    np.testing.assert_allclose(cloud.frame.to_user(cloud.points), a, atol=1e-5)
     with pytest.raises(TypeError):
-        check_points(np.array([["a", "b", "c"]] * 3))
+        as_cloud(np.array([["a", "b", "c"]] * 3))
