@@ -30,9 +30,10 @@ def test_pcpnet_text_round_trip(tmp_path, cloud):
     np.testing.assert_allclose(sio.read_normals(tmp_path / "a.normals"), nrm, atol=1e-6)
     np.testing.assert_array_equal(sio.read_pidx(tmp_path / "a.pidx"), np.arange(0, 257, 7))
     np.testing.assert_allclose(sio.read_curv(tmp_path / "a.curv"), pts[:, :2], atol=1e-5)
-    # read_cloud on a 3-column .xyz picks up the sibling .normals.
+    # read_cloud never reads the sibling .normals (issue 9: a stale one blocked every read); sne eval
+    # reads ground truth on purpose with read_normals.
     c = sio.read_cloud(tmp_path / "a.xyz")
-    np.testing.assert_allclose(c.normals, nrm, atol=1e-6)
+    assert c.normals is None and not c.properties
 
 
 def test_text_reader_comments_blank_lines_extra_columns(tmp_path):
@@ -50,8 +51,15 @@ def test_cloud_round_trip(tmp_path, cloud, ext):
     c = sio.read_cloud(f)
     assert c.points.dtype == np.float64 and c.points.shape == pts.shape
     np.testing.assert_allclose(c.points, pts, rtol=1e-15 if ext != ".xyz" else 1e-14)
+    if ext == ".xyz":
+        # .xyz columns past x y z are never interpreted: properties, then nx ny nz, all as columns.
+        cols = [c.properties[f"col{i}"] for i in range(3, 3 + len(props) + 3)]
+        for k, v in zip(props.values(), cols[: len(props)]):
+            np.testing.assert_allclose(v, k, rtol=1e-7)
+        np.testing.assert_allclose(np.stack(cols[len(props):], axis=1), nrm, atol=1e-6)
+        return
     np.testing.assert_allclose(c.normals, nrm, atol=1e-6)
-    if ext in (".ply", ".pcd"):
+    if ext in (".ply", ".pcd", ".npy"):
         assert list(c.properties) == list(props)
         for k, v in props.items():
             assert c.properties[k].dtype == v.dtype
@@ -154,14 +162,14 @@ def test_normals_output_and_unknown_extension(tmp_path, cloud):
     "name,content,match",
     [
         ("t.xyz", "1 2 3\n4 5 6\n7 8\n", r"line 3 has 2 columns, expected 3"),
-        ("w.xyz", "1 2\n3 4\n", r"line 1 has 2 columns"),
+        ("w.xyz", "1 2\n3 4\n", r"2 columns, expected at least 3"),
         ("n.xyz", "1 2 3\n4 nan 6\n", r"line 2: NaN or inf"),
         ("x.xyz", "1 2 3\n4 x 6\n", r"line 2: not a number 'x'"),
         ("e.xyz", "", "empty"),
         ("e2.xyz", "\n# only a comment\n\n", "empty"),
         ("e.normals", "   \n", "empty"),
         ("n.pcd", "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n1 2 3\n",
-         "POINTS 2, found 1"),
+         "POINTS 2 with 3 values each, but only 6 bytes"),
         ("b.pcd", "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA binary\n123",
          "truncated binary PCD"),
         ("c.pcd", "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nPOINTS 1\nDATA binary_compressed\n",
@@ -170,7 +178,7 @@ def test_normals_output_and_unknown_extension(tmp_path, cloud):
         ("nan.pcd", "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\n1 2 3\nnan nan nan\n",
          "point 1 has NaN"),
         ("a.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n",
-         "3 vertices, found 2"),
+         "3 vertex, which need at least 17 bytes, but only 12"),
         ("z.npy", b"\x93NUMPY garbage", "not a readable .npy"),
     ],
 )
@@ -178,9 +186,9 @@ def test_bad_files(tmp_path, name, content, match):
     f = tmp_path / name
     f.write_bytes(content if isinstance(content, bytes) else content.encode())
     reader = sio.read_normals if name.endswith(".normals") else sio.read_cloud
-    with pytest.raises(ValueError, match=match) as ei:
+    with pytest.raises(sio.CloudFileError, match=match) as ei:
         reader(f)
-    assert str(f) in str(ei.value)
+    assert str(f) in str(ei.value) and "\n" not in str(ei.value)
 
 
 def test_truncated_binary_ply(tmp_path, cloud):

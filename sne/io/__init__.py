@@ -16,12 +16,24 @@ High level, used by the CLI:
 * ``write_cloud(path, points, normals=None, properties=None, like=None)``
   picks the format from the extension (see ``WRITE_FORMATS``).
 
-Errors name the file, the line or field, and the problem.
+Every reader failure is a `CloudFileError` (a ValueError) whose one-line
+message names the file and the problem (the line or field where it helps);
+missing files, directories and permission problems stay FileNotFoundError,
+IsADirectoryError and PermissionError, also naming the file. Header counts are
+checked against the file size before anything is allocated.
 """
 from __future__ import annotations
 
 from .._atomic import atomic_write
-from ._common import ALLOW_INVALID, NORMAL_NAMES, Cloud, check_write_inputs, ext_of
+from ._common import (
+    ALLOW_INVALID,
+    NORMAL_NAMES,
+    Cloud,
+    CloudFileError,
+    check_write_inputs,
+    ext_of,
+    reader_errors,
+)
 from .las import read_cloud_las, write_cloud_las
 from .npy import read_cloud_npy, write_cloud_npy
 from .pcd import read_cloud_pcd, write_cloud_pcd
@@ -44,7 +56,7 @@ READ_FORMATS = (".xyz", ".npy", ".ply", ".pcd", ".las", ".laz")
 WRITE_FORMATS = (".xyz", ".normals", ".npy", ".ply", ".pcd", ".las", ".laz")
 
 __all__ = [
-    "NORMAL_NAMES", "READ_FORMATS", "WRITE_FORMATS", "Cloud", "atomic_write", "read_cloud", "read_curv",
+    "NORMAL_NAMES", "READ_FORMATS", "WRITE_FORMATS", "Cloud", "CloudFileError", "atomic_write", "read_cloud", "read_curv",
     "read_normals", "read_pidx", "read_xyz", "write_cloud", "write_curv", "write_normals", "write_pidx", "write_xyz",
 ]
 
@@ -57,15 +69,16 @@ _WRITERS = {".xyz": write_cloud_xyz, ".normals": write_cloud_normals, ".npy": wr
 def read_cloud(path, allow_invalid: bool = False) -> Cloud:
     """Read a point cloud; the format comes from the extension (`READ_FORMATS`).
 
-    Points with NaN/inf coordinates raise ValueError (naming the first and the
-    count) unless `allow_invalid=True`, which keeps them so the caller can drop
-    them (as `sne estimate --drop-invalid` does).
+    Points with NaN/inf coordinates raise CloudFileError (naming the first and
+    the count) unless `allow_invalid=True`, which keeps them so the caller can
+    drop them. Only coordinates must be finite: NaN normals are kept.
 
-    `.xyz`: 3 columns, or 6 (x y z nx ny nz); other extra columns become
-    properties. A PCPNet sibling `<stem>.normals` is loaded when the `.xyz` has
-    no normals columns. `.npy`: `(N, 3)` or `(N, 6)`, or a structured array with
-    x, y, z (and nx, ny, nz) fields. PLY / PCD / LAS: the vertex fields; normals
-    from nx ny nz (PCD also normal_x normal_y normal_z).
+    `.xyz`: columns 0-2 are x y z; every further column is kept, never
+    interpreted, as property ``col3``, ``col4``, ... (a sibling `.normals` is
+    not read: use `read_normals`). `.npy`: `(N, 3)` or `(N, 6)` (x y z nx ny nz),
+    or a structured array with x, y, z (and nx, ny, nz) fields. PLY / PCD / LAS:
+    the vertex fields, PLY list properties included; normals from nx ny nz (PCD
+    also normal_x normal_y normal_z).
     """
     token = ALLOW_INVALID.set(bool(allow_invalid))
     try:
@@ -79,7 +92,8 @@ def read_cloud(path, allow_invalid: bool = False) -> Cloud:
             raise ValueError(
                 f"{path}: unsupported point cloud extension {ext or '(none)'!r}; supported: {', '.join(READ_FORMATS)}"
             )
-        return reader(path)
+        with reader_errors(path, ext):
+            return reader(path)
     finally:
         ALLOW_INVALID.reset(token)
 
@@ -88,15 +102,17 @@ def write_cloud(path, points, normals=None, properties=None, like: Cloud | None 
     """Write a point cloud; the format comes from the extension (`WRITE_FORMATS`).
 
     points `(N, 3)`, normals `(N, 3)` or None, properties {name: `(N,)` or
-    `(N, C)`} (PLY, PCD, LAS; ignored by the text and `.npy` formats). With
+    `(N, C)`, or `(N,)` object arrays of 1-D arrays for ragged PLY lists}. With
     `like` (a `Cloud` from `read_cloud`), its properties are kept when
     `properties` is None, and its format details (PLY/PCD text or binary,
     coordinate dtype, other PLY elements when N is unchanged, LAS header) are
-    reused. `.xyz`: `x y z` or `x y z nx ny nz`; `.normals`: PCPNet's 3-column
-    normals (normals required); `.npy`: `(N, 3)` or `(N, 6)`; `.ply`: every
-    property plus nx ny nz (added or overwritten); `.pcd`: fields x y z
+    reused. `.xyz`: x y z, every property's columns in order, then nx ny nz;
+    `.normals`: PCPNet's 3-column normals (normals required); `.npy`: `(N, 3)`
+    or `(N, 6)`, or a structured array when there are properties; `.ply`: every
+    property (`(N, C)` as list properties) plus nx ny nz (added or overwritten;
+    float16 becomes float, PLY has no half type); `.pcd`: fields x y z
     [normal_x normal_y normal_z] + properties; `.las/.laz`: normals as extra
-    dimensions nx ny nz.
+    dimensions nx ny nz, header and VLRs kept from `like` (see `sne.io.las`).
     """
     ext = ext_of(path)
     writer = _WRITERS.get(ext)

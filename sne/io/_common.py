@@ -15,6 +15,11 @@ from pathlib import Path
 import numpy as np
 
 NORMAL_NAMES = ("nx", "ny", "nz")
+
+
+class CloudFileError(ValueError):
+    """A point cloud or PCPNet file that cannot be read: one line naming the file and the problem."""
+
 PCD_NORMAL_NAMES = ("normal_x", "normal_y", "normal_z")
 
 
@@ -62,13 +67,36 @@ def open_check(path, what: str):
     if path.is_dir():
         raise IsADirectoryError(f"{path}: is a directory, expected a {what} file")
     try:
-        fh = open(path, "rb")
+        fh = open(path, "rb")  # noqa: SIM115 -- closed by the with below
     except PermissionError as exc:
         raise PermissionError(f"{path}: cannot read the {what} file: permission denied") from exc
     except OSError as exc:
         raise OSError(f"{path}: cannot read the {what} file: {exc.strerror or exc}") from exc
     with fh:
         yield fh
+
+
+_PASS = (OSError, ImportError, KeyboardInterrupt, CloudFileError)
+
+
+@contextlib.contextmanager
+def reader_errors(path, what: str):
+    """Any other failure inside a reader becomes one CloudFileError naming the file.
+
+    The readers check what they know how to describe; this is the net under them,
+    so that no TokenError, OverflowError, MemoryError or third-party exception
+    reaches the user as a traceback. File access errors (missing, directory,
+    permission) and a missing optional package pass through unchanged.
+    """
+    try:
+        yield
+    except _PASS:
+        raise
+    except MemoryError:
+        raise CloudFileError(f"{path}: not enough memory to read this {what} file") from None
+    except Exception as exc:  # noqa: BLE001 -- the net: every reader failure is one error type
+        msg = str(exc).split("\n")[0][:200]
+        raise CloudFileError(f"{path}: cannot read the {what} file ({type(exc).__name__}: {msg})") from None
 
 
 # Set by read_cloud(allow_invalid=True) for the duration of one read (per thread/context).
@@ -78,21 +106,18 @@ ALLOW_INVALID = contextvars.ContextVar("sne_io_allow_invalid", default=False)
 def finish(path, points, normals, properties, meta) -> Cloud:
     points = np.asarray(points)
     if points.shape[0] == 0:
-        raise ValueError(f"{path}: empty point cloud (0 points)")
+        raise CloudFileError(f"{path}: empty point cloud (0 points)")
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any() and not ALLOW_INVALID.get():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(
+        raise CloudFileError(
             f"{path}: point {i} has NaN or inf coordinates ({int(bad.sum())} such points); "
             "remove invalid points first"
         )
     meta.setdefault("point_dtype", points.dtype)
     if normals is not None:
+        # Only coordinates must be finite: a file's NaN normals are kept as they are.
         normals = np.ascontiguousarray(normals, dtype=np.float32)
-        badn = ~np.isfinite(normals).all(axis=1)
-        if badn.any():
-            i = int(np.flatnonzero(badn)[0])
-            raise ValueError(f"{path}: normal of point {i} is NaN or inf ({int(badn.sum())} such points)")
     return Cloud(np.ascontiguousarray(points, dtype=np.float64), normals, properties, meta, Path(path))
 
 
@@ -100,9 +125,14 @@ def from_structured(path, data: np.ndarray, meta: dict, normal_names) -> Cloud:
     names = list(data.dtype.names)
     for f in ("x", "y", "z"):
         if f not in names:
-            raise ValueError(f"{path}: no {f!r} field among the per-point fields {names}")
+            raise CloudFileError(f"{path}: no {f!r} field among the per-point fields {names}")
+    for f in names:
+        base = data.dtype[f].base
+        if base.kind not in "biuf" or base.names or (f in ("x", "y", "z") and data.dtype[f].shape):
+            raise CloudFileError(f"{path}: field {f!r} has dtype {data.dtype[f]}; expected real numbers "
+                                 "(x, y, z one per point)")
     normals = None
-    found = [nn for nn in (normal_names, NORMAL_NAMES) if all(f in names for f in nn)]
+    found = [nn for nn in (normal_names, NORMAL_NAMES) if all(f in names and not data.dtype[f].shape for f in nn)]
     used = {"x", "y", "z"}
     if found:
         nn = found[0]
@@ -138,6 +168,9 @@ def check_write_inputs(path, points, normals, properties):
     props = {}
     for name, v in (properties or {}).items():
         v = np.asarray(v)
+        if v.dtype == object and v.ndim == 1 and v.shape[0] == n:
+            props[str(name)] = v  # a PLY list property with rows of different lengths
+            continue
         if v.ndim not in (1, 2) or v.shape[0] != n:
             raise ValueError(f"{path}: property {name!r} must have {n} rows (shape ({n},) or ({n}, C)), got {v.shape}")
         if not (np.issubdtype(v.dtype, np.number) or v.dtype == np.bool_):
@@ -153,12 +186,16 @@ def point_dtype(points, meta) -> np.dtype:
     return np.dtype(np.float32) if points.dtype == np.float32 else np.dtype(np.float64)
 
 
-def structured(points, normals, props, pdt, normal_names, little=True) -> np.ndarray:
+def structured(path, points, normals, props, pdt, normal_names, little=True) -> np.ndarray:
+    """x y z, properties, normals as one structured array (PCD and .npy output)."""
     bo = "<" if little else ">"
     fields = [(f, bo + pdt.str[1:]) for f in ("x", "y", "z")]
     skip = {"x", "y", "z", *NORMAL_NAMES, *PCD_NORMAL_NAMES} if normals is not None else {"x", "y", "z"}
     extra = [(k, v) for k, v in props.items() if k not in skip]
     for k, v in extra:
+        if v.dtype == object:
+            raise ValueError(f"{path}: property {k!r} has rows of different lengths (a PLY list property); "
+                             "only .ply can hold it")
         dt = np.dtype(np.uint8) if v.dtype == np.bool_ else v.dtype
         fields.append((k, bo + dt.str[1:], v.shape[1:]) if v.ndim == 2 else (k, bo + dt.str[1:]))
     if normals is not None:

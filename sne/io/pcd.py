@@ -13,10 +13,12 @@ from .._atomic import atomic_write
 from ._common import (
     PCD_NORMAL_NAMES,
     Cloud,
+    CloudFileError,
     float_fmt,
     from_structured,
     point_dtype,
     read_bytes,
+    reader_errors,
     structured,
 )
 from .text import format_rows, parse_table
@@ -28,13 +30,15 @@ _PCD_TYPES = {
 }
 
 
-def read_cloud_pcd(path) -> Cloud:
-    raw = read_bytes(path, ".pcd")
-    if not raw.strip():
-        raise ValueError(f"{path}: empty .pcd file")
+def _int(path, key, v: str, lo: int = 0) -> int:
+    if not v.lstrip("-").isdigit() or int(v) < lo:
+        raise CloudFileError(f"{path}: PCD header: {key} must be an integer >= {lo}, got {v[:30]!r}")
+    return int(v)
+
+
+def _parse_header(path, raw: bytes):
     header: dict[str, list[str]] = {}
     pos, lineno = 0, 0
-    data_kind = None
     while pos < len(raw):
         end = raw.find(b"\n", pos)
         end = len(raw) if end < 0 else end
@@ -44,34 +48,49 @@ def read_cloud_pcd(path) -> Cloud:
         if not line or line.startswith("#"):
             continue
         key, *vals = line.split()
-        header[key.upper()] = vals
-        if key.upper() == "DATA":
-            data_kind = vals[0].lower() if vals else ""
-            break
-    if data_kind is None:
-        raise ValueError(f"{path}: PCD header has no DATA line (truncated or not a PCD file)")
+        key = key.upper()
+        if key in header:
+            raise CloudFileError(f"{path}: PCD header line {lineno}: {key} appears twice")
+        header[key] = vals
+        if key == "DATA":
+            return header, pos, lineno
+    raise CloudFileError(f"{path}: PCD header has no DATA line (truncated or not a PCD file)")
+
+
+def read_cloud_pcd(path) -> Cloud:
+    raw = read_bytes(path, ".pcd")
+    with reader_errors(path, ".pcd"):
+        return _read_pcd(path, raw)
+
+
+def _read_pcd(path, raw: bytes) -> Cloud:
+    if not raw.strip():
+        raise CloudFileError(f"{path}: empty .pcd file")
+    header, pos, lineno = _parse_header(path, raw)
+    data_kind = header["DATA"][0].lower() if header["DATA"] else ""
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in header:
-            raise ValueError(f"{path}: PCD header has no {key} line")
+            raise CloudFileError(f"{path}: PCD header has no {key} line")
     fields = header["FIELDS"]
     nf = len(fields)
     count = header.get("COUNT", ["1"] * nf)
-    if not (len(header["SIZE"]) == len(header["TYPE"]) == len(count) == nf):
-        raise ValueError(f"{path}: PCD header: FIELDS, SIZE, TYPE and COUNT have different lengths")
-    try:
-        if "POINTS" in header:
-            npts = int(header["POINTS"][0])
-        else:
-            npts = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
-        sizes = [int(s) for s in header["SIZE"]]
-        counts = [int(c) for c in count]
-    except (ValueError, IndexError, KeyError):
-        raise ValueError(f"{path}: PCD header: bad POINTS/WIDTH/SIZE/COUNT values") from None
+    if not nf or not (len(header["SIZE"]) == len(header["TYPE"]) == len(count) == nf):
+        raise CloudFileError(f"{path}: PCD header: FIELDS, SIZE, TYPE and COUNT have different lengths")
+    sizes = [_int(path, "SIZE", v, 1) for v in header["SIZE"]]
+    counts = [_int(path, "COUNT", v, 1) for v in count]
+    width = _int(path, "WIDTH", header["WIDTH"][0]) if header.get("WIDTH") else None
+    height = _int(path, "HEIGHT", header["HEIGHT"][0]) if header.get("HEIGHT") else 1
+    points = _int(path, "POINTS", header["POINTS"][0]) if header.get("POINTS") else None
+    if points is None and width is None:
+        raise CloudFileError(f"{path}: PCD header has neither POINTS nor WIDTH")
+    if points is not None and width is not None and points != width * height:
+        raise CloudFileError(f"{path}: PCD header: POINTS {points} is not WIDTH {width} x HEIGHT {height}")
+    npts = points if points is not None else width * height
     dts = []
-    for f, t, s, c in zip(fields, header["TYPE"], sizes, counts):
-        code = _PCD_TYPES.get((t.upper(), s))
+    for f, t, sz, c in zip(fields, header["TYPE"], sizes, counts):
+        code = _PCD_TYPES.get((t.upper(), sz))
         if code is None:
-            raise ValueError(f"{path}: PCD field {f!r}: unsupported TYPE {t} SIZE {s}")
+            raise CloudFileError(f"{path}: PCD field {f!r}: unsupported TYPE {t[:10]} SIZE {sz}")
         dts.append((f, "<" + code, (c,)) if c != 1 else (f, "<" + code))
     # Padding fields are all called "_": make names unique for NumPy.
     seen: dict[str, int] = {}
@@ -85,38 +104,46 @@ def read_cloud_pcd(path) -> Cloud:
             seen[name] = 0
         uniq.append((name,) + d[1:])
     dtype = np.dtype(uniq)
+    have = len(raw) - pos
     meta = {"format": ".pcd", "data": data_kind, "viewpoint": header.get("VIEWPOINT")}
     if data_kind == "ascii":
-        body = raw[pos:]
         ncols = sum(counts)
-        table = parse_table(path, body, ".pcd", first_line=lineno + 1, ncols=ncols)
+        if npts * ncols * 2 - 1 > have:  # a value takes at least one character and a separator
+            raise CloudFileError(f"{path}: PCD header says POINTS {npts} with {ncols} values each, but only "
+                                 f"{have} bytes follow the header (truncated or wrong count?)")
+        if npts == 0:
+            raise CloudFileError(f"{path}: empty point cloud (PCD POINTS is 0)")
+        table = parse_table(path, raw[pos:], ".pcd", first_line=lineno + 1, ncols=ncols)
         if table.shape[0] != npts:
-            raise ValueError(f"{path}: PCD header says POINTS {npts}, found {table.shape[0]} data rows (truncated?)")
+            raise CloudFileError(f"{path}: PCD header says POINTS {npts}, found {table.shape[0]} data rows")
         data = np.empty(npts, dtype=dtype)
         col = 0
-        for (name, *_), c in zip(uniq, counts):
-            data[name] = table[:, col] if c == 1 else table[:, col : col + c]
+        for (name, code, *_), c in zip(uniq, counts):
+            v = table[:, col] if c == 1 else table[:, col : col + c]
+            if code[1] in "iu":
+                info = np.iinfo(code)
+                if not (np.all(v == np.round(v)) and np.all(v >= info.min) and np.all(v <= info.max)):
+                    raise CloudFileError(f"{path}: PCD field {name!r} ({code[1:]}): a value is not an integer "
+                                         "in its type's range")
+            data[name] = v
             col += c
     elif data_kind == "binary":
         need = npts * dtype.itemsize
-        have = len(raw) - pos
-        if have < need:
-            raise ValueError(
-                f"{path}: truncated binary PCD: {npts} points need {need} bytes of data, found {have}"
-            )
+        if have != need:
+            what = "truncated binary PCD" if have < need else "binary PCD with data beyond its POINTS"
+            raise CloudFileError(f"{path}: {what}: {npts} points need {need} bytes of data, found {have}")
         data = np.frombuffer(raw, dtype=dtype, count=npts, offset=pos)
     elif data_kind == "binary_compressed":
-        raise ValueError(f"{path}: PCD 'DATA binary_compressed' is not supported; re-save as binary or ascii")
+        raise CloudFileError(f"{path}: PCD 'DATA binary_compressed' is not supported; re-save as binary or ascii")
     else:
-        raise ValueError(f"{path}: PCD DATA {data_kind!r} is not one of ascii, binary, binary_compressed")
+        raise CloudFileError(f"{path}: PCD DATA {data_kind[:20]!r} is not one of ascii, binary, binary_compressed")
     keep = [n for n in data.dtype.names if not n.startswith("_")]
     data = rfn.repack_fields(data[keep]) if len(keep) != len(data.dtype.names) else data
     return from_structured(path, data, meta, PCD_NORMAL_NAMES)
 
 
-
 def write_cloud_pcd(path, points, normals, props, meta) -> None:
-    data = structured(points, normals, props, point_dtype(points, meta), PCD_NORMAL_NAMES)
+    data = structured(path, points, normals, props, point_dtype(points, meta), PCD_NORMAL_NAMES)
     names, sizes, types, counts = [], [], [], []
     for name in data.dtype.names:
         dt, shape = data.dtype[name].base, data.dtype[name].shape
