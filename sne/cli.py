@@ -53,7 +53,7 @@ def _raise_terminated(signum, frame):
 # --------------------------------------------------------------------------- output checks
 
 # atomic_write's temporary file: "<folder>/.<name>.<8 random chars>.tmp" (tempfile.mkstemp).
-_TMP_NAME = re.compile(r"(?<![^/\\'\"\s])\.([^/\\'\"\s]+?)\.[a-z0-9_]{8}\.tmp(?![^/\\'\"\s])")
+_TMP_NAME = re.compile(r"(?<![\w.-])\.([^/\\'\"\s]+?)\.[a-z0-9_]{8}\.tmp(?![\w.-])")
 
 
 def user_path(text: str) -> str:
@@ -122,16 +122,22 @@ def _mb(n: int) -> str:
     return f"{n / 1e6:,.1f} MB" if n >= 1e5 else f"{n:,} bytes"
 
 
-def check_package(module: str, purpose: str, install: str | None = None) -> None:
-    """CLIError up front, before any work, when an optional package is not installed."""
+def check_package(module: str | tuple[str, ...], purpose: str, install: str | None = None) -> None:
+    """CLIError up front, before any work, when an optional package is not installed.
+
+    `module` may be a tuple of alternatives (any one will do); `install` is what to
+    pip install (default: the first module)."""
     import importlib.util
 
-    try:
-        found = importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):
-        found = False
-    if not found:
-        raise CLIError(f"{purpose} needs the Python package {module!r}: pip install {install or module}")
+    names = (module,) if isinstance(module, str) else tuple(module)
+    for name in names:
+        try:
+            if importlib.util.find_spec(name) is not None:
+                return
+        except (ImportError, ValueError):
+            pass
+    either = " or ".join(repr(n) for n in names)
+    raise CLIError(f"{purpose} needs the Python package {either}: pip install {install or names[0]}")
 
 
 def cap_threads(value: int | None, option: str, command: str) -> int | None:

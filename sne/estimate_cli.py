@@ -16,24 +16,50 @@ from pathlib import Path
 import numpy as np
 
 EPILOG = """\
-output formats (by extension):
+input: x y z are read from the file; normals already in it (nx ny nz properties,
+a sibling .normals file) are neither read nor checked, and are replaced.
+  .xyz      columns 0-2 are x y z; any further columns are kept verbatim (never
+            taken as normals) and nx ny nz are appended
+
+output formats (by extension), one row per input point, in input order:
   .ply      input properties kept, nx ny nz added or overwritten
-  .xyz      6 columns: x y z nx ny nz
-  .normals  PCPNet: 3 columns nx ny nz (one row per input point)
+  .xyz      the input's columns, then nx ny nz
+  .normals  PCPNet: 3 columns nx ny nz
   .pcd      fields x y z normal_x normal_y normal_z (+ input properties)
   .npy      an (N, 6) array: x y z nx ny nz
-  .las .laz normals as extra dimensions nx ny nz (needs laspy)
+  .las .laz normals as extra dimensions nx ny nz (needs laspy; lazrs for .laz)
 
---drop-invalid leaves points with NaN/inf coordinates out of the output file
-and reports how many; without it such points are an error. The summary line
-(stderr) gives the point count, seconds and points per second.
+--drop-invalid: points with NaN/inf coordinates are left out of the estimate
+and reported; they stay in the output, in place, with NaN normals (so output
+rows still match input rows one to one). LAS cannot store NaN coordinates, so
+.las/.laz output refuses such a cloud. Without the flag such points are an error.
+
+The output folder is checked (exists, writable, room for the file) before any
+work; the file is written atomically, so a failure, Ctrl-C or SIGTERM leaves
+no partial file. The summary line (stderr) gives the point count, seconds and
+points per second. Exit codes: 0 done, 2 bad input, 130 Ctrl-C, 143 SIGTERM.
 
 examples:
   sne estimate scan.ply -o scan_normals.ply
   sne estimate scan.xyz -o scan.normals --method pca --k 20
-  sne estimate big.las -o big.ply --threads 2 --batch-size 32
+  sne estimate big.las -o big_normals.las --threads 2 --batch-size 32
   sne estimate cloud.ply -o cloud.ply --force      (overwrite the input in place)
 """
+
+
+def _cover_fraction(text: str) -> float:
+    """argparse type for --cover-fraction: a number in [MIN_COVER_FRACTION, 1]."""
+    from .predict import MIN_COVER_FRACTION
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not MIN_COVER_FRACTION <= value <= 1.0:
+        raise argparse.ArgumentTypeError(
+            f"must be in [{MIN_COVER_FRACTION}, 1], got {text} (smaller values put a patch at "
+            "almost every point and run far slower)")
+    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,17 +82,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("cover", "per-point"), default="cover",
                         help="sne: cover the cloud with patches and merge (default, fast) or "
                              "one patch per point (slow reference)")
-    parser.add_argument("--cover-fraction", type=float, default=None, metavar="F",
-                        help="sne cover: inner share of a patch that counts as covered, in (0, 1]; "
+    parser.add_argument("--cover-fraction", type=_cover_fraction, default=None, metavar="F",
+                        help="sne cover: inner share of a patch that counts as covered, in [0.05, 1]; "
                              "larger = fewer patches, faster, slightly less accurate "
                              "(default 0.35; 0.3 is ~0.06 deg better for ~15 %% more time)")
     parser.add_argument("--batch-size", type=int, default=16, metavar="B",
                         help="sne: patches per model call (default 16)")
     parser.add_argument("--threads", type=int, default=None, metavar="T",
-                        help="CPU threads (default: all cores)")
+                        help="CPU threads (default: all available CPUs; more than that is capped, "
+                             "with a warning)")
     parser.add_argument("--device", default="cpu", help="sne: cpu (default) or cuda[:i]")
     parser.add_argument("--drop-invalid", action="store_true",
-                        help="drop points with NaN/inf coordinates (reported) instead of failing")
+                        help="leave points with NaN/inf coordinates out of the estimate (reported) "
+                             "instead of failing; they keep their output row, with NaN normals")
     parser.add_argument("--force", action="store_true",
                         help="allow OUTPUT to be the INPUT file (overwritten in place)")
     parser.add_argument("-q", "--quiet", action="store_true",
@@ -80,7 +108,9 @@ def _error(msg: str):
 
 
 def _check_paths(inp: Path, out: Path, force: bool) -> None:
+    """Input exists, extensions known, output writable: all before any work."""
     from . import io as sio
+    from .cli import check_output_file
 
     if not inp.exists():
         raise _error(f"{inp}: no such file")
@@ -93,15 +123,40 @@ def _check_paths(inp: Path, out: Path, force: bool) -> None:
         known = sio.READ_FORMATS if what == "input" else sio.WRITE_FORMATS
         if ext not in known:
             raise _error(f"{p}: unknown {what} extension {ext or '(none)'!r}; expected one of {' '.join(sorted(known))}")
-    if out.is_dir():
-        raise _error(f"{out}: output path is a directory")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise _error(f"{out}: output folder {parent} does not exist")
     same = out.exists() and os.path.samefile(inp, out)
-    if same or inp.resolve() == out.resolve():
-        if not force:
-            raise _error(f"{out}: is the input file; pass --force to overwrite it in place")
+    if (same or inp.resolve() == out.resolve()) and not force:
+        raise _error(f"{out}: is the input file; pass --force to overwrite it in place")
+    check_output_file(out)
+
+
+def _check_packages(inp: Path, out: Path) -> None:
+    """Optional packages the formats need, checked before reading anything."""
+    from .cli import check_package
+
+    for p in (inp, out):
+        ext = p.suffix.lower()
+        if ext in (".las", ".laz"):
+            check_package("laspy", f"{p}: {ext} files", "laspy")
+        if ext == ".laz":
+            check_package(("lazrs", "laszip"), f"{p}: .laz (compressed LAS)", "lazrs")
+
+
+# Smallest bytes a format spends per point beyond its properties: a lower bound, so the
+# free-space check only refuses outputs that surely do not fit.
+_TEXT_ROW = {".xyz": 6 * 9, ".normals": 3 * 9}   # "%.6f" is at least 8 characters + separator
+_BINARY_ROW = 3 * 4 + 3 * 4                     # float32 coordinates and normals at least
+
+
+def _expected_output_bytes(out: Path, n: int, properties: dict) -> int:
+    ext = out.suffix.lower()
+    if ext in _TEXT_ROW:
+        ncols = sum(1 if np.ndim(v) == 1 else int(np.shape(v)[1]) for v in properties.values())
+        return n * (_TEXT_ROW[ext] + (2 * ncols if ext == ".xyz" else 0))
+    if ext == ".npy":
+        return n * 6 * 4
+    prop_bytes = sum(np.asarray(v).itemsize * (1 if np.ndim(v) == 1 else int(np.shape(v)[1]))
+                     for v in properties.values())
+    return n * (_BINARY_ROW + prop_bytes) // (4 if ext == ".laz" else 1)
 
 
 def _read(path: Path, drop_invalid: bool):
@@ -116,12 +171,7 @@ def _read(path: Path, drop_invalid: bool):
         raise
 
 
-def main(args: argparse.Namespace) -> int:
-    from . import io as sio
-    from .api import estimate_normals
-
-    inp, out = Path(args.input), Path(args.output)
-    _check_paths(inp, out, args.force)
+def _check_options(args: argparse.Namespace) -> None:
     if args.method != "sne":
         for flag, val, default in (("--weights", args.weights, None), ("--mode", args.mode, "cover"),
                                    ("--device", args.device, "cpu"), ("--cover-fraction", args.cover_fraction, None)):
@@ -131,36 +181,55 @@ def main(args: argparse.Namespace) -> int:
         raise _error("--k applies to --method pca/jet only (sne's patch size and graph k come from the model)")
     if args.k is not None and args.k < 1:
         raise _error(f"--k must be a positive integer, got {args.k}")
-    if args.cover_fraction is not None:
-        if not 0.0 < args.cover_fraction <= 1.0:
-            raise _error(f"--cover-fraction must be in (0, 1], got {args.cover_fraction}")
-        if args.mode != "cover":
-            raise _error("--cover-fraction applies to --mode cover only")
+    if args.cover_fraction is not None and args.mode != "cover":
+        raise _error("--cover-fraction applies to --mode cover only")
     if args.batch_size < 1:
         raise _error(f"--batch-size must be a positive integer, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
         raise _error(f"--threads must be a positive integer, got {args.threads}")
+
+
+def main(args: argparse.Namespace) -> int:
+    from . import io as sio
+    from .api import estimate_normals
+    from .cli import cap_threads, check_free_space, user_path
+
+    inp, out = Path(args.input), Path(args.output)
+    _check_options(args)
+    _check_paths(inp, out, args.force)
+    _check_packages(inp, out)
+    threads = cap_threads(args.threads, "--threads", "estimate")
+    model = None
+    if args.method == "sne" and args.weights is not None:
+        from .checkpoint import load_model
+
+        model, _ = load_model(args.weights)   # a bad weights file fails here, before the cloud is read
 
     cloud = _read(inp, args.drop_invalid)
     points = np.asarray(cloud.points)
     n_in = points.shape[0] if points.ndim == 2 else 0
     if n_in == 0:
         raise _error(f"{inp}: the cloud has no points")
+    valid = np.isfinite(points).all(axis=1)
+    n_dropped = int(n_in - np.count_nonzero(valid))
+    if n_dropped and out.suffix.lower() in (".las", ".laz"):
+        raise _error(f"{out}: LAS cannot store the {n_dropped} point(s) with NaN/inf coordinates that "
+                     "--drop-invalid keeps in place; write .ply, .pcd, .xyz, .npy or .normals instead")
+    check_free_space(out, _expected_output_bytes(out, n_in, cloud.properties))
 
     state: dict = {}
     t0 = time.perf_counter()
     options: dict = {}
-    if args.threads is not None:
-        options["threads"] = args.threads
+    if threads is not None:
+        options["threads"] = threads
     if args.method == "sne":
-        options.update(weights=args.weights, mode=args.mode, batch_size=args.batch_size,
-                       device=args.device, return_info=True)
+        options.update(mode=args.mode, batch_size=args.batch_size, device=args.device, return_info=True)
+        if model is not None:
+            options["model"] = model
         if args.cover_fraction is not None:
             options["cover_fraction"] = args.cover_fraction
         if not args.quiet:
             from tqdm import tqdm
-
-            state: dict = {}
 
             def progress(done, total):
                 bar = state.get("bar")
@@ -178,20 +247,23 @@ def main(args: argparse.Namespace) -> int:
     normals, info = result if isinstance(result, tuple) else (result, {})
     seconds = time.perf_counter() - t0
 
-    valid = np.isfinite(points).all(axis=1)
-    n_dropped = int(n_in - np.count_nonzero(valid))
-    properties = cloud.properties
+    # Every input row is written, in order; dropped points keep their coordinates and get NaN normals.
+    normals = np.asarray(normals, dtype=np.float32)
     if n_dropped:
-        points, normals = points[valid], normals[valid]
-        properties = {name: np.asarray(v)[valid] for name, v in cloud.properties.items()}
-    sio.write_cloud(out, points, np.asarray(normals, dtype=np.float32), properties=properties, like=cloud)
+        normals = normals.copy()
+        normals[~valid] = np.nan
+    try:
+        sio.write_cloud(out, points, normals, properties=cloud.properties, like=cloud)
+    except OSError as exc:
+        reason = user_path(exc.strerror or str(exc))
+        raise _error(f"{out}: cannot write the output ({reason[:1].lower()}{reason[1:]})") from None
 
     if not args.quiet:
         n = n_in - n_dropped
         extra = ""
         if info.get("n_patches") is not None:
             extra = f", {info['mode']} mode, {info['n_patches']} patches"
-        dropped = f", dropped {n_dropped} invalid point(s)" if n_dropped else ""
+        dropped = f", {n_dropped} invalid point(s) left out (NaN normals)" if n_dropped else ""
         print(
             f"sne estimate: {n} points in {seconds:.2f} s ({n / max(seconds, 1e-9):,.0f} points/s), "
             f"method {args.method}{extra}{dropped} -> {out}",

@@ -246,8 +246,15 @@ def plot_pgp(result: dict, path: Path, alphas=metrics.DEFAULT_ALPHAS) -> None:
 
 
 def main(args) -> int:
-    from .cli import CLIError
+    from .cli import CLIError, cap_threads, check_output_file, check_package
 
+    if args.plot is not None:
+        # Before the evaluation, not after it: a missing package or folder must not cost the run.
+        check_package("matplotlib", "--plot", "matplotlib")
+        check_output_file(args.plot, what="--plot")
+    if args.workers is not None and args.workers != -1 and args.workers < 1:
+        raise CLIError(f"--workers must be -1 (all available CPUs) or a positive integer, got {args.workers}")
+    args.workers = cap_threads(args.workers, "--workers", "eval")
     if args.k is not None and args.k < 1:
         raise CLIError(f"--k must be >= 1, got {args.k}")
     if args.pred is not None and (args.k is not None or args.weights is not None):

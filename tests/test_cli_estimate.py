@@ -79,9 +79,10 @@ def test_every_input_format_pca(tmp_path, pts, pca_ref, src, capsys):
     err = capsys.readouterr().err
     assert f"{N} points" in err and "points/s" in err
     table = np.loadtxt(out)
-    assert table.shape == (N, 6)
+    # x y z first and nx ny nz last; a PLY's own properties (intensity, label) in between.
+    assert table.shape == (N, 8 if src.startswith("ply") else 6)
     np.testing.assert_allclose(table[:, :3], pts, atol=1e-5)
-    assert np.all(same_lines(table[:, 3:], pca_ref) > 1 - 1e-4)
+    assert np.all(same_lines(table[:, -3:], pca_ref) > 1 - 1e-4)
 
 
 def test_ply_keeps_properties_and_overwrites_normals(tmp_path, pts, pca_ref):
@@ -223,8 +224,10 @@ def test_bad_inputs_clear_error_no_output(tmp_path, pts, case, needle, capsys):
         (["--method", "pca", "--k", "0"], "--k"),
         (["--batch-size", "0"], "--batch-size"),
         (["--threads", "0"], "--threads"),
-        (["--cover-fraction", "0"], "--cover-fraction must"),
-        (["--cover-fraction", "1.5"], "--cover-fraction must"),
+        (["--cover-fraction", "0"], "argument --cover-fraction: must be in [0.05, 1]"),
+        (["--cover-fraction", "0.0001"], "argument --cover-fraction: must be in [0.05, 1]"),
+        (["--cover-fraction", "1.5"], "argument --cover-fraction: must be in [0.05, 1]"),
+        (["--cover-fraction", "abc"], "argument --cover-fraction: expected a number"),
         (["--method", "pca", "--cover-fraction", "0.5"], "--cover-fraction applies"),
         (["--mode", "per-point", "--cover-fraction", "0.5"], "--cover-fraction applies"),
         (["--weights", "/nonexistent/w.pt"], "no such"),
@@ -234,9 +237,22 @@ def test_bad_options(tmp_path, pts, extra, needle, capsys):
     inp = tmp_path / "in.xyz"
     sio.write_cloud(inp, pts)
     out = tmp_path / "out.xyz"
-    assert run(inp, "-o", out, *extra) == 2
+    try:
+        rc = run(inp, "-o", out, *extra)
+    except SystemExit as exc:  # rejected by argparse itself, with its usage line
+        rc = exc.code
+    assert rc == 2
     assert needle in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_cover_fraction_floor_is_the_librarys():
+    from sne.estimate_cli import _cover_fraction
+    from sne.predict import MIN_COVER_FRACTION
+
+    assert _cover_fraction(str(MIN_COVER_FRACTION)) == MIN_COVER_FRACTION
+    with pytest.raises(Exception, match="must be in"):
+        _cover_fraction(str(MIN_COVER_FRACTION * 0.99))
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
@@ -262,25 +278,57 @@ def _write_with_invalid(path, bad):
 
 
 @pytest.mark.parametrize("ext", ["xyz", "npy", "ply"])
-def test_drop_invalid(tmp_path, pts, pca_ref, ext, capsys):
+@pytest.mark.parametrize("out_ext", ["xyz", "normals", "npy", "ply", "pcd"])
+def test_drop_invalid_keeps_rows_one_to_one(tmp_path, pts, ext, out_ext, capsys):
     inp = tmp_path / f"in.{ext}"
     bad = pts.copy()
     bad[[3, 30]] = np.nan
     bad[40, 1] = np.inf
     _write_with_invalid(inp, bad)
-    out = tmp_path / "out.xyz"
+    out = tmp_path / f"out.{out_ext}"
     assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 2
     assert "--drop-invalid" in capsys.readouterr().err and not out.exists()
     assert run(inp, "-o", out, "--method", "pca", "--k", 10, "--drop-invalid") == 0
-    assert "dropped 3 invalid" in capsys.readouterr().err
-    table = np.loadtxt(out)
+    assert "3 invalid point(s) left out" in capsys.readouterr().err
     keep = np.isfinite(bad).all(axis=1)
-    assert table.shape == (N - 3, 6)
-    np.testing.assert_allclose(table[:, :3], pts[keep], atol=1e-5)
+    if out_ext == "normals":
+        normals = np.loadtxt(out)
+    elif out_ext == "xyz":
+        table = np.loadtxt(out)
+        assert table.shape == (N, 6)
+        xyz, normals = table[:, :3], table[:, 3:]
+    elif out_ext == "npy":
+        table = np.load(out)
+        assert table.shape == (N, 6)
+        xyz, normals = table[:, :3], table[:, 3:]
+    else:
+        back = sio.read_cloud(out, allow_invalid=True)
+        xyz = back.points
+        normals = back.normals if back.normals is not None else np.stack(
+            [back.properties[f] for f in ("nx", "ny", "nz")], axis=1)
+    # One output row per input row, in order: the dropped ones with NaN normals.
+    assert normals.shape == (N, 3)
+    assert np.isnan(normals[~keep]).all()
+    if out_ext != "normals":
+        np.testing.assert_allclose(xyz[keep], pts[keep], atol=1e-5)
+        assert not np.isfinite(xyz[~keep]).all(axis=1).any()
     from sne.api import estimate_normals
 
     ref = estimate_normals(pts[keep], method="pca", k=10)
-    assert np.all(same_lines(table[:, 3:], ref) > 1 - 1e-4)
+    assert np.all(same_lines(normals[keep], ref) > 1 - 1e-4)
+
+
+def test_drop_invalid_to_las_refused_before_work(tmp_path, pts, capsys):
+    pytest.importorskip("laspy")
+    inp = tmp_path / "in.npy"
+    bad = pts.copy()
+    bad[7] = np.nan
+    np.save(inp, bad)
+    out = tmp_path / "out.las"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10, "--drop-invalid") == 2
+    err = capsys.readouterr().err
+    assert "LAS cannot store" in err and str(out) in err
+    assert not out.exists() and no_temp_files(tmp_path)
 
 
 # ----------------------------------------------------------------------------- help
@@ -299,3 +347,56 @@ def test_help_texts(capsys):
     for flag in ("--method", "--k", "--batch-size", "--threads", "--device", "--weights", "--mode", "--cover-fraction",
                  "--drop-invalid", "--quiet", "--force", ".normals", "examples"):
         assert flag in text
+    flat = " ".join(text.split())
+    # The rules a user needs: .xyz columns, one output row per input row, NaN for dropped points.
+    assert "columns 0-2 are x y z" in flat and "kept verbatim" in flat and "nx ny nz are appended" in flat
+    assert "NaN normals" in flat and "one to one" in flat
+    from sne.predict import MIN_COVER_FRACTION
+
+    assert f"[{MIN_COVER_FRACTION}, 1]" in flat
+
+
+# ----------------------------------------------------------------------------- input normals and columns
+
+
+def test_stale_sibling_normals_are_ignored(tmp_path, pts, pca_ref):
+    """`cloud.normals` left over from another cloud must not block (or feed) `sne estimate cloud.xyz`."""
+    inp = tmp_path / "cloud.xyz"
+    sio.write_cloud(inp, pts)
+    np.savetxt(tmp_path / "cloud.normals", np.tile([0.0, 0.0, 1.0], (2 * N, 1)))
+    out = tmp_path / "out.normals"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 0
+    normals = np.loadtxt(out)
+    assert normals.shape == (N, 3)
+    assert np.all(same_lines(normals, pca_ref) > 1 - 1e-4)
+
+
+def test_nan_normal_properties_in_the_input_are_not_checked(tmp_path, pts, pca_ref):
+    """Only coordinates must be finite: NaN in a PLY's nx ny nz is replaced, not an error."""
+    inp = tmp_path / "in.ply"
+    v = np.zeros(N, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"), ("nz", "f4")])
+    v["x"], v["y"], v["z"] = pts.T
+    v["nx"][::3] = np.nan
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex")]).write(str(inp))
+    out = tmp_path / "out.ply"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 0
+    back = plyfile.PlyData.read(str(out))["vertex"]
+    normals = np.stack([back["nx"], back["ny"], back["nz"]], axis=1)
+    assert np.isfinite(normals).all()
+    assert np.all(same_lines(normals, pca_ref) > 1 - 1e-4)
+
+
+def test_xyz_extra_columns_kept_verbatim_normals_appended(tmp_path, pts, pca_ref):
+    """A 6-column .xyz is x y z r g b, not x y z nx ny nz: the colours stay and normals follow."""
+    inp = tmp_path / "rgb.xyz"
+    rgb = (np.arange(N * 3).reshape(N, 3) * 37) % 256
+    lines = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(pts, rgb)]
+    inp.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out.xyz"
+    assert run(inp, "-o", out, "--method", "pca", "--k", 10) == 0
+    rows = [ln.split() for ln in out.read_text().splitlines()]
+    assert len(rows) == N and all(len(r) == 9 for r in rows)
+    assert [r[3:6] for r in rows] == [ln.split()[3:6] for ln in lines]     # the user's columns, as written
+    table = np.array(rows, dtype=np.float64)
+    np.testing.assert_allclose(table[:, :3], pts, atol=1e-5)
+    assert np.all(same_lines(table[:, 6:], pca_ref) > 1 - 1e-4)
