@@ -8,7 +8,9 @@ Layout (exactly PCPNet's, so `sne eval` runs unchanged on the real dataset):
   stem = `<shape>` + the variant's suffix (see `sne.sampling.VARIANTS`):
   clean `<shape>`, `<shape>_noise_white_1.20e-03`, `_6.00e-03`, `_1.20e-02`,
   `<shape>_ddist_minmax_layers` (striped), `<shape>_ddist_minmax` (gradient);
-* list files `testset_<variant>.txt` (one stem per line) and `testset_all.txt`;
+  and, unless `--no-scan`, `<shape>_scan` (the `scan` category, not a PCPNet one);
+* list files `testset_<variant>.txt` (one stem per line; `testset_scan.txt`) and
+  `testset_all.txt` (every stem);
 * `benchmark.json`: the generator settings and the shape list (not read by eval).
 
 Sampling: a shape's clean cloud is one area-uniform sample of `--points` points;
@@ -18,6 +20,14 @@ its `.pidx` (as in PCPNet). Each density variant is a fresh sample with exactly
 are normalised first (bounding box centred, diagonal 1), like the analytic
 shapes. Every random draw is seeded from (`--seed`, shape name, variant), so a
 shape's files do not depend on which other shapes are written.
+
+The `scan` category is a multi-view virtual range scan (`sne.scanner.scan`, default
+sensor parameters drawn per shape) of exactly `--points` points: occlusion, scan-line
+anisotropy, range- and incidence-dependent depth noise, grazing dropout, mixed
+density, and a few outliers and mixed pixels. Its `.pidx` holds only points on the
+surface (`sne.scanner.SURFACE`): outliers and mixed pixels stay in the cloud, so they
+disturb the estimate around them, but are never scored. `sne eval` reports it as its
+own row, outside the six-category PCPNet average.
 """
 from __future__ import annotations
 
@@ -44,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for the split and all sampling (default 0)")
     p.add_argument("--split", choices=SPLITS, default="test",
                    help="which shapes of sne.sampling.split_shapes to write (default test)")
+    p.add_argument("--no-scan", action="store_true",
+                   help="leave out the scan category (virtual range scans; see sne.scanner)")
 
 
 def _rng(seed: int, *keys) -> np.random.Generator:
@@ -68,19 +80,38 @@ def write_cloud(folder: Path, stem: str, points, normals, pidx) -> None:
     _write_table(folder / f"{stem}.pidx", np.asarray(pidx, dtype=np.int64), "%d")
 
 
-def _source(kind_source):
-    """(n, rng) -> (points, normals) for a catalog source (mesh Path or analytic name)."""
+def _sources(kind_source):
+    """(sampler, scan source) for a catalog source (mesh Path or analytic name): the sampler
+    is (n, rng) -> (points, normals); the scan source the normalised (vertices, faces) pair
+    or the analytic name."""
     if isinstance(kind_source, Path):
         v, f = sampling.load_mesh(kind_source)
         v = sampling.normalize_vertices(v)
-        return lambda n, rng: sampling.sample_mesh(v, f, n, rng)
+        return (lambda n, rng: sampling.sample_mesh(v, f, n, rng)), (v, f)
     from .shapes import sample_analytic
 
-    return lambda n, rng: sample_analytic(kind_source, n, rng)
+    return (lambda n, rng: sample_analytic(kind_source, n, rng)), kind_source
+
+
+def generate_scan(folder: Path, name: str, scan_source, n_points: int, n_queries: int, seed: int):
+    """Write `<name>_scan` (see the module doc); returns (stem, scan params with the counts)."""
+    from . import scanner
+
+    rng = _rng(seed, name, sampling.SCAN_VARIANT.name)
+    s = scanner.scan(scan_source, n_points, rng)
+    surface = np.flatnonzero(s.flags == scanner.SURFACE)
+    if len(surface) < n_queries:  # pragma: no cover - needs a scan that is > ~5 % outliers
+        raise ValueError(f"{name}: the scan has only {len(surface)} surface points, fewer than --queries")
+    pidx = rng.choice(surface, size=n_queries, replace=False)
+    stem = name + sampling.SCAN_VARIANT.suffix
+    write_cloud(folder, stem, s.points, s.normals, pidx)
+    info = dict(s.params, outliers=int(np.sum(s.flags == scanner.OUTLIER)),
+                mixed_pixels=int(np.sum(s.flags == scanner.MIXED)))
+    return stem, info
 
 
 def generate_shape(folder: Path, name: str, fn, n_points: int, n_queries: int, seed: int) -> list[str]:
-    """Write the six variants of one shape; returns the stems written, in VARIANTS order."""
+    """Write the six PCPNet variants of one shape; returns the stems written, in VARIANTS order."""
     stems = []
     clean_p, clean_n = fn(n_points, _rng(seed, name, "clean"))
     clean_pidx = _rng(seed, name, "pidx").choice(n_points, size=n_queries, replace=False)
@@ -120,11 +151,14 @@ def main(args) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
+    with_scan = not getattr(args, "no_scan", False)
     lists: dict[str, list[str]] = {v: [] for v in sampling.VARIANTS}
-    written, skipped = [], []
+    if with_scan:
+        lists[sampling.SCAN_VARIANT.name] = []
+    written, skipped, scans = [], [], {}
     for i, (name, src) in enumerate(chosen):
         try:
-            fn = _source(src)
+            fn, scan_source = _sources(src)
         except (ValueError, OSError) as exc:
             print(f"sne make-benchmark: warning: skipping {src}: {exc}", file=sys.stderr)
             skipped.append(name)
@@ -132,6 +166,9 @@ def main(args) -> int:
         stems = generate_shape(out, name, fn, args.points, args.queries, args.seed)
         for vname, stem in zip(sampling.VARIANTS, stems):
             lists[vname].append(stem)
+        if with_scan:
+            stem, scans[name] = generate_scan(out, name, scan_source, args.points, args.queries, args.seed)
+            lists[sampling.SCAN_VARIANT.name].append(stem)
         written.append(name)
         print(f"[{i + 1}/{len(chosen)}] {name}", file=sys.stderr)
     if not written:
@@ -148,9 +185,14 @@ def main(args) -> int:
         "shapes": written, "skipped": skipped,
         "variants": {k: {"suffix": v.suffix, "kind": v.kind, **v.params} for k, v in sampling.VARIANTS.items()},
     }
+    if with_scan:
+        from .scanner import DEFAULTS
+
+        manifest["variants"]["scan"] = {"suffix": sampling.SCAN_VARIANT.suffix, "kind": "scan",
+                                        "defaults": DEFAULTS, "per_shape": scans}
     with atomic_write(out / "benchmark.json", "w") as fh:
         json.dump(manifest, fh, indent=2)
-    print(f"wrote {len(written)} shapes x {len(sampling.VARIANTS)} variants to {out}", file=sys.stderr)
+    print(f"wrote {len(written)} shapes x {len(lists)} variants to {out}", file=sys.stderr)
     return 0
 
 

@@ -4,7 +4,9 @@ Protocol (as in PCPNet and its successors): for every shape named in a list
 file, the unoriented angle RMSE (degrees) over the points listed in
 `<shape>.pidx`; a list's figure is the mean of its shapes' RMSEs; "average" is
 the mean over the six PCPNet categories present (`sne.metrics.CATEGORIES`).
-Works unchanged on the real PCPNet dataset folder.
+Works unchanged on the real PCPNet dataset folder. Other lists (`testset_scan` of
+`sne make-benchmark`, custom lists) get their own row after the average and never
+enter it; each category's `in_average` says which kind it is.
 
 Predicted `.normals` files (`--pred DIR`) may hold one row per point of the
 cloud or one row per `.pidx` entry (PCPNet's own output), like PCPNet's
@@ -58,7 +60,7 @@ def resolve_lists(data_dir: Path, lists: Sequence | None) -> list[Path]:
         found = sorted(p for p in data_dir.glob("testset_*.txt") if p.name != "testset_all.txt")
         if not found:
             raise FileNotFoundError(f"{data_dir}: no testset_*.txt list files")
-        order = list(metrics.CATEGORIES)
+        order = list(metrics.CATEGORIES) + list(metrics.EXTRA_CATEGORIES)
         return sorted(found, key=lambda p: (order.index(p.stem) if p.stem in order else len(order), p.name))
     out = []
     for item in lists:
@@ -104,7 +106,8 @@ def _score(data_dir: Path, lists: Sequence | None, shape_errors: Callable[[str],
                 cache[nm] = shape_errors(nm)
             rmses.append(float(np.sqrt(np.mean(cache[nm] ** 2))))
         categories[lp.stem] = {"rmse": float(np.mean(rmses)), "shapes": len(names),
-                               "display": metrics.CATEGORIES.get(lp.stem, lp.stem)}
+                               "display": metrics.display_name(lp.stem),
+                               "in_average": lp.stem in metrics.CATEGORIES}
         categories[lp.stem]["_names"] = names
     result = {
         "method": label,
@@ -211,11 +214,15 @@ def evaluate(data_dir, lists=None, method: str | None = None, k: int | None = No
 
 # --------------------------------------------------------------------------- output
 def markdown_table(result: dict) -> str:
+    """The PCPNet categories, their average, then the other lists (not in the average)."""
     lines = [f"| Category ({result['method']}) | RMSE (deg) | Shapes |", "|---|---:|---:|"]
-    for c, d in result["categories"].items():
+    cats = result["categories"].items()
+    for c, d in [(c, d) for c, d in cats if c in metrics.CATEGORIES]:
         lines.append(f"| {d.get('display', c)} | {d['rmse']:.2f} | {d['shapes']} |")
     if result["average"] is not None:
-        lines.append(f"| **Average** | **{result['average']:.2f}** | |")
+        lines.append(f"| **Average** (PCPNet categories) | **{result['average']:.2f}** | |")
+    for c, d in [(c, d) for c, d in cats if c not in metrics.CATEGORIES]:
+        lines.append(f"| {d.get('display', c)} | {d['rmse']:.2f} | {d['shapes']} |")
     return "\n".join(lines)
 
 

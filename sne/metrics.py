@@ -6,7 +6,9 @@
   or ground-truth vector scores 90 degrees, the worst unoriented error, so a
   method cannot gain by abstaining.
 * Per shape: RMSE of the angle errors over the `.pidx` query points.
-* Per category: mean of the shape RMSEs; "average": mean over categories.
+* Per category: mean of the shape RMSEs; "average": mean over the six PCPNet
+  categories (`CATEGORIES`) only. Other lists, such as `sne make-benchmark`'s
+  `testset_scan` (`EXTRA_CATEGORIES`), are reported on their own.
 """
 from __future__ import annotations
 
@@ -14,7 +16,8 @@ from collections import OrderedDict
 
 import numpy as np
 
-__all__ = ["angle_errors_deg", "rmse_deg", "pgp", "CATEGORIES", "DEFAULT_ALPHAS", "average_over_categories"]
+__all__ = ["CATEGORIES", "DEFAULT_ALPHAS", "EXTRA_CATEGORIES", "angle_errors_deg", "average_over_categories",
+           "display_name", "pgp", "rmse_deg"]
 
 #: PCPNet's six test lists, in table order, with display names.
 CATEGORIES: "OrderedDict[str, str]" = OrderedDict(
@@ -28,7 +31,15 @@ CATEGORIES: "OrderedDict[str, str]" = OrderedDict(
     ]
 )
 
+#: Categories of our own benchmark beyond PCPNet's six, in table order: reported, never averaged.
+EXTRA_CATEGORIES: OrderedDict[str, str] = OrderedDict([("testset_scan", "Scan")])
+
 DEFAULT_ALPHAS = np.arange(0, 31)
+
+
+def display_name(category: str) -> str:
+    """Table name of a list stem (`testset_med_noise` -> `Med noise`); unknown lists keep their stem."""
+    return CATEGORIES.get(category) or EXTRA_CATEGORIES.get(category) or category
 
 
 def _as_vectors(a, name: str) -> np.ndarray:
@@ -79,6 +90,7 @@ def pgp(errors, alphas=DEFAULT_ALPHAS) -> np.ndarray:
 
 
 def average_over_categories(category_rmse: dict) -> float | None:
-    """Mean over those of the six PCPNet categories present in `category_rmse` (None if none)."""
+    """Mean over those of the six PCPNet categories present in `category_rmse` (None if none).
+    Any other key (`testset_scan`, a custom list) is ignored."""
     vals = [category_rmse[c] for c in CATEGORIES if c in category_rmse]
     return float(np.mean(vals)) if vals else None

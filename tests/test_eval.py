@@ -20,13 +20,13 @@ def bench(tmp_path_factory):
 def test_layout_is_pcpnet(bench):
     test_shapes = [nm for nm, _ in sampling.shape_catalog(None, True, 3)["test"]]
     lists = {p.name for p in bench.glob("testset_*.txt")}
-    assert lists == {f"testset_{v}.txt" for v in sampling.VARIANTS} | {"testset_all.txt"}
+    assert lists == {f"testset_{v}.txt" for v in sampling.VARIANTS} | {"testset_all.txt", "testset_scan.txt"}
     assert (bench / "testset_no_noise.txt").read_text().split() == test_shapes
     assert (bench / "testset_high_noise.txt").read_text().split() == [s + "_noise_white_1.20e-02" for s in test_shapes]
     assert (bench / "testset_vardensity_striped.txt").read_text().split() == [s + "_ddist_minmax_layers" for s in test_shapes]
     assert (bench / "testset_vardensity_gradient.txt").read_text().split() == [s + "_ddist_minmax" for s in test_shapes]
     allnames = (bench / "testset_all.txt").read_text().split()
-    assert len(allnames) == 6 * len(test_shapes)
+    assert len(allnames) == 7 * len(test_shapes)  # six PCPNet variants + scan
     for stem in allnames:
         p = io.read_xyz(bench / f"{stem}.xyz")
         n = io.read_normals(bench / f"{stem}.normals")
@@ -89,7 +89,7 @@ def _eval_json(capsys, *args):
 def test_eval_method_json_and_protocol(bench, capsys):
     res = _eval_json(capsys, "--data", str(bench), "--method", "pca", "--k", "16")
     assert res["method"] == "pca k=16"
-    assert list(res["categories"]) == list(metrics.CATEGORIES)
+    assert list(res["categories"]) == list(metrics.CATEGORIES) + ["testset_scan"]
     # recompute the protocol by hand for one category
     names = (bench / "testset_med_noise.txt").read_text().split()
     import sne
@@ -102,7 +102,7 @@ def test_eval_method_json_and_protocol(bench, capsys):
         rm.append(metrics.rmse_deg(pred[idx], gt[idx]))
     assert res["categories"]["testset_med_noise"]["rmse"] == pytest.approx(np.mean(rm), rel=1e-6)
     assert res["categories"]["testset_med_noise"]["shapes"] == len(names)
-    assert res["average"] == pytest.approx(np.mean([c["rmse"] for c in res["categories"].values()]))
+    assert res["average"] == pytest.approx(np.mean([res["categories"][c]["rmse"] for c in metrics.CATEGORIES]))
     # noise hurts PCA
     assert res["categories"]["testset_high_noise"]["rmse"] > res["categories"]["testset_no_noise"]["rmse"]
 
