@@ -40,8 +40,9 @@ def save_checkpoint(path: str | os.PathLike, model: SNETransformer, metadata: di
         fh.write(buf.getvalue())
 
 
-def _check_container(path: Path) -> None:
-    """ValueError naming `path` when it cannot be a torch.save file at all (cheap, before unpickling)."""
+def _check_container(path: Path) -> bool:
+    """ValueError naming `path` when it cannot be a torch.save file at all (cheap, before
+    unpickling). Returns whether it is a zip archive (torch.save's format since 1.6)."""
     try:
         size = path.stat().st_size
         with open(path, "rb") as fh:
@@ -56,9 +57,11 @@ def _check_container(path: Path) -> None:
         # torch.save writes a zip archive; a copy cut short loses the central directory at its end.
         if not zipfile.is_zipfile(path):
             raise ValueError(f"{path}: truncated or damaged sne checkpoint (incomplete zip archive, {size} bytes)")
-    elif not head.startswith(b"\x80"):   # torch's legacy format is a plain pickle stream
+        return True
+    if not head.startswith(b"\x80"):   # torch's legacy format is a plain pickle stream
         raise ValueError(f"{path}: not an sne checkpoint (not a PyTorch file: sne checkpoints are "
                          "torch.save archives, e.g. sne/weights/default.pt)")
+    return False
 
 
 def read_checkpoint(path: str | os.PathLike | None = None) -> dict:
@@ -71,7 +74,7 @@ def read_checkpoint(path: str | os.PathLike | None = None) -> dict:
     path = Path(path) if path is not None else DEFAULT_WEIGHTS
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such weights file")
-    _check_container(path)
+    is_zip = _check_container(path)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch's pickle-protocol notes: the errors below say it all
@@ -82,6 +85,9 @@ def read_checkpoint(path: str | os.PathLike | None = None) -> dict:
     except (RuntimeError, EOFError, KeyError, ValueError, OSError, IndexError, TypeError) as exc:
         text = re.sub(r"^\[enforce fail at [^\]]*\]\s*\.?\s*", "", " ".join(str(exc).split()))
         first = text.split(". ")[0].strip() or type(exc).__name__
+        if not is_zip:
+            raise ValueError(f"{path}: not an sne checkpoint (a pickle stream, not a torch.save file: "
+                             f"{first})") from None
         raise ValueError(f"{path}: truncated or damaged checkpoint ({first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path}: a PyTorch file but not an sne model (no {FORMAT!r} format tag; "
@@ -102,9 +108,10 @@ def load_model(path: str | os.PathLike | None = None, device: str | torch.device
     try:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
-        detail = " ".join(str(exc).split())
-        raise ValueError(f"{where}: damaged sne checkpoint (its weights do not fit its model config: "
-                         f"{detail[:200]})") from None
+        lines = [ln.strip() for ln in str(exc).splitlines()[1:] if ln.strip()] or [str(exc)]
+        detail = lines[0].split(", the shape in current model")[0].split(": copying a param")[0]
+        raise ValueError(f"{where}: damaged sne checkpoint (its weights do not fit its model config; "
+                         f"{detail[:120]})") from None
     model.eval().to(device)
     return model, ckpt.get("metadata", {})
 
