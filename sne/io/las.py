@@ -17,6 +17,7 @@ round-trip exactly; normals become float32 extra dimensions nx ny nz.
 from __future__ import annotations
 
 import copy
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -43,13 +44,102 @@ def _laspy():
     return laspy
 
 
+def _check_header(path, head: bytes, size: int, raw: bytes) -> int:
+    """The point count, checked against the file size before laspy allocates for it."""
+    if len(head) < 227 or head[:4] != b"LASF":
+        raise CloudFileError(f"{path}: not a LAS/LAZ file (no LASF signature or a short header)")
+    minor = head[25]
+    offset, = struct.unpack_from("<I", head, 96)
+    fmt, rec_len, legacy = struct.unpack_from("<BHI", head, 104)
+    count, evlr_start = legacy, 0
+    if minor >= 4:
+        if len(head) < 375:
+            raise CloudFileError(f"{path}: LAS 1.{minor} header is truncated")
+        evlr_start, n_evlr, count64 = struct.unpack_from("<QIQ", head, 235)
+        if legacy and count64 and legacy != count64:
+            raise CloudFileError(f"{path}: LAS header point counts disagree ({legacy} vs {count64})")
+        count = count64 or legacy
+        if not n_evlr:
+            evlr_start = 0
+    if offset > size:
+        raise CloudFileError(f"{path}: LAS header puts the points at byte {offset}, past the end ({size} bytes)")
+    if not fmt & 0xC0:  # uncompressed: count x record length must fit
+        end = evlr_start if evlr_start else size
+        if offset + count * rec_len > end:
+            raise CloudFileError(f"{path}: LAS header says {count} points of {rec_len} bytes, but only "
+                                 f"{max(end - offset, 0)} bytes hold points (truncated or wrong count?)")
+    if fmt & 0xC0:
+        _check_laz_chunks(path, raw, head, size, offset, count)
+    return count
+
+
+def _check_laz_chunks(path, raw: bytes, head: bytes, size: int, offset: int, count: int) -> None:
+    """lazrs aborts the process (an allocation failure in Rust) on a corrupt chunk table, so the
+    table's chunk count is checked against the laszip VLR's chunk size before lazrs sees the file."""
+    header_size, = struct.unpack_from("<H", head, 94)
+    n_vlr, = struct.unpack_from("<I", head, 100)
+    pos, chunk_size = header_size, None
+    for _ in range(min(n_vlr, 1 << 16)):
+        if pos + 54 > len(raw):
+            raise CloudFileError(f"{path}: LAS VLRs run past the end of the file")
+        uid = raw[pos + 2 : pos + 18].split(b"\0", 1)[0]
+        rid, length = struct.unpack_from("<HH", raw, pos + 18)
+        if uid == b"laszip encoded" and rid == 22204 and length >= 16:
+            chunk_size, = struct.unpack_from("<I", raw, pos + 54 + 12)
+        pos += 54 + length
+    if chunk_size is None:
+        raise CloudFileError(f"{path}: compressed LAS points without a laszip VLR")
+    if offset + 8 > size:
+        raise CloudFileError(f"{path}: LAZ point data is truncated")
+    table, = struct.unpack_from("<q", raw, offset)
+    if table == -1:
+        return  # no chunk table (written by a streaming writer): lazrs reads chunk by chunk
+    if not offset + 8 <= table <= size - 8:
+        raise CloudFileError(f"{path}: LAZ chunk table offset {table} is outside the file")
+    _, n_chunks = struct.unpack_from("<II", raw, table)
+    expected = -(-count // chunk_size) if chunk_size not in (0, 0xFFFFFFFF) else None
+    if (expected is not None and n_chunks != expected) or n_chunks > size:
+        raise CloudFileError(f"{path}: LAZ chunk table lists {n_chunks} chunks for {count} points "
+                             f"(chunk size {chunk_size}): corrupt or wrong count")
+
+
+def _read_laz_points(reader, count: int):
+    """Chunked, so memory follows the points actually decoded, not the header's count."""
+    parts, have = [], 0
+    for chunk in reader.chunk_iterator(4096):
+        parts.append(chunk)
+        have += len(chunk)
+        if have > count:
+            break
+    return parts, have
+
+
 def read_cloud_las(path) -> Cloud:
     laspy = _laspy()
-    with open_check(path, Path(path).suffix):  # existence, directory and permission errors
-        pass
+    with open_check(path, Path(path).suffix) as fh:  # existence, directory and permission errors
+        head = fh.read(375)
+        size = fh.seek(0, 2)
+        fh.seek(0)
+        raw = fh.read() if head[104:105] and head[104] & 0xC0 else head  # LAZ: compressed, small
     with reader_errors(path, Path(path).suffix.lower() or ".las"):
+        count = _check_header(path, head, size, raw)
         try:
-            las = laspy.read(str(path))
+            with laspy.open(str(path)) as reader:
+                if reader.header.point_count != count:
+                    raise CloudFileError(f"{path}: LAS header point count {reader.header.point_count} != {count}")
+                parts, have = _read_laz_points(reader, count)
+                if have != count:
+                    raise CloudFileError(f"{path}: LAS header says {count} points, the file holds {have} "
+                                         "(truncated or wrong count?)")
+                record = laspy.ScaleAwarePointRecord(
+                    np.concatenate([np.asarray(c.array) for c in parts]) if parts else
+                    np.zeros(0, reader.header.point_format.dtype()),
+                    reader.header.point_format, reader.header.scales, reader.header.offsets)
+                las = laspy.LasData(header=reader.header, points=record)
+                if reader.header.version.minor >= 4 and reader.header.number_of_evlrs and reader.evlrs is None:
+                    reader.read_evlrs()
+                if reader.evlrs is not None:
+                    las.evlrs = reader.evlrs
         except laspy.errors.LaspyException as exc:
             raise CloudFileError(f"{path}: cannot read LAS/LAZ: {str(exc)[:200]}") from None
         names = list(las.point_format.dimension_names)
