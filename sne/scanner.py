@@ -71,7 +71,9 @@ DEFAULTS = {
     "distance": (1.0, 2.5),  # x D, from the bounding-box centre
     "line_ratio": (1.5, 4.0),  # spacing across scan lines / along a line
     "view_density": (0.5, 2.0),  # relative point budget of each view
-    "noise": (2e-4, 4e-3),  # depth sigma / range at normal incidence
+    # depth sigma / range at normal incidence: at 1.5 D, 1.5e-4 to 3e-3 D (x1-4 with incidence),
+    # i.e. from below PCPNet's low level to about its medium one
+    "noise": (1e-4, 2e-3),
     "grazing": (70.0, 85.0),  # degrees: dropout ramp (start, all dropped); None: no dropout
     "mixed": 0.3,  # probability that a silhouette ray returns a mixed pixel
     "outliers": 0.005,  # fraction of the points
@@ -652,7 +654,7 @@ def _scan_views(target, views, scale, noise, prm, rng, diag):
             behind = np.where(np.isinf(bg), t0 + 0.05 * diag, np.where(mix, bg, 0.0))
             rng_t = np.where(mix, t0 + wgt * (behind - t0), rng_t)
             flags[mix] = MIXED
-        sigma = noise * t / np.maximum(cos_inc, 0.25)
+        sigma = noise * np.where(hit, t, 0.0) / np.maximum(cos_inc, 0.25)
         dr = np.where(keep, rng.standard_normal((h, w)) * np.where(keep, sigma, 0.0), 0.0)
         dr = dr + np.where(flags == MIXED, rng_t - np.where(flags == MIXED, t, 0.0), 0.0)
         pts = pts + dr[..., None] * dirs
