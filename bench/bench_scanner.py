@@ -52,8 +52,8 @@ def main():
     print(f"  BVH build: {build[0]*1e3:.0f} / {build[1]*1e3:.0f} ms")
     target = scanner.prepare((v, f))
     for workers in (1, -1):
-        tp = _time(lambda: scanner.scan(target, args.points, 0, workers=workers), args.repeats)
-        tb = _time(lambda: scanner.scan((v, f), args.points, 0, workers=workers), args.repeats)
+        tp = _time(lambda w=workers: scanner.scan(target, args.points, 0, workers=w), args.repeats)
+        tb = _time(lambda w=workers: scanner.scan((v, f), args.points, 0, workers=w), args.repeats)
         print(f"  workers={workers:2d}: prepared {tp[0]:.3f} / {tp[1]:.3f} s ({args.points / tp[0]:,.0f} points/s); "
               f"with BVH build {tb[0]:.3f} / {tb[1]:.3f} s ({args.points / tb[0]:,.0f} points/s)")
     s = scanner.scan(target, args.points, 0)

@@ -479,7 +479,7 @@ class _View:
 
 def _ray_grid(view: _View, n_rays: float):
     """Unit ray directions `(H, W, 3)` of a view with about n_rays rays."""
-    delta = 2 * view.alpha / np.sqrt(max(n_rays, 4.0) * view.ratio)
+    delta = 2 * view.alpha / np.sqrt(max(n_rays, 64.0) * view.ratio)  # >= ~8 x 8: tiny scans hit too
     w = max(2, round(2 * view.alpha / delta) + 1)
     h = max(2, round(2 * view.alpha / (delta * view.ratio)) + 1)
     az = np.linspace(-view.alpha, view.alpha, w)
@@ -589,14 +589,15 @@ def scan(source, n_points: int, rng=None, **params) -> Scan:
         raise ValueError("source: no ray of the pilot scan hit the mesh (is it degenerate?)")
     scale = _OVERSHOOT * n_need / float(np.sum(weights * yields))
 
-    for _attempt in range(6):
+    for _attempt in range(10):
         if scale * weights.sum() > _MAX_RAYS_PER_POINT * n_points:
             raise ValueError("source: too little of the mesh is visible to the scanner "
                              f"(would need more than {_MAX_RAYS_PER_POINT} rays per point)")
         cand = _scan_views(target, views, scale, noise, prm, rng, diag)
         if len(cand["flags"]) >= n_need:
             break
-        scale *= 1.25 * n_need / max(len(cand["flags"]), 1)
+        got = len(cand["flags"])
+        scale *= 2.0 if got == 0 else max(1.25 * n_need / got, 1.1)
     else:  # pragma: no cover - the pilot's estimate is within a few per cent
         raise RuntimeError("scan: could not reach n_points returns")
 
