@@ -141,6 +141,11 @@ class KDTree:
         d, i, c = self._tree.query_hybrid(q, np.float32(r / self.frame.scale), max_nn, resolve_workers(workers))
         return self._scale(d), i, c
 
+    def _query_internal(self, internal: np.ndarray, k: int, workers: int = -1):
+        """`query` for `(M, 3)` float32 queries already in this tree's frame; distances
+        in that frame too (for pipeline stages behind the boundary)."""
+        return self._tree.query(np.ascontiguousarray(internal, dtype=np.float32), k, resolve_workers(workers))
+
     def _scale(self, d: np.ndarray) -> np.ndarray:
         if self.frame.scale != 1.0:
             d = (d.astype(np.float64) * self.frame.scale).astype(np.float32)

@@ -10,7 +10,9 @@ from sne import KDTree, estimate_normals
 from sne import patches as sp
 from sne.model import ModelConfig, SNETransformer
 from sne._validate import as_cloud
-from sne.predict import _dedupe, merge_normals, predict_normals, select_centers
+from sne.dedupe import dedupe as _dedupe
+from sne.merge import merge_normals
+from sne.predict import predict_normals, select_centers
 from sne.shapes import sample_analytic
 
 
@@ -103,7 +105,7 @@ def test_cover_block_size_does_not_change_result():
 @pytest.mark.parametrize("relax", [0, 3])
 def test_cover_min_radius_matches_its_patches(relax):
     # The outlier guard's r_min: the narrowest final cover patch holding each point.
-    from sne.predict import _cover
+    from sne.cover import cover as _cover
 
     pts = cloud(3000, seed=6)
     tree = KDTree(pts)
