@@ -263,6 +263,8 @@ def test_scan_deterministic_exact_count_and_variant():
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(a.flags, b.flags)
     assert len(c.points) == 1500 and not np.array_equal(a.points, c.points)
+    for n in (1, 10):  # tiny scans still reach their count
+        assert len(scanner.scan("box", n, 0).points) == n
     p, n = sampling.make_variant("cone", "scan", 1500, 7)
     np.testing.assert_array_equal(p, a.points)
     np.testing.assert_array_equal(n, a.normals)
