@@ -125,3 +125,18 @@ def test_ctrl_c_while_a_command_module_loads(tmp_path):
                           capture_output=True, text=True, env=env, timeout=60, check=False)
     assert proc.returncode == 130
     assert proc.stderr.strip() == "sne: interrupted"
+
+
+def test_estimate_pca_command_imports_no_torch(tmp_path):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    np.savetxt(tmp_path / "in.xyz", np.column_stack([rng.uniform(-1, 1, (400, 2)), np.zeros(400)]), fmt="%.6f")
+    code = ("import json, sys\n"
+            "from sne.cli import main\n"
+            f"rc = main(['estimate', {str(tmp_path / 'in.xyz')!r}, '-o', {str(tmp_path / 'out.normals')!r}, "
+            "'--method', 'pca', '-q'])\n"
+            "print(json.dumps({'rc': rc, 'torch': 'torch' in sys.modules}))")
+    assert run_py(code) == {"rc": 0, "torch": False}
+    normals = np.loadtxt(tmp_path / "out.normals")
+    assert normals.shape == (400, 3) and np.allclose(np.abs(normals[:, 2]), 1, atol=1e-5)
