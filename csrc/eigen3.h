@@ -4,7 +4,9 @@
 // the eigenvectors (flat and near-degenerate neighbourhoods are exactly the
 // cases normal estimation cares about). Header-only so other kernels may include it.
 #pragma once
+#include <algorithm>
 #include <cmath>
+#include <cstddef>
 #include <utility>
 
 namespace sne {
@@ -58,6 +60,43 @@ inline void sym_eig3(const double a_in[3][3], double w[3], double v[3][3]) {
       std::swap(w[j - 1], w[j]);
       for (int r = 0; r < 3; ++r) std::swap(v[r][j - 1], v[r][j]);
     }
+}
+
+// sym_eig3 with the eigenvalues in DESCENDING order, re-sorted stably so equal
+// eigenvalues keep their order (an all-duplicate patch gets the identity frame).
+inline void sym_eig3_desc(const double A[3][3], double w[3], double V[3][3]) {
+  double wa[3], Va[3][3];
+  sym_eig3(A, wa, Va);
+  int order[3] = {0, 1, 2};
+  std::stable_sort(order, order + 3, [&](int x, int y) { return wa[x] > wa[y]; });
+  for (int j = 0; j < 3; ++j) {
+    w[j] = wa[order[j]];
+    for (int i = 0; i < 3; ++i) V[i][j] = Va[i][order[j]];
+  }
+}
+
+// The covariance accumulation every kernel shares (patch frames, PCA normals):
+// mean of the n rows of d (n, 3) and the scatter sum_i (d_i - mean)(d_i - mean)^T
+// about it, in double, both triangles filled. Not divided by n.
+inline void centred_scatter(const double* d, size_t n, double mean[3], double C[3][3]) {
+  mean[0] = mean[1] = mean[2] = 0.0;
+  for (size_t i = 0; i < n; ++i)
+    for (int k = 0; k < 3; ++k) mean[k] += d[3 * i + k];
+  for (int k = 0; k < 3; ++k) mean[k] /= static_cast<double>(n);
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) C[r][c] = 0.0;
+  for (size_t i = 0; i < n; ++i) {
+    const double x = d[3 * i] - mean[0], y = d[3 * i + 1] - mean[1], z = d[3 * i + 2] - mean[2];
+    C[0][0] += x * x;
+    C[0][1] += x * y;
+    C[0][2] += x * z;
+    C[1][1] += y * y;
+    C[1][2] += y * z;
+    C[2][2] += z * z;
+  }
+  C[1][0] = C[0][1];
+  C[2][0] = C[0][2];
+  C[2][1] = C[1][2];
 }
 
 }  // namespace sne

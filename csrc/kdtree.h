@@ -28,6 +28,24 @@ struct PointCloudAdaptor {
   bool kdtree_get_bbox(BBOX&) const { return false; }
 };
 
+// Replace the max of the max-heap h with e and sift it down (one pass, stops
+// early): about half the work of pop_heap + push_heap.
+template <class Entry>
+inline void heap_replace_top(std::vector<Entry>& heap, const Entry& e) {
+  Entry* h = heap.data();
+  const size_t n = heap.size();
+  size_t i = 0;
+  for (;;) {
+    size_t c = 2 * i + 1;
+    if (c >= n) break;
+    if (c + 1 < n && h[c] < h[c + 1]) ++c;
+    if (!(e < h[c])) break;
+    h[i] = h[c];
+    i = c;
+  }
+  h[i] = e;
+}
+
 // k-nearest result set kept as a max-heap of (squared distance, index):
 // O(log k) per accepted point, where nanoflann's KNNResultSet does an O(k)
 // insertion. That matters for 700-point patches.
@@ -48,7 +66,7 @@ class HeapKNNResult {
       heap_.push_back(e);
       std::push_heap(heap_.begin(), heap_.end());
     } else if (e < heap_.front()) {
-      replace_top(e);
+      heap_replace_top(heap_, e);
     }
     return true;
   }
@@ -56,22 +74,6 @@ class HeapKNNResult {
   void sort() { std::sort_heap(heap_.begin(), heap_.end()); }
 
  private:
-  // Replace the max with e and sift it down (one pass, stops early): about half
-  // the work of pop_heap + push_heap.
-  inline void replace_top(const Entry& e) {
-    Entry* h = heap_.data();
-    const size_t n = heap_.size();
-    size_t i = 0;
-    for (;;) {
-      size_t c = 2 * i + 1;
-      if (c >= n) break;
-      if (c + 1 < n && h[c] < h[c + 1]) ++c;
-      if (!(e < h[c])) break;
-      h[i] = h[c];
-      i = c;
-    }
-    h[i] = e;
-  }
   size_t k_;
   std::vector<Entry>& heap_;
 };
@@ -98,9 +100,7 @@ class HybridResult {
       heap_.push_back(e);
       std::push_heap(heap_.begin(), heap_.end());
     } else if (e < heap_.front()) {
-      std::pop_heap(heap_.begin(), heap_.end());
-      heap_.back() = e;
-      std::push_heap(heap_.begin(), heap_.end());
+      heap_replace_top(heap_, e);
     }
     return true;
   }

@@ -26,32 +26,6 @@ std::vector<float> copy_points(const farray& pts) {
 
 }  // namespace
 
-// Query order along a Z-order (Morton) curve over the queries' bounding box,
-// so consecutive queries touch the same tree nodes (cache-friendly).
-std::vector<uint32_t> morton_order(const float* q, size_t m) {
-  float lo[3] = {q[0], q[1], q[2]}, hi[3] = {q[0], q[1], q[2]};
-  for (size_t i = 1; i < m; ++i)
-    for (int d = 0; d < 3; ++d) {
-      lo[d] = std::min(lo[d], q[3 * i + d]);
-      hi[d] = std::max(hi[d], q[3 * i + d]);
-    }
-  double ext = std::max({double(hi[0]) - lo[0], double(hi[1]) - lo[1], double(hi[2]) - lo[2]});
-  const double scale = ext > 0 ? 1048575.0 / ext : 0.0;  // 20 bits per axis
-  std::vector<uint64_t> key(m);
-  for (size_t i = 0; i < m; ++i) {
-    uint64_t c = 0;
-    for (int d = 0; d < 3; ++d) {
-      uint64_t v = static_cast<uint64_t>((double(q[3 * i + d]) - lo[d]) * scale);
-      c |= morton_spread3(std::min<uint64_t>(v, 1048575)) << d;
-    }
-    key[i] = c;
-  }
-  std::vector<uint32_t> order(m);
-  for (size_t i = 0; i < m; ++i) order[i] = static_cast<uint32_t>(i);
-  std::sort(order.begin(), order.end(), [&](uint32_t a, uint32_t b) { return key[a] < key[b]; });
-  return order;
-}
-
 namespace {
 
 py::tuple knn_query(const KDTree& tree, const farray& q, size_t k, int workers, bool zorder) {

@@ -154,26 +154,13 @@ Status estimate_one(size_t cnt, int method, int order, double scale2, double out
     out[2] = 1;
     return kIdentical;
   }
-  double mean[3] = {0, 0, 0};
-  for (size_t i = 0; i < cnt; ++i)
-    for (int d = 0; d < 3; ++d) mean[d] += L[3 * i + d];
-  for (int d = 0; d < 3; ++d) mean[d] /= static_cast<double>(cnt);
-  double C[3][3] = {{0, 0, 0}, {0, 0, 0}, {0, 0, 0}};
+  double mean[3], C[3][3];
+  centred_scatter(L, cnt, mean, C);
   double extent2 = 0;
   for (size_t i = 0; i < cnt; ++i) {
-    const double x = L[3 * i] - mean[0], y = L[3 * i + 1] - mean[1], z = L[3 * i + 2] - mean[2];
-    C[0][0] += x * x;
-    C[0][1] += x * y;
-    C[0][2] += x * z;
-    C[1][1] += y * y;
-    C[1][2] += y * z;
-    C[2][2] += z * z;
     const double r2 = L[3 * i] * L[3 * i] + L[3 * i + 1] * L[3 * i + 1] + L[3 * i + 2] * L[3 * i + 2];
     extent2 = std::max(extent2, r2);
   }
-  C[1][0] = C[0][1];
-  C[2][0] = C[0][2];
-  C[2][1] = C[1][2];
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 3; ++c) C[r][c] /= static_cast<double>(cnt);
   double w[3], V[3][3];
@@ -282,25 +269,7 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
     // Spatially coherent order (Morton code of a 2^21 grid): the tree's points
     // and the query sequence then share cache lines, which matters for large
     // clouds stored in scan or random order. Results go back to input order.
-    std::vector<uint32_t> order_idx(n);
-    {
-      std::vector<std::pair<uint64_t, uint32_t>> keys(n);
-      double ext = 0;
-      for (int d = 0; d < 3; ++d) ext = std::max(ext, hi[d] - lo[d]);
-      const double inv = ext > 0 ? 2097151.0 / ext : 0.0;
-      parallel_for(n, nthreads, 1 << 14, [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i) {
-          uint64_t code = 0;
-          for (int d = 0; d < 3; ++d) {
-            const double t = (static_cast<double>(src[3 * i + d]) - lo[d]) * inv;
-            code |= morton_spread3(static_cast<uint64_t>(std::min(std::max(t, 0.0), 2097151.0))) << d;
-          }
-          keys[i] = {code, static_cast<uint32_t>(i)};
-        }
-      });
-      std::sort(keys.begin(), keys.end());
-      for (size_t i = 0; i < n; ++i) order_idx[i] = keys[i].second;
-    }
+    std::vector<uint32_t> order_idx = morton_order(src, n);
     std::vector<float> pts(3 * n);
     for (size_t i = 0; i < n; ++i) {
       const size_t j = order_idx[i];

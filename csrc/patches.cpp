@@ -13,25 +13,10 @@
 #include "common.h"
 #include "eigen3.h"
 #include "kdtree.h"
+#include "morton.h"
 #include "parallel.h"
 
 namespace sne {
-
-std::vector<uint32_t> morton_order(const float* q, size_t m);  // knn.cpp
-
-// Eigen-decomposition of the symmetric 3x3 patch covariance (float64), with the
-// eigenvalues in DESCENDING order: sne::sym_eig3 (ascending), re-sorted stably so
-// equal eigenvalues keep their order (an all-duplicate patch gets the identity).
-void eig_sym3(const double A[3][3], double w[3], double V[3][3]) {
-  double wa[3], Va[3][3];
-  sym_eig3(A, wa, Va);
-  int order[3] = {0, 1, 2};
-  std::stable_sort(order, order + 3, [&](int x, int y) { return wa[x] > wa[y]; });
-  for (int j = 0; j < 3; ++j) {
-    w[j] = wa[order[j]];
-    for (int i = 0; i < 3; ++i) V[i][j] = Va[i][order[j]];
-  }
-}
 
 namespace {
 
@@ -40,34 +25,18 @@ namespace {
 void frame_patch(const float* xyz, size_t P, const float* c, float* local, float* Rout,
                  float* radius, std::vector<double>& d) {
   d.resize(3 * P);
-  double mean[3] = {0, 0, 0};
   double r2max = 0.0;
   for (size_t i = 0; i < P; ++i) {
     double x = double(xyz[3 * i]) - c[0], y = double(xyz[3 * i + 1]) - c[1], z = double(xyz[3 * i + 2]) - c[2];
     d[3 * i] = x;
     d[3 * i + 1] = y;
     d[3 * i + 2] = z;
-    mean[0] += x;
-    mean[1] += y;
-    mean[2] += z;
     r2max = std::max(r2max, x * x + y * y + z * z);
   }
-  for (double& m : mean) m /= double(P);
-  double C[3][3] = {{0, 0, 0}, {0, 0, 0}, {0, 0, 0}};
-  for (size_t i = 0; i < P; ++i) {
-    const double x = d[3 * i] - mean[0], y = d[3 * i + 1] - mean[1], z = d[3 * i + 2] - mean[2];
-    C[0][0] += x * x;
-    C[0][1] += x * y;
-    C[0][2] += x * z;
-    C[1][1] += y * y;
-    C[1][2] += y * z;
-    C[2][2] += z * z;
-  }
-  C[1][0] = C[0][1];
-  C[2][0] = C[0][2];
-  C[2][1] = C[1][2];
+  double mean[3], C[3][3];
+  centred_scatter(d.data(), P, mean, C);
   double w[3], V[3][3];
-  eig_sym3(C, w, V);
+  sym_eig3_desc(C, w, V);
   for (int j = 0; j < 2; ++j) {
     double m3 = 0.0, a3 = 0.0;
     for (size_t i = 0; i < P; ++i) {
@@ -162,7 +131,7 @@ py::array_t<double> eig_sym3_py(const darray& A) {
   double a[3][3], w[3], V[3][3];
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) a[i][j] = A.at(i, j);
-  eig_sym3(a, w, V);
+  sym_eig3_desc(a, w, V);
   py::array_t<double> out({4, 3});
   auto o = out.mutable_unchecked<2>();
   for (int j = 0; j < 3; ++j) o(0, j) = w[j];
