@@ -19,6 +19,7 @@ import json
 import math
 import os
 import queue
+import signal
 import subprocess
 import sys
 import threading
@@ -477,9 +478,13 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
                              "train_hours_total": totals()["train_seconds_total"] / 3600,
                              "patches_total": totals()["patches_seen_total"], "variants": "+".join(tcfg.variants)})
         _write_log(out, state["log"])
-        if not quiet:
-            print(f"start ({init_weights}): val RMSE {val['average']:.2f} deg", file=sys.stderr, flush=True)
+        print(f"start ({init_weights}): val RMSE {val['average']:.2f} deg", file=sys.stderr, flush=True)
 
+    terminated = threading.Event()  # SIGTERM: checkpoint at the next step and stop (a stretch's clean end)
+    try:
+        old_term = signal.signal(signal.SIGTERM, lambda *_: terminated.set())
+    except ValueError:  # not the main thread: no handler
+        old_term = None
     t_session = time.time()
     last_ckpt = time.time()
     cloud_key = None
@@ -522,7 +527,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
                 bar.set_postfix(loss=f"{np.mean(recent):.4f}", pps=f"{done / (time.time() - t0):.0f}")
                 bar.update(1)
                 limit_hit = (tcfg.time_limit_minutes and time.time() - t_session > 60 * tcfg.time_limit_minutes) \
-                    or (max_steps is not None and state["step"] >= max_steps)
+                    or (max_steps is not None and state["step"] >= max_steps) or terminated.is_set()
                 if state["epoch_step"] < n_batches and (
                         limit_hit or time.time() - last_ckpt > 60 * tcfg.checkpoint_minutes):
                     tick()
@@ -554,10 +559,10 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
         state["log"].append(row)
         _write_log(out, state["log"])
         plot_log(state["log"], out / "training.png")
-        if not quiet:
-            print(f"epoch {state['epoch']}: loss {row['train_loss']:.4f} val RMSE {row['val_rmse']:.2f} deg "
-                  f"({row['patches_per_second']:.0f} patches/s, {row['train_hours_total']:.2f} h and "
-                  f"{row['patches_total']} patches in total)", file=sys.stderr, flush=True)
+        # one line per epoch even with --quiet (which only drops the progress bar)
+        print(f"epoch {state['epoch']}: loss {row['train_loss']:.4f} val RMSE {row['val_rmse']:.2f} deg "
+              f"({row['patches_per_second']:.0f} patches/s, {row['train_hours_total']:.2f} h and "
+              f"{row['patches_total']} patches in total)", file=sys.stderr, flush=True)
         val_meta = {"validation": val}
         improved = val is not None and val["average"] < state["best_val"]
         if improved:
@@ -568,8 +573,13 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
             checkpoint(out / "best.pt", val_meta, model_only=True)  # small: weights + metadata only
         if tcfg.time_limit_minutes and time.time() - t_session > 60 * tcfg.time_limit_minutes:
             stop = True
-        if max_steps is not None and state["step"] >= max_steps:
+        if (max_steps is not None and state["step"] >= max_steps) or terminated.is_set():
             stop = True
+    if old_term is not None:
+        signal.signal(signal.SIGTERM, old_term)
+    if terminated.is_set():
+        print(f"stopped by SIGTERM at epoch {state['epoch']} step {state['epoch_step']}; resume from {last}",
+              file=sys.stderr, flush=True)
     if (out / "best.pt").exists():
         from .checkpoint import export_model
 

@@ -170,9 +170,8 @@ def test_noise_range_variant_draws_log_uniform_sigma():
     prm = sampling.TRAIN_VARIANTS["noise_range"].params
     sigmas = []
     for seed in range(300):
-        clean, _ = sampling.make_variant("sphere", "no_noise", 400, seed)
+        clean, nrm_ref = sampling.make_variant("sphere", "no_noise", 400, seed)
         noisy, nrm = sampling.make_variant("sphere", "noise_range", 400, seed)
-        clean_ref, nrm_ref = sampling.make_variant("sphere", "no_noise", 400, seed)
         assert np.array_equal(nrm, nrm_ref)  # ground truth stays the clean normal
         diag = np.linalg.norm(clean.max(0) - clean.min(0))
         sigmas.append(np.std(noisy - clean) / diag)
@@ -201,3 +200,27 @@ def test_train_device_script_dry_run_on_cpu(tmp_path):
     meta = read_checkpoint(run / "last.pt")["metadata"]
     assert meta["device"] == "cpu" and meta["patches_seen_total"] == 160
     assert (run / "model.pt").exists()
+
+
+def test_sigterm_stops_with_a_resumable_checkpoint(tmp_path):
+    """A stretch ended with SIGTERM checkpoints at the next step, so `--resume` loses nothing."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = tmp_path / "resume.toml"
+    cfg.write_text(RESUME_TOML.replace("epochs = 4", "epochs = 1000"))
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "sne", "train", "--config", str(cfg), "--out", str(out), "--quiet"],
+                            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "log.json").exists() and time.time() < deadline:  # an epoch is done: in the loop
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "stopped by SIGTERM" in err and "epoch 1: loss" in err
+    state = json.loads(read_checkpoint(out / "last.pt")["train_state"])
+    assert state["step"] >= 6 and state["epoch"] < 1000
