@@ -117,15 +117,14 @@ def declared_count(name: str, data: bytes):
             return rows
         if ext == ".ply":
             head = data[: data.find(b"end_header")].decode("ascii", errors="replace")
-            m = re.findall(r"^element vertex (\S+)\s*$", head, flags=re.M)
+            m = [t[2] for t in (ln.split() for ln in head.split("\n")) if t[:2] == ["element", "vertex"] and len(t) == 3]
             return int(m[0]) if len(m) == 1 else None
         if ext == ".pcd":
             head = data.split(b"\nDATA", 1)[0].decode("ascii", errors="replace")
-            p = re.findall(r"^POINTS (\S+)", head, flags=re.M)
-            if p:
-                return int(p[0])
-            w = re.findall(r"^WIDTH (\S+)", head, flags=re.M)
-            h = re.findall(r"^HEIGHT (\S+)", head, flags=re.M)
+            keys = {t[0].upper(): t[1:] for t in (ln.split() for ln in head.split("\n")) if t}
+            if keys.get("POINTS"):
+                return int(keys["POINTS"][0])
+            w, h = keys.get("WIDTH"), keys.get("HEIGHT")
             return int(w[0]) * (int(h[0]) if h else 1) if w else None
         if ext == ".npy":
             m = re.search(rb"'shape': \((\d+)", data[:4096])
@@ -229,6 +228,8 @@ import laspy  # noqa: F401 (imported up front so its import is not counted as an
 OK = (sio.CloudFileError, FileNotFoundError, PermissionError, IsADirectoryError)
 out = sys.stdout
 sys.stdout = sys.stderr
+out.write("ready\n")
+out.flush()
 for line in sys.stdin:
     path = line.rstrip("\n")
     tracemalloc.start()
@@ -256,9 +257,16 @@ class Worker:
     def start(self):
         self.proc = subprocess.Popen([sys.executable, "-c", WORKER, str(ROOT)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, bufsize=0)
+        # Wait for the imports (torch comes with sne) so that start-up never counts as a hang.
+        if self.proc.stdout.readline() != b"ready\n":
+            raise RuntimeError("fuzz worker failed to start")
 
     def run(self, path: str) -> dict:
-        if self.proc is None or self.proc.poll() is not None:
+        if self.proc is not None and self.proc.poll() is not None:
+            rc = self.proc.returncode
+            self._close()
+            return {"status": "crash", "rc": rc}
+        if self.proc is None:
             self.start()
         self.proc.stdin.write((path + "\n").encode())
         buf = b""
@@ -272,7 +280,7 @@ class Worker:
             chunk = os.read(self.proc.stdout.fileno(), 65536)
             if not chunk:
                 rc = self.proc.wait()
-                self.proc = None
+                self._close()
                 return {"status": "crash", "rc": rc}
             buf += chunk
         return json.loads(buf)
@@ -281,7 +289,15 @@ class Worker:
         if self.proc is not None:
             self.proc.kill()
             self.proc.wait()
-            self.proc = None
+            self._close()
+
+    def _close(self):
+        for f in (self.proc.stdin, self.proc.stdout):
+            try:
+                f.close()
+            except OSError:  # a broken pipe to a dead worker
+                pass
+        self.proc = None
 
 
 def fuzz(inputs: int, seed: int, workdir: Path, log=None) -> dict:

@@ -94,7 +94,9 @@ def reader_errors(path, what: str):
         raise
     except MemoryError:
         raise CloudFileError(f"{path}: not enough memory to read this {what} file") from None
-    except Exception as exc:  # noqa: BLE001 -- the net: every reader failure is one error type
+    except (SystemExit, GeneratorExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001 -- the net; BaseException: pyo3's PanicException (lazrs) is one
         msg = str(exc).split("\n")[0][:200]
         raise CloudFileError(f"{path}: cannot read the {what} file ({type(exc).__name__}: {msg})") from None
 

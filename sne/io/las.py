@@ -63,6 +63,14 @@ def _check_header(path, head: bytes, size: int, raw: bytes) -> int:
             evlr_start = 0
     if offset > size:
         raise CloudFileError(f"{path}: LAS header puts the points at byte {offset}, past the end ({size} bytes)")
+    header_size, = struct.unpack_from("<H", head, 94)
+    n_vlr, = struct.unpack_from("<I", head, 100)
+    if header_size > offset or n_vlr * 54 > offset - header_size:  # VLRs lie between header and points
+        raise CloudFileError(f"{path}: LAS header declares {n_vlr} VLRs, which do not fit between the header "
+                             f"({header_size} bytes) and the points (byte {offset})")
+    if minor >= 4 and evlr_start and (evlr_start > size or n_evlr * 60 > size - evlr_start):
+        raise CloudFileError(f"{path}: LAS header declares {n_evlr} EVLRs at byte {evlr_start}, "
+                             f"which do not fit in the file ({size} bytes)")
     if not fmt & 0xC0:  # uncompressed: count x record length must fit
         end = evlr_start if evlr_start else size
         if offset + count * rec_len > end:

@@ -52,6 +52,13 @@ class Ragged:
     def __len__(self) -> int:
         return len(self.counts)
 
+    @staticmethod
+    def make(counts: np.ndarray, values: np.ndarray):
+        """`(R, L)` when every row has L items (what a uniform list reads as), else a Ragged."""
+        if len(counts) and np.all(counts == counts[0]):
+            return values.reshape(len(counts), int(counts[0]))
+        return Ragged(counts, values)
+
     def to_objects(self) -> np.ndarray:
         out = np.empty(len(self.counts), dtype=object)
         out[:] = np.split(self.values, np.cumsum(self.counts)[:-1]) if len(self.counts) else []
@@ -232,7 +239,7 @@ def _read_binary_ragged(path, raw, pos, e, bo):
     for p in e.properties:
         v = np.frombuffer(bytes(vals[p.name]), dtype=bo + p.code)
         if p.len_code:
-            data[p.name] = Ragged(np.frombuffer(bytes(lens[p.name]), dtype=bo + p.len_code).astype(np.int64), v)
+            data[p.name] = Ragged.make(np.frombuffer(bytes(lens[p.name]), dtype=bo + p.len_code).astype(np.int64), v)
         else:
             data[p.name] = v
     return data, pos
@@ -338,7 +345,7 @@ def _read_ascii_ragged(path, lines, e):
     data = {}
     for p in e.properties:
         v = np.frombuffer(vals[p.name], dtype=p.code).copy() if len(vals[p.name]) else np.empty(0, p.code)
-        data[p.name] = Ragged(np.array(lens[p.name], dtype=np.int64), v) if p.len_code else v
+        data[p.name] = Ragged.make(np.array(lens[p.name], dtype=np.int64), v) if p.len_code else v
     return data
 
 
