@@ -16,10 +16,11 @@ void register_normals(py::module_& m);
 void register_attention(py::module_& m);
 void register_merge(py::module_& m);
 void register_raycast(py::module_& m);
+void register_orient(py::module_& m);
 }  // namespace sne
 
 PYBIND11_MODULE(_core, m) {
-  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, merge, ray casting";
+  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, merge, ray casting, orientation";
   sne::register_knn(m);
   sne::register_patches(m);
   sne::register_graph(m);
@@ -28,6 +29,7 @@ PYBIND11_MODULE(_core, m) {
   sne::register_attention(m);
   sne::register_merge(m);
   sne::register_raycast(m);
+  sne::register_orient(m);
 
   py::dict info;
   info["nanoflann_version"] = SNE_NANOFLANN_VERSION_STR;

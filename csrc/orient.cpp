@@ -1,0 +1,481 @@
+// Normal orientation (policy in sne/orient.py):
+//  * orient_graph: the symmetrised k-NN graph over the points (each undirected
+//    edge once), with edge cost 1 - |n_i . n_j| + distance_weight * d_ij / mean(d).
+//  * orient_mst (Hoppe et al. 1992): minimum spanning forest of that graph by
+//    Kruskal (LSD radix sort of the float costs, O(E); union-find with union by
+//    size and path halving), then signs propagated breadth-first over each tree
+//    from a seed whose sign is known: of the component's six axis-extreme points,
+//    the one whose normal is most aligned with its axis (a closed surface's
+//    normal at its +x extreme points along +x). No dense structure anywhere, so
+//    large flat faces (all costs ~0, ties everywhere) cost the same as a sphere.
+//  * orient_outward_votes: a coarse ray-parity test for closed shapes. Points are
+//    voxelised, the occupancy dilated, and the empty space reachable from the grid
+//    border flood-filled as "exterior". From each point one marches along +n and
+//    -n to the first empty voxel: a normal pointing outward finds exterior on its
+//    + side and enclosed space on its - side. Votes are counted per component;
+//    open or leaky surfaces give exterior on both sides and abstain.
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <mutex>
+#include <numeric>
+#include <vector>
+
+#include "common.h"
+#include "kdtree.h"
+#include "parallel.h"
+
+namespace sne {
+namespace {
+
+struct Graph {
+  std::vector<uint32_t> a, b;  // edge endpoints, a < b not implied
+  std::vector<float> cost;
+  float median_knn_radius = 0;  // median distance to the k-th neighbour (a sampling scale)
+};
+
+void check_cloud(const farray& pts, const farray& nrm) {
+  require_shape(pts, "points", {-1, 3});
+  require_shape(nrm, "normals", {pts.shape(0), 3});
+  if (pts.shape(0) < 1) throw std::invalid_argument("points: empty");
+}
+
+// k nearest other points of every point (self dropped), (n, k) row-major.
+std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
+  KDTree tree(std::vector<float>(p, p + 3 * n), 16);
+  std::vector<uint32_t> nb(n * k);
+  const size_t kq = k + 1;
+  parallel_for(n, nw, 512, [&](size_t lo, size_t hi) {
+    std::vector<HeapKNNResult::Entry> scratch;
+    std::vector<int64_t> idx(kq);
+    for (size_t i = lo; i < hi; ++i) {
+      tree.knn(p + 3 * i, kq, idx.data(), nullptr, scratch);
+      // Drop i itself (usually first; with duplicates, anywhere among the ties).
+      size_t t = 0;
+      bool dropped = false;
+      for (size_t j = 0; j < kq && t < k; ++j) {
+        if (!dropped && idx[j] == static_cast<int64_t>(i)) {
+          dropped = true;
+          continue;
+        }
+        nb[i * k + t++] = static_cast<uint32_t>(idx[j]);
+      }
+    }
+  });
+  return nb;
+}
+
+// Symmetrised graph: edge {i, j} for j in knn(i), kept once -- by the smaller
+// index when the relation is mutual, else by the point that lists the other.
+// Edges come out in a deterministic order (by i, then neighbour rank).
+Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float distance_weight, int nw) {
+  std::vector<uint32_t> nb = knn_rows(p, n, k, nw);
+  std::vector<uint8_t> keep(n * k);
+  std::vector<size_t> count(n + 1, 0);
+  parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
+    for (size_t i = lo; i < hi; ++i) {
+      size_t c = 0;
+      for (size_t t = 0; t < k; ++t) {
+        const uint32_t j = nb[i * k + t];
+        bool kept = true;
+        if (j < i) {  // mutual edges are kept by the smaller index
+          const uint32_t* row = &nb[static_cast<size_t>(j) * k];
+          for (size_t s = 0; s < k; ++s)
+            if (row[s] == i) {
+              kept = false;
+              break;
+            }
+        }
+        if (j == i) kept = false;  // only when all k+1 nearest are duplicates of i
+        keep[i * k + t] = kept;
+        c += kept;
+      }
+      count[i + 1] = c;
+    }
+  });
+  for (size_t i = 0; i < n; ++i) count[i + 1] += count[i];
+  const size_t E = count[n];
+  Graph g;
+  {
+    std::vector<float> rk(n);
+    for (size_t i = 0; i < n; ++i) {
+      const size_t j = nb[i * k + k - 1];
+      const float dx = p[3 * i] - p[3 * j], dy = p[3 * i + 1] - p[3 * j + 1], dz = p[3 * i + 2] - p[3 * j + 2];
+      rk[i] = dx * dx + dy * dy + dz * dz;
+    }
+    std::nth_element(rk.begin(), rk.begin() + n / 2, rk.end());
+    g.median_knn_radius = std::sqrt(rk[n / 2]);
+  }
+  g.a.resize(E);
+  g.b.resize(E);
+  g.cost.resize(E);
+  std::vector<float> dist(E);
+  parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
+    for (size_t i = lo; i < hi; ++i) {
+      size_t e = count[i];
+      for (size_t t = 0; t < k; ++t) {
+        if (!keep[i * k + t]) continue;
+        const uint32_t j = nb[i * k + t];
+        const float* ni = nr + 3 * i;
+        const float* nj = nr + 3 * static_cast<size_t>(j);
+        const float dot = ni[0] * nj[0] + ni[1] * nj[1] + ni[2] * nj[2];
+        const float dx = p[3 * i] - p[3 * j], dy = p[3 * i + 1] - p[3 * j + 1], dz = p[3 * i + 2] - p[3 * j + 2];
+        g.a[e] = static_cast<uint32_t>(i);
+        g.b[e] = j;
+        g.cost[e] = std::max(0.0f, 1.0f - std::fabs(dot));
+        dist[e] = std::sqrt(dx * dx + dy * dy + dz * dz);
+        ++e;
+      }
+    }
+  });
+  if (distance_weight > 0 && E > 0) {
+    double sum = 0;
+    for (float d : dist) sum += d;
+    const double mean = sum / static_cast<double>(E);
+    if (mean > 0) {
+      const float f = static_cast<float>(distance_weight / mean);
+      for (size_t e = 0; e < E; ++e) g.cost[e] += f * dist[e];
+    }
+  }
+  return g;
+}
+
+// Edge indices sorted by cost ascending, ties by edge index: LSD radix sort on
+// the float bit patterns (costs are >= 0, so their bits order like the values).
+std::vector<uint32_t> sort_edges(const std::vector<float>& cost) {
+  const size_t E = cost.size();
+  std::vector<uint32_t> key(E), idx(E), key2(E), idx2(E);
+  for (size_t e = 0; e < E; ++e) {
+    std::memcpy(&key[e], &cost[e], 4);
+    idx[e] = static_cast<uint32_t>(e);
+  }
+  for (int pass = 0; pass < 4; ++pass) {
+    const int shift = 8 * pass;
+    size_t hist[257] = {0};
+    for (size_t e = 0; e < E; ++e) ++hist[((key[e] >> shift) & 0xFF) + 1];
+    if (hist[1] == E && pass > 0) continue;  // all zero in this byte: order unchanged
+    for (int b = 0; b < 256; ++b) hist[b + 1] += hist[b];
+    for (size_t e = 0; e < E; ++e) {
+      const size_t pos = hist[(key[e] >> shift) & 0xFF]++;
+      key2[pos] = key[e];
+      idx2[pos] = idx[e];
+    }
+    key.swap(key2);
+    idx.swap(idx2);
+  }
+  return idx;
+}
+
+struct UnionFind {
+  std::vector<uint32_t> parent, size;
+  uint64_t steps = 0;  // parent-pointer hops, the work that could degrade
+  explicit UnionFind(size_t n) : parent(n), size(n, 1) {
+    std::iota(parent.begin(), parent.end(), 0u);
+  }
+  uint32_t find(uint32_t x) {
+    while (parent[x] != x) {
+      parent[x] = parent[parent[x]];
+      x = parent[x];
+      ++steps;
+    }
+    return x;
+  }
+  bool unite(uint32_t x, uint32_t y) {
+    x = find(x);
+    y = find(y);
+    if (x == y) return false;
+    if (size[x] < size[y]) std::swap(x, y);
+    parent[y] = x;
+    size[x] += size[y];
+    return true;
+  }
+};
+
+py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers) {
+  check_cloud(pts, nrm);
+  const size_t n = static_cast<size_t>(pts.shape(0));
+  if (k < 1 || k >= n) throw std::invalid_argument("k must be in [1, n_points - 1], got " + std::to_string(k));
+  if (!(distance_weight >= 0)) throw std::invalid_argument("distance_weight must be >= 0");
+  require_coordinates(pts.data(), n, "points");
+  const int nw = resolve_workers(workers);
+  Graph g;
+  {
+    py::gil_scoped_release release;
+    g = build_graph(pts.data(), nrm.data(), n, k, distance_weight, nw);
+  }
+  const size_t E = g.cost.size();
+  py::array_t<int64_t> edges({static_cast<py::ssize_t>(E), py::ssize_t(2)});
+  py::array_t<float> cost(static_cast<py::ssize_t>(E));
+  int64_t* ep = edges.mutable_data();
+  for (size_t e = 0; e < E; ++e) {
+    ep[2 * e] = g.a[e];
+    ep[2 * e + 1] = g.b[e];
+  }
+  std::memcpy(cost.mutable_data(), g.cost.data(), E * sizeof(float));
+  return py::make_tuple(edges, cost);
+}
+
+py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers) {
+  check_cloud(pts, nrm);
+  const size_t n = static_cast<size_t>(pts.shape(0));
+  if (k < 1 || (n > 1 && k >= n)) throw std::invalid_argument("k must be in [1, n_points - 1], got " + std::to_string(k));
+  if (!(distance_weight >= 0)) throw std::invalid_argument("distance_weight must be >= 0");
+  require_coordinates(pts.data(), n, "points");
+  const int nw = resolve_workers(workers);
+  const float* P = pts.data();
+  const float* N = nrm.data();
+  py::array_t<float> out({static_cast<py::ssize_t>(n), py::ssize_t(3)});
+  py::array_t<float> conf(static_cast<py::ssize_t>(n));
+  py::array_t<int64_t> label(static_cast<py::ssize_t>(n));
+  py::array_t<int64_t> parent(static_cast<py::ssize_t>(n));
+  float* op = out.mutable_data();
+  float* cp = conf.mutable_data();
+  int64_t* lp = label.mutable_data();
+  int64_t* pp = parent.mutable_data();
+  size_t n_edges = 0, n_components = 0, n_tree = 0;
+  uint64_t find_steps = 0, bfs_visits = 0;
+  double tree_cost = 0;
+  float median_knn_radius = 0;
+  {
+    py::gil_scoped_release release;
+    Graph g;
+    if (n > 1) g = build_graph(P, N, n, k, distance_weight, nw);
+    n_edges = g.cost.size();
+    median_knn_radius = g.median_knn_radius;
+    const std::vector<uint32_t> order = sort_edges(g.cost);
+    // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
+    UnionFind uf(n);
+    std::vector<uint32_t> ta, tb;
+    ta.reserve(n);
+    tb.reserve(n);
+    for (size_t r = 0; r < order.size() && ta.size() + 1 < n; ++r) {
+      const uint32_t e = order[r];
+      if (uf.unite(g.a[e], g.b[e])) {
+        ta.push_back(g.a[e]);
+        tb.push_back(g.b[e]);
+        tree_cost += g.cost[e];
+      }
+    }
+    n_tree = ta.size();
+    g = Graph();  // free the graph before the traversal
+    std::vector<uint32_t> start(n + 1, 0), adj(2 * n_tree);
+    for (size_t t = 0; t < n_tree; ++t) {
+      ++start[ta[t] + 1];
+      ++start[tb[t] + 1];
+    }
+    for (size_t i = 0; i < n; ++i) start[i + 1] += start[i];
+    {
+      std::vector<uint32_t> fill(start.begin(), start.end() - 1);
+      for (size_t t = 0; t < n_tree; ++t) {
+        adj[fill[ta[t]]++] = tb[t];
+        adj[fill[tb[t]]++] = ta[t];
+      }
+    }
+    // Components labelled in order of their lowest point index.
+    std::vector<int64_t> comp_of_root(n, -1);
+    for (size_t i = 0; i < n; ++i) {
+      const uint32_t r = uf.find(static_cast<uint32_t>(i));
+      if (comp_of_root[r] < 0) comp_of_root[r] = static_cast<int64_t>(n_components++);
+      lp[i] = comp_of_root[r];
+    }
+    find_steps = uf.steps;
+    // Seed candidates: per component, argmin/argmax along x, y, z.
+    std::vector<std::array<uint32_t, 6>> ext(n_components);
+    std::vector<uint8_t> seen(n_components, 0);
+    for (size_t i = 0; i < n; ++i) {
+      const size_t c = static_cast<size_t>(lp[i]);
+      auto& e = ext[c];
+      if (!seen[c]) {
+        seen[c] = 1;
+        e.fill(static_cast<uint32_t>(i));
+        continue;
+      }
+      for (int d = 0; d < 3; ++d) {
+        if (P[3 * i + d] < P[3 * size_t(e[2 * d]) + d]) e[2 * d] = static_cast<uint32_t>(i);
+        if (P[3 * i + d] > P[3 * size_t(e[2 * d + 1]) + d]) e[2 * d + 1] = static_cast<uint32_t>(i);
+      }
+    }
+    std::vector<uint8_t> done(n, 0);
+    std::vector<uint32_t> queue;
+    queue.reserve(n);
+    for (size_t c = 0; c < n_components; ++c) {
+      uint32_t seed = ext[c][0];
+      float best = -1, sign = 1;
+      for (int s = 0; s < 6; ++s) {
+        const uint32_t i = ext[c][s];
+        const float v = N[3 * size_t(i) + s / 2] * ((s & 1) ? 1.0f : -1.0f);  // n . outward axis
+        if (std::fabs(v) > best) {
+          best = std::fabs(v);
+          seed = i;
+          sign = v < 0 ? -1.0f : 1.0f;
+        }
+      }
+      for (int d = 0; d < 3; ++d) op[3 * size_t(seed) + d] = sign * N[3 * size_t(seed) + d];
+      cp[seed] = best;
+      pp[seed] = -1;
+      done[seed] = 1;
+      queue.clear();
+      queue.push_back(seed);
+      for (size_t h = 0; h < queue.size(); ++h) {
+        const uint32_t u = queue[h];
+        ++bfs_visits;
+        const float* nu = op + 3 * size_t(u);
+        for (uint32_t t = start[u]; t < start[u + 1]; ++t) {
+          const uint32_t v = adj[t];
+          if (done[v]) continue;
+          done[v] = 1;
+          const float* nv = N + 3 * size_t(v);
+          const float dot = nu[0] * nv[0] + nu[1] * nv[1] + nu[2] * nv[2];
+          const float s = dot < 0 ? -1.0f : 1.0f;
+          for (int d = 0; d < 3; ++d) op[3 * size_t(v) + d] = s * nv[d];
+          cp[v] = std::fabs(dot);
+          pp[v] = u;
+          queue.push_back(v);
+        }
+      }
+    }
+  }
+  py::dict info;
+  info["n_edges"] = n_edges;
+  info["n_tree_edges"] = n_tree;
+  info["n_components"] = n_components;
+  info["find_steps"] = find_steps;
+  info["bfs_visits"] = bfs_visits;
+  info["tree_cost"] = tree_cost;
+  info["median_knn_radius"] = median_knn_radius;
+  return py::make_tuple(out, conf, label, parent, info);
+}
+
+// Per component c: votes(c, 0) = points whose normal points to exterior space on
+// its + side and enclosed space on its - side, votes(c, 1) = the reverse.
+py::array_t<int64_t> orient_outward_votes(const farray& pts, const farray& nrm, const iarray& labels,
+                                          size_t n_components, float cell, int dilate, int max_steps,
+                                          int workers) {
+  check_cloud(pts, nrm);
+  const size_t n = static_cast<size_t>(pts.shape(0));
+  require_shape(labels, "labels", {static_cast<py::ssize_t>(n)});
+  if (!(cell > 0) || !std::isfinite(cell)) throw std::invalid_argument("cell must be > 0");
+  if (dilate < 0 || max_steps < 1) throw std::invalid_argument("dilate must be >= 0 and max_steps >= 1");
+  require_coordinates(pts.data(), n, "points");
+  const int64_t* L = labels.data();
+  for (size_t i = 0; i < n; ++i)
+    if (L[i] < 0 || static_cast<size_t>(L[i]) >= n_components)
+      throw std::invalid_argument("labels must be in [0, n_components)");
+  const int nw = resolve_workers(workers);
+  const float* P = pts.data();
+  const float* N = nrm.data();
+  float lo[3], hi[3];
+  for (int d = 0; d < 3; ++d) lo[d] = hi[d] = P[d];
+  for (size_t i = 1; i < n; ++i)
+    for (int d = 0; d < 3; ++d) {
+      lo[d] = std::min(lo[d], P[3 * i + d]);
+      hi[d] = std::max(hi[d], P[3 * i + d]);
+    }
+  const int pad = dilate + 2;
+  int64_t dim[3];
+  for (int d = 0; d < 3; ++d) dim[d] = static_cast<int64_t>(std::floor((hi[d] - lo[d]) / cell)) + 1 + 2 * pad;
+  if (static_cast<double>(dim[0]) * dim[1] * dim[2] > 64e6)
+    throw std::invalid_argument("cell too small: the grid would exceed 64M voxels");
+  const int64_t sx = 1, sy = dim[0], sz = dim[0] * dim[1], total = sz * dim[2];
+  auto cell_of = [&](const float* q, int64_t c[3]) {
+    for (int d = 0; d < 3; ++d)
+      c[d] = static_cast<int64_t>(std::floor((q[d] - lo[d]) / cell)) + pad;
+  };
+  std::vector<int64_t> votes(2 * n_components, 0);
+  {
+    py::gil_scoped_release release;
+    // 0 empty, 1 occupied, 2 exterior
+    std::vector<uint8_t> grid(static_cast<size_t>(total), 0);
+    for (size_t i = 0; i < n; ++i) {
+      int64_t c[3];
+      cell_of(P + 3 * i, c);
+      grid[c[0] * sx + c[1] * sy + c[2] * sz] = 1;
+    }
+    for (int it = 0; it < dilate; ++it) {  // 6-neighbour dilation closes sampling gaps
+      std::vector<uint8_t> next(grid);
+      for (int64_t z = 1; z + 1 < dim[2]; ++z)
+        for (int64_t y = 1; y + 1 < dim[1]; ++y)
+          for (int64_t x = 1; x + 1 < dim[0]; ++x) {
+            const int64_t v = x * sx + y * sy + z * sz;
+            if (grid[v]) continue;
+            if (grid[v - sx] | grid[v + sx] | grid[v - sy] | grid[v + sy] | grid[v - sz] | grid[v + sz]) next[v] = 1;
+          }
+      grid.swap(next);
+    }
+    std::vector<int64_t> queue;
+    auto push = [&](int64_t v) {
+      if (grid[v] == 0) {
+        grid[v] = 2;
+        queue.push_back(v);
+      }
+    };
+    for (int64_t z = 0; z < dim[2]; ++z)
+      for (int64_t y = 0; y < dim[1]; ++y)
+        for (int64_t x = 0; x < dim[0]; ++x)
+          if (x == 0 || y == 0 || z == 0 || x == dim[0] - 1 || y == dim[1] - 1 || z == dim[2] - 1)
+            push(x * sx + y * sy + z * sz);
+    for (size_t h = 0; h < queue.size(); ++h) {
+      const int64_t v = queue[h];
+      const int64_t x = v % dim[0], y = (v / dim[0]) % dim[1], z = v / sz;
+      if (x > 0) push(v - sx);
+      if (x + 1 < dim[0]) push(v + sx);
+      if (y > 0) push(v - sy);
+      if (y + 1 < dim[1]) push(v + sy);
+      if (z > 0) push(v - sz);
+      if (z + 1 < dim[2]) push(v + sz);
+    }
+    std::vector<int64_t>().swap(queue);
+    // March from each point along +n / -n in half-cell steps to the first empty
+    // voxel; returns its state (0 enclosed, 2 exterior) or 1 when none was met.
+    auto march = [&](const float* q, const float* d, float s) -> uint8_t {
+      float x[3];
+      for (int step = 1; step <= 2 * max_steps; ++step) {
+        for (int a = 0; a < 3; ++a) x[a] = q[a] + s * d[a] * (0.5f * cell * step);
+        int64_t c[3];
+        cell_of(x, c);
+        if (c[0] < 0 || c[1] < 0 || c[2] < 0 || c[0] >= dim[0] || c[1] >= dim[1] || c[2] >= dim[2]) return 2;
+        const uint8_t g = grid[c[0] * sx + c[1] * sy + c[2] * sz];
+        if (g != 1) return g;
+      }
+      return 1;
+    };
+    std::mutex mu;
+    parallel_for(n, nw, 4096, [&](size_t b, size_t e) {
+      std::vector<int64_t> local(2 * n_components, 0);
+      for (size_t i = b; i < e; ++i) {
+        const float* d = N + 3 * i;
+        const uint8_t plus = march(P + 3 * i, d, 1.0f), minus = march(P + 3 * i, d, -1.0f);
+        if (plus == 2 && minus == 0) ++local[2 * size_t(L[i])];
+        else if (plus == 0 && minus == 2) ++local[2 * size_t(L[i]) + 1];
+      }
+      std::lock_guard<std::mutex> lock(mu);
+      for (size_t t = 0; t < local.size(); ++t) votes[t] += local[t];
+    });
+  }
+  py::array_t<int64_t> out({static_cast<py::ssize_t>(n_components), py::ssize_t(2)});
+  std::memcpy(out.mutable_data(), votes.data(), votes.size() * sizeof(int64_t));
+  return out;
+}
+
+}  // namespace
+
+void register_orient(py::module_& m) {
+  m.def("orient_graph", &orient_graph, py::arg("points"), py::arg("normals"), py::arg("k"),
+        py::arg("distance_weight"), py::arg("workers"),
+        "(N,3), (N,3) -> (edges (E,2) int64, cost (E,) float32): the symmetrised k-NN graph, "
+        "each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)");
+  m.def("orient_mst", &orient_mst, py::arg("points"), py::arg("normals"), py::arg("k"),
+        py::arg("distance_weight"), py::arg("workers"),
+        "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
+        "parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component");
+  m.def("orient_outward_votes", &orient_outward_votes, py::arg("points"), py::arg("normals"),
+        py::arg("labels"), py::arg("n_components"), py::arg("cell"), py::arg("dilate"),
+        py::arg("max_steps"), py::arg("workers"),
+        "-> (C, 2) int64: per component, points whose normal points outward / inward by a "
+        "voxel flood-fill parity test");
+}
+
+}  // namespace sne

@@ -1,0 +1,242 @@
+"""`sne.orient_normals`: consistent (and, for closed shapes, outward) normal orientation.
+
+Stage: after normal estimation. In: a cloud `(N, 3)` and unoriented normals `(N, 3)`
+(NumPy, torch, or an `open3d.geometry.PointCloud` holding both). Out: the same normals
+with their signs chosen, `(N, 3)` float32, and on request a per-point confidence `(N,)`.
+
+Methods
+    mst (Hoppe et al. 1992)
+        The symmetrised k-NN graph with edge cost ``1 - |n_i . n_j|`` (plus
+        ``distance_weight`` x the edge length over the mean edge length), its minimum
+        spanning forest (Kruskal: radix-sorted costs and union-find, O(E) after the
+        kd-tree; no dense structure, so large flat faces cost what a sphere does), then
+        signs propagated breadth-first over each tree. Every connected component of the
+        graph is oriented on its own, from a seed whose sign is known: of the
+        component's six axis-extreme points, the one whose normal is most aligned with
+        its axis is made to point away from the component along that axis.
+        Confidence: ``|n_i . n_parent|`` over the tree edge that set the sign (the
+        seed's: ``|n . axis|``); low values mark the points a wrong flip is likeliest at.
+    viewpoint
+        Each normal is flipped towards the sensor: a position `(3,)`, or one per point
+        `(N, 3)` for merged scans. Confidence: ``|cos|`` of the angle between the normal
+        and the direction to the sensor (grazing views are the uncertain ones).
+    auto (default)
+        The viewpoint when one is given; otherwise mst, then a global outward check per
+        component for closed shapes: the points are voxelised (cell ~ the sampling
+        scale, occupancy dilated once to close sampling gaps), the empty space reachable
+        from outside is flood-filled, and every point marches along +n and -n to the
+        first empty voxel. A component whose normals mostly find enclosed space on
+        their + side is flipped. Open or leaky surfaces abstain (exterior on both
+        sides); components that abstain are retried on grids twice as coarse (sparse
+        regions leak at the fine scale), down to ~12 voxels across, and otherwise
+        keep the mst seed's sign. Nested shells (a cavity inside a solid)
+        are each made to point away from their own enclosed space.
+
+The C++ work (`sne._core.orient_mst`, `orient_outward_votes`) runs threaded, with the
+GIL released. Points cross the boundary once (`sne._validate.as_cloud`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._validate import _real_array, as_cloud, check_int, resolve_workers
+
+__all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "METHODS", "orient_normals"]
+
+METHODS = ("auto", "mst", "viewpoint")
+DEFAULT_K = 10
+#: Weight of the edge length (over the mean edge length) added to 1 - |n_i . n_j|.
+DEFAULT_DISTANCE_WEIGHT = 0.0
+# Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
+# the cloud's extent, so the grid stays small), doubled while components abstain; a
+# component decides only when at least this fraction of its points (and 8) voted.
+_CELL_FACTOR = 1.5
+_MAX_CELLS_PER_AXIS = 160
+_MIN_CELLS_PER_AXIS = 12
+_MIN_VOTE_FRACTION = 0.01
+_DILATE = 1
+_MAX_MARCH_CELLS = 8
+
+
+def _is_open3d(obj) -> bool:
+    return type(obj).__module__.startswith("open3d")
+
+
+def _check_normals(normals, n: int, name: str = "normals") -> np.ndarray:
+    """`(n, 3)` float64 copy of the normals; raises on a wrong shape or dtype."""
+    arr = _real_array(normals, name)
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] != n:
+        raise ValueError(f"{name}: expected shape ({n}, 3) (one per point), got {arr.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.array(arr, dtype=np.float64)
+
+
+def _bad_rows(bad: np.ndarray, what: str, name: str, hint: str) -> None:
+    count = int(np.count_nonzero(bad))
+    if count:
+        raise ValueError(f"{name} has {count} row(s) {what} (first at row {int(np.argmax(bad))}); {hint}")
+
+
+def _check_viewpoint(viewpoint, n: int) -> np.ndarray:
+    """`(3,)` or `(n, 3)` finite float64 sensor position(s)."""
+    arr = _real_array(viewpoint, "viewpoint")
+    if not (arr.shape == (3,) or arr.shape == (n, 3)):
+        raise ValueError(f"viewpoint: expected shape (3,) or ({n}, 3) (one sensor position per point), "
+                         f"got {arr.shape}")
+    arr = np.asarray(arr, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError("viewpoint: contains NaN or inf")
+    return arr
+
+
+def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.ndarray):
+    """Signs (+1/-1, `(M,)`) that turn each unit normal towards its sensor, and |cos| `(M,)`."""
+    to_sensor = viewpoint - points_user
+    dist = np.linalg.norm(to_sensor, axis=1)
+    dot = np.einsum("ij,ij->i", unit, to_sensor)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.where(dist > 0, np.abs(dot) / dist, 0.0)
+    return np.where(dot < 0, -1.0, 1.0), cos
+
+
+def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
+                   radius: float, workers: int):
+    """Per component: -1 to flip, +1 to keep (`(C,)`), and the deciding votes `(C, 2)`
+    (outward, inward; zeros where no grid decided)."""
+    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0))) if len(pts) else 0.0
+    cell = max(_CELL_FACTOR * radius, extent / _MAX_CELLS_PER_AXIS)
+    flip = np.ones(n_comp)
+    final = np.zeros((n_comp, 2), dtype=np.int64)
+    if not cell > 0:  # a single location: nothing to decide
+        return flip, final
+    sizes = np.bincount(labels, minlength=n_comp)
+    undecided = np.ones(n_comp, dtype=bool)
+    # Sparse regions leak (the flood fill gets inside and everything abstains): retry
+    # the undecided components on coarser grids, down to ~12 cells across.
+    while undecided.any():
+        votes = core.orient_outward_votes(pts, oriented, labels, n_comp, cell, _DILATE, _MAX_MARCH_CELLS,
+                                          workers)
+        decided = undecided & (votes.sum(axis=1) >= np.maximum(8, _MIN_VOTE_FRACTION * sizes))
+        flip[decided & (votes[:, 1] > votes[:, 0])] = -1.0
+        final[decided] = votes[decided]
+        undecided &= ~decided
+        cell *= 2.0
+        if cell > extent / _MIN_CELLS_PER_AXIS:
+            break
+    return flip, final
+
+
+def orient_normals(
+    points,
+    normals=None,
+    method: str = "auto",
+    k: int | None = None,
+    viewpoint=None,
+    *,
+    distance_weight: float = DEFAULT_DISTANCE_WEIGHT,
+    return_confidence: bool = False,
+    return_info: bool = False,
+    drop_invalid: bool = False,
+    workers: int = -1,
+):
+    """Orient normals consistently (and outward on closed shapes); see the module doc.
+
+    points: `(N, 3)` array-like (NumPy of any real dtype, torch tensor) or an
+        `open3d.geometry.PointCloud`; for a cloud, `normals=None` takes the cloud's own
+        normals, and the cloud's normals are replaced by the oriented ones.
+    normals: `(N, 3)` finite, non-zero vectors (any length; only their signs change).
+    method: "auto" (default), "mst" or "viewpoint".
+    k: neighbours per point in the mst graph (default 10; capped at N - 1).
+    viewpoint: sensor position `(3,)`, or `(N, 3)` one per point, in the points'
+        coordinates. Required by "viewpoint", used by "auto", refused by "mst".
+    distance_weight: mst edge cost ``1 - |n_i . n_j| + distance_weight * d_ij / mean(d)``.
+    return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
+    return_info: also return a dict (method used, components, graph size, votes, ...).
+    drop_invalid: rows with NaN/inf coordinates or NaN/inf/zero normals raise
+        ValueError by default; with True they are left out and get NaN output rows
+        (confidence 0).
+    workers: threads (-1: the CPUs available).
+    Returns `(N, 3)` float32 oriented normals, or a tuple
+    `(normals[, confidence][, info])`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method == "viewpoint" and viewpoint is None:
+        raise ValueError("method 'viewpoint' needs viewpoint= (the sensor position, (3,) or (N, 3))")
+    if method == "mst" and viewpoint is not None:
+        raise ValueError("viewpoint is not used by method 'mst' (use method='viewpoint' or 'auto')")
+    if isinstance(distance_weight, bool) or not isinstance(distance_weight, (int, float, np.floating, np.integer)) \
+            or not np.isfinite(distance_weight) or distance_weight < 0:
+        raise ValueError(f"distance_weight: expected a finite number >= 0, got {distance_weight!r}")
+    k = check_int(DEFAULT_K if k is None else k, "k")
+    nthreads = resolve_workers(workers)
+
+    o3d_cloud = points if _is_open3d(points) else None
+    if normals is None:
+        if o3d_cloud is None:
+            raise ValueError("normals: expected (N, 3) normals to orient, got None")
+        if not o3d_cloud.has_normals():
+            raise ValueError("normals: the open3d cloud has no normals; estimate them first "
+                             "(sne.estimate_normals fills them in)")
+        normals = np.asarray(o3d_cloud.normals)
+    cloud = as_cloud(points, "points", allow_invalid=drop_invalid, min_points=1)
+    n_input = cloud.n_input
+    given = _check_normals(normals, n_input)
+    vp = _check_viewpoint(viewpoint, n_input) if viewpoint is not None else None
+
+    length = np.linalg.norm(given, axis=1)
+    finite_n = np.isfinite(given).all(axis=1)
+    hint = "remove those rows or pass drop_invalid=True (CLI: --drop-invalid)"
+    if not drop_invalid:
+        _bad_rows(~finite_n, "with NaN or inf", "normals", hint)
+        _bad_rows(~(length > 0), "of zero length", "normals", "every point needs a direction to orient")
+    point_ok = cloud.valid if cloud.valid is not None else np.ones(n_input, dtype=bool)
+    keep = point_ok & finite_n & (length > 0) & np.isfinite(length)
+    if not keep.any():
+        raise ValueError("no point has both finite coordinates and a finite non-zero normal")
+    # Rows kept among the cloud's valid points (as_cloud already dropped invalid points).
+    sub = keep[point_ok]
+    pts = np.ascontiguousarray(cloud.points[sub])
+    unit = given[keep] / length[keep, None]
+    m = pts.shape[0]
+    info: dict = {"n_points": n_input, "n_oriented": m}
+
+    if vp is not None and method in ("viewpoint", "auto"):
+        p_user = cloud.frame.to_user(pts)
+        sensor = vp if vp.ndim == 1 else vp[keep]
+        sign, conf = _towards_viewpoint(p_user, unit, sensor)
+        info.update(method="viewpoint", n_flipped=int(np.count_nonzero(sign < 0)))
+    else:
+        from . import _core
+
+        kk = min(k, m - 1) if m > 1 else 1
+        unit32 = np.ascontiguousarray(unit, dtype=np.float32)
+        oriented, conf, labels, _parent, mst_info = _core.orient_mst(pts, unit32, kk, float(distance_weight),
+                                                                     nthreads)
+        sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), unit) < 0, -1.0, 1.0)
+        info.update(method="mst", k=kk, components=labels, **mst_info)
+        if method == "auto":
+            flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
+                                         float(mst_info["median_knn_radius"]), nthreads)
+            sign = sign * flip[labels]
+            info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
+        info["n_flipped"] = int(np.count_nonzero(sign < 0))
+
+    out = np.full((n_input, 3), np.nan, dtype=np.float32)
+    out[keep] = (given[keep] * sign[:, None]).astype(np.float32)
+    confidence = np.zeros(n_input, dtype=np.float32)
+    confidence[keep] = np.clip(conf, 0.0, 1.0)
+    if "components" in info:
+        comp = np.full(n_input, -1, dtype=np.int64)
+        comp[keep] = info["components"]
+        info["components"] = comp
+    if o3d_cloud is not None:
+        import open3d as o3d
+
+        o3d_cloud.normals = o3d.utility.Vector3dVector(np.asarray(out, dtype=np.float64))
+    result = [out]
+    if return_confidence:
+        result.append(confidence)
+    if return_info:
+        result.append(info)
+    return out if len(result) == 1 else tuple(result)

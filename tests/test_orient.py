@@ -1,0 +1,334 @@
+"""sne.orient_normals: MST propagation, viewpoint, the outward check; C++ graph/MST vs scipy."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+import sne
+from sne import _core
+from sne.classical import classical_normals
+from sne.orient import _outward_flips
+from sne.shapes import sample_analytic
+
+
+def _random_signs(normals, seed=0):
+    rng = np.random.default_rng(seed)
+    return (normals * rng.choice([-1.0, 1.0], size=(len(normals), 1))).astype(np.float32)
+
+
+def _outward_fraction(oriented, truth):
+    return float(np.mean(np.einsum("ij,ij->i", oriented, truth) > 0))
+
+
+def _box_with_hole(n, rng):
+    """Area-uniform sample of a 2 x 2 x 0.6 slab with a 0.8 x 0.8 square through-hole:
+    ten large flat faces (outer sides, holed top/bottom, inner walls) with outward normals."""
+    rng = np.random.default_rng(rng)
+    a, h, t = 1.0, 0.4, 0.3  # half-size, hole half-size, half-thickness
+    faces = []  # (area, sampler) with sampler(m) -> (points, normals)
+
+    def side(axis, sign, half, inward):
+        def f(m):
+            u = rng.uniform(-half, half, m)
+            z = rng.uniform(-t, t, m)
+            p = np.zeros((m, 3))
+            p[:, axis] = sign * half
+            p[:, 1 - axis] = u
+            p[:, 2] = z
+            nr = np.zeros((m, 3))
+            nr[:, axis] = -sign if inward else sign
+            return p, nr
+        return (2 * half) * (2 * t), f
+
+    for axis in (0, 1):
+        for sign in (-1, 1):
+            faces.append(side(axis, sign, a, inward=False))
+            faces.append(side(axis, sign, h, inward=True))  # hole wall: the solid's outside faces the axis
+
+    def cap(sign):
+        def f(m):
+            out = np.empty((0, 2))
+            while len(out) < m:
+                xy = rng.uniform(-a, a, (2 * m, 2))
+                out = np.vstack([out, xy[np.abs(xy).max(axis=1) > h]])
+            p = np.column_stack([out[:m], np.full(m, sign * t)])
+            return p, np.tile([0.0, 0.0, float(sign)], (m, 1))
+        return (2 * a) ** 2 - (2 * h) ** 2, f
+
+    faces += [cap(-1), cap(1)]
+    areas = np.array([f[0] for f in faces])
+    counts = rng.multinomial(n, areas / areas.sum())
+    parts = [f[1](c) for f, c in zip(faces, counts) if c]
+    return (np.vstack([p for p, _ in parts]).astype(np.float32),
+            np.vstack([q for _, q in parts]).astype(np.float32))
+
+
+# --------------------------------------------------------------------------- accuracy
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+@pytest.mark.parametrize("method", ["auto", "mst"])
+def test_closed_analytic_shapes_come_out_outward(shape, method):
+    p, truth = sample_analytic(shape, 8000, rng=1)
+    n = _random_signs(truth, seed=2)
+    out = sne.orient_normals(p, n, method=method)
+    assert out.shape == (8000, 3) and out.dtype == np.float32
+    assert _outward_fraction(out, truth) >= 0.99
+    # Only signs change.
+    np.testing.assert_array_equal(np.abs(out), np.abs(n))
+
+
+@pytest.mark.parametrize("shape", ["steps", "cylinder", "l_block"])
+def test_estimated_normals_on_creased_shapes_are_outward(shape):
+    p, truth = sample_analytic(shape, 10000, rng=3)
+    n = classical_normals(p, "pca", k=30)
+    out = sne.orient_normals(p, n)
+    assert _outward_fraction(out, truth) >= 0.99
+
+
+def test_two_separate_components_each_oriented():
+    ps, ns = sample_analytic("sphere", 4000, rng=4)
+    pt, nt = sample_analytic("torus", 4000, rng=5)
+    p = np.vstack([ps, pt + np.float32([3.0, 0.0, 0.0])])
+    truth = np.vstack([ns, nt])
+    n = _random_signs(truth, seed=6)
+    for method in ("mst", "auto"):
+        out, conf, info = sne.orient_normals(p, n, method=method, return_confidence=True, return_info=True)
+        assert info["n_components"] == 2
+        comp = info["components"]
+        assert set(np.unique(comp[:4000])) != set(np.unique(comp[4000:]))
+        for part in (slice(0, 4000), slice(4000, None)):
+            assert _outward_fraction(out[part], truth[part]) >= 0.99
+        assert conf.shape == (8000,) and conf.dtype == np.float32
+        assert np.all((conf >= 0) & (conf <= 1))
+        # Smooth shapes sampled densely: the tree edges join nearly parallel normals.
+        assert np.median(conf) > 0.95
+
+
+def test_outward_check_flips_inward_closed_shapes_and_abstains_on_open_ones():
+    for shape, closed in (("sphere", True), ("torus", True), ("steps", True), ("sine_sheet", False)):
+        p, truth = sample_analytic(shape, 6000, rng=7)
+        cloud = sne._validate.as_cloud(p)
+        labels = np.zeros(len(p), dtype=np.int64)
+        radius = float(np.median(cKDTree(cloud.points).query(cloud.points, k=11)[0][:, -1]))
+        for sign in (1.0, -1.0):
+            nr = np.ascontiguousarray(sign * truth, dtype=np.float32)
+            flip, votes = _outward_flips(_core, cloud.points, nr, labels, 1, radius, 1)
+            if closed:
+                assert flip[0] == sign, shape
+                # Thin parts (a step one voxel-shell thick) abstain; nothing votes wrongly.
+                right, wrong = votes[0, 0 if sign > 0 else 1], votes[0, 1 if sign > 0 else 0]
+                assert right > 0.4 * len(p) and wrong < 0.01 * len(p), (shape, votes)
+            else:
+                assert flip[0] == 1.0 and votes.sum() == 0, shape
+
+
+# --------------------------------------------------------------------------- viewpoint
+def test_viewpoint_flips_towards_the_sensor():
+    rng = np.random.default_rng(8)
+    xy = rng.uniform(-1, 1, (2000, 2))
+    p = np.column_stack([xy, 0.05 * rng.standard_normal(2000)])
+    n = _random_signs(np.tile([0.0, 0.0, 1.0], (2000, 1)), seed=9)
+    for method in ("viewpoint", "auto"):
+        out, conf, info = sne.orient_normals(p, n, method=method, viewpoint=[0.0, 0.0, 10.0],
+                                             return_confidence=True, return_info=True)
+        assert info["method"] == "viewpoint"
+        assert np.all(out[:, 2] == 1.0)
+        # |cos| to the sensor: 1 straight below it, less towards the edges.
+        d = np.array([0.0, 0.0, 10.0]) - p
+        np.testing.assert_allclose(conf, np.abs(d[:, 2]) / np.linalg.norm(d, axis=1), rtol=1e-5)
+    # One sensor position per point (merged scans): half seen from below.
+    sensors = np.where(np.arange(2000)[:, None] < 1000, [0.0, 0.0, 10.0], [0.0, 0.0, -10.0])
+    out = sne.orient_normals(p, n, method="viewpoint", viewpoint=sensors)
+    assert np.all(out[:1000, 2] == 1.0) and np.all(out[1000:, 2] == -1.0)
+
+
+def test_viewpoint_on_georeferenced_coordinates():
+    # UTM-sized offsets: float32 would have ~0.5 m resolution; the sensor is 0.2 m above.
+    rng = np.random.default_rng(10)
+    off = np.array([4.5e6, 5.3e6, 120.0])
+    p = np.column_stack([rng.uniform(0, 1, (500, 2)), np.zeros(500)]) + off
+    n = _random_signs(np.tile([0.0, 0.0, 1.0], (500, 1)), seed=11)
+    out = sne.orient_normals(p, n, method="viewpoint", viewpoint=off + [0.5, 0.5, 0.2])
+    assert np.all(out[:, 2] == 1.0)
+
+
+# --------------------------------------------------------------------------- no pathological case
+def test_flat_faced_cad_shape_orients_outward_without_extra_work():
+    n_pts = 100_000
+    p_box, truth_box = _box_with_hole(n_pts, rng=12)
+    p_sph, truth_sph = sample_analytic("sphere", n_pts, rng=13)
+    n_box = classical_normals(p_box, "pca", k=20)
+    n_sph = classical_normals(p_sph, "pca", k=20)
+
+    def run(p, n):
+        best, info, out = np.inf, None, None
+        for _ in range(2):
+            t = time.perf_counter()
+            out, info = sne.orient_normals(p, n, return_info=True)
+            best = min(best, time.perf_counter() - t)
+        return out, info, best
+
+    out_box, info_box, t_box = run(p_box, n_box)
+    out_sph, info_sph, t_sph = run(p_sph, n_sph)
+    assert _outward_fraction(out_box, truth_box) >= 0.99
+    assert _outward_fraction(out_sph, truth_sph) >= 0.99
+
+    # Work that could degrade on ties (all costs ~0 on a flat face): union-find hops and
+    # traversal, per graph edge. The counts are exact, so the bound can be tight.
+    def work(info):
+        return info["n_edges"] + info["find_steps"] + info["bfs_visits"]
+
+    assert work(info_box) < 1.5 * work(info_sph)
+    assert info_box["n_edges"] < 1.2 * info_sph["n_edges"]
+    # Wall time on a shared machine: generous.
+    assert t_box < 5 * t_sph, (t_box, t_sph)
+
+
+# --------------------------------------------------------------------------- C++ against references
+def _brute_force_graph(p, nr, k):
+    _, idx = cKDTree(p).query(p, k=k + 1)
+    edges = {(min(i, j), max(i, j)) for i in range(len(p)) for j in idx[i, 1:]}
+    cost = {e: 1.0 - abs(float(np.dot(nr[e[0]], nr[e[1]]))) for e in edges}
+    return cost
+
+
+def test_graph_and_spanning_forest_match_scipy():
+    rng = np.random.default_rng(14)
+    # Two clusters far apart: the k-NN graph has two components.
+    p = np.vstack([rng.random((150, 3)), rng.random((100, 3)) + 10.0]).astype(np.float32)
+    nr = rng.standard_normal((250, 3))
+    nr = (nr / np.linalg.norm(nr, axis=1, keepdims=True)).astype(np.float32)
+    k = 6
+    edges, cost = _core.orient_graph(p, nr, k, 0.0, 1)
+    ref = _brute_force_graph(p.astype(np.float64), nr.astype(np.float64), k)
+    got = {(min(a, b), max(a, b)): c for (a, b), c in zip(edges.tolist(), cost.tolist())}
+    assert len(got) == len(edges), "an undirected edge was emitted twice"
+    assert set(got) == set(ref)
+    for e, c in ref.items():
+        assert got[e] == pytest.approx(c, abs=1e-6)
+
+    out, conf, labels, parent, info = _core.orient_mst(p, nr, k, 0.0, 2)
+    g = coo_matrix((cost.astype(np.float64), (edges[:, 0], edges[:, 1])), shape=(250, 250)).tocsr()
+    mst = minimum_spanning_tree(g)
+    assert info["tree_cost"] == pytest.approx(mst.sum(), rel=1e-6)
+    n_comp, ref_labels = connected_components(g, directed=False)
+    assert info["n_components"] == n_comp == 2
+    assert info["n_tree_edges"] == 250 - n_comp
+    # Same partition (labels may be numbered differently).
+    assert len({(a, b) for a, b in zip(labels.tolist(), ref_labels.tolist())}) == n_comp
+    # The parent pointers are the spanning forest: graph edges, one seed per component,
+    # total cost = the MST's, and every child agrees in sign with its parent.
+    seeds = np.flatnonzero(parent < 0)
+    assert len(seeds) == n_comp and len(set(labels[seeds])) == n_comp
+    child = np.flatnonzero(parent >= 0)
+    tree_cost = sum(got[(min(c, q), max(c, q))] for c, q in zip(child.tolist(), parent[child].tolist()))
+    assert tree_cost == pytest.approx(mst.sum(), rel=1e-5)
+    assert np.all(np.einsum("ij,ij->i", out[child], out[parent[child]]) >= 0)
+    np.testing.assert_allclose(conf[child], np.abs(np.einsum("ij,ij->i", nr[child], nr[parent[child]])),
+                               atol=1e-6)
+    np.testing.assert_array_equal(np.abs(out), np.abs(nr))
+
+
+def test_distance_weight_blends_edge_length():
+    rng = np.random.default_rng(15)
+    p = rng.random((300, 3)).astype(np.float32)
+    nr = np.tile(np.float32([0, 0, 1]), (300, 1))
+    edges, cost0 = _core.orient_graph(p, nr, 5, 0.0, 1)
+    _, cost1 = _core.orient_graph(p, nr, 5, 0.5, 1)
+    length = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1)
+    np.testing.assert_allclose(cost0, 0.0, atol=1e-7)
+    np.testing.assert_allclose(cost1, 0.5 * length / length.mean(), rtol=1e-5)
+
+
+# --------------------------------------------------------------------------- inputs
+def test_torch_and_unnormalised_inputs_are_not_modified():
+    torch = pytest.importorskip("torch")
+    p, truth = sample_analytic("sphere", 3000, rng=16)
+    n = _random_signs(truth, seed=17) * np.float32(3.0)
+    n_before = n.copy()
+    out = sne.orient_normals(torch.from_numpy(p), torch.from_numpy(n))
+    np.testing.assert_array_equal(n, n_before)
+    assert _outward_fraction(out, truth) >= 0.99
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 3.0, rtol=1e-6)
+
+
+def test_open3d_cloud_in_and_out():
+    o3d = pytest.importorskip("open3d", exc_type=ImportError)
+    p, truth = sample_analytic("torus", 3000, rng=18)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.astype(np.float64)))
+    cloud.normals = o3d.utility.Vector3dVector(_random_signs(truth, seed=19).astype(np.float64))
+    out = sne.orient_normals(cloud)
+    assert _outward_fraction(out, truth) >= 0.99
+    np.testing.assert_allclose(np.asarray(cloud.normals), out, atol=1e-6)
+    with pytest.raises(ValueError, match="has no normals"):
+        sne.orient_normals(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.astype(np.float64))))
+
+
+def test_drop_invalid_leaves_nan_rows():
+    p, truth = sample_analytic("sphere", 2000, rng=20)
+    p = p.astype(np.float64)
+    n = _random_signs(truth, seed=21).astype(np.float64)
+    p[5] = np.nan
+    n[7] = 0.0
+    n[9, 1] = np.inf
+    out, conf = sne.orient_normals(p, n, drop_invalid=True, return_confidence=True)
+    bad = np.zeros(2000, dtype=bool)
+    bad[[5, 7, 9]] = True
+    assert np.isnan(out[bad]).all() and np.all(conf[bad] == 0)
+    assert _outward_fraction(out[~bad], truth[~bad]) >= 0.99
+
+
+def test_tiny_clouds():
+    out = sne.orient_normals([[0.0, 0.0, 0.0]], [[0.0, 0.0, -1.0]], method="mst")
+    assert out.shape == (1, 3) and np.isfinite(out).all()
+    out = sne.orient_normals([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    assert out[0] @ out[1] > 0
+
+
+@pytest.mark.parametrize(
+    "normals, kwargs, error, match",
+    [
+        (np.ones((9, 3)), {}, ValueError, r"normals: expected shape \(10, 3\)"),
+        (np.ones((10, 2)), {}, ValueError, r"normals: expected shape \(10, 3\)"),
+        (np.ones((10, 3, 1)), {}, ValueError, r"normals: expected shape \(10, 3\)"),
+        ("nan", {}, ValueError, r"normals has 1 row\(s\) with NaN or inf \(first at row 3\)"),
+        ("zero", {}, ValueError, r"normals has 1 row\(s\) of zero length \(first at row 4\)"),
+        (np.array([["a", "b", "c"]] * 10), {}, TypeError, "normals: expected numeric"),
+        (None, {}, ValueError, "normals: expected"),
+        (np.ones((10, 3)), {"method": "hoppe"}, ValueError, "method must be one of auto, mst, viewpoint"),
+        (np.ones((10, 3)), {"method": "viewpoint"}, ValueError, "needs viewpoint="),
+        (np.ones((10, 3)), {"method": "mst", "viewpoint": [0, 0, 1]}, ValueError, "not used by method 'mst'"),
+        (np.ones((10, 3)), {"viewpoint": [0, 1]}, ValueError, r"viewpoint: expected shape \(3,\) or \(10, 3\)"),
+        (np.ones((10, 3)), {"viewpoint": [0, np.nan, 1]}, ValueError, "viewpoint: contains NaN"),
+        (np.ones((10, 3)), {"k": 0}, ValueError, "k: expected an int >= 1"),
+        (np.ones((10, 3)), {"k": 2.5}, TypeError, "k: expected an int"),
+        (np.ones((10, 3)), {"distance_weight": -1}, ValueError, "distance_weight"),
+        (np.ones((10, 3)), {"workers": 0}, ValueError, "workers"),
+    ],
+)
+def test_bad_input_errors(normals, kwargs, error, match):
+    p = np.random.default_rng(22).random((10, 3))
+    if isinstance(normals, str):
+        arr = np.ones((10, 3))
+        if normals == "nan":
+            arr[3, 1] = np.nan
+        else:
+            arr[4] = 0.0
+        normals = arr
+    with pytest.raises(error, match=match):
+        sne.orient_normals(p, normals, **kwargs)
+
+
+def test_bad_points_errors():
+    with pytest.raises(ValueError, match=r"points: expected shape \(N, 3\)"):
+        sne.orient_normals(np.ones((10, 2)), np.ones((10, 3)))
+    with pytest.raises(ValueError, match="points has 1 row"):
+        p = np.ones((10, 3))
+        p[2, 0] = np.nan
+        sne.orient_normals(p, np.ones((10, 3)))
+    with pytest.raises(ValueError, match="points is empty"):
+        sne.orient_normals(np.zeros((0, 3)), np.zeros((0, 3)))
