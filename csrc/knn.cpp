@@ -93,6 +93,23 @@ py::tuple hybrid_query(const KDTree& tree, const farray& q, float r, size_t max_
 }  // namespace
 
 void register_knn(py::module_& m) {
+  m.def(
+      "morton_order",
+      [](const farray& pts) {
+        require_shape(pts, "points", {-1, 3});
+        const size_t n = static_cast<size_t>(pts.shape(0));
+        require_coordinates(pts.data(), n, "points");
+        py::array_t<int64_t> out(static_cast<py::ssize_t>(n));
+        int64_t* o = out.mutable_data();
+        const float* p = pts.data();
+        {
+          py::gil_scoped_release release;
+          std::vector<uint32_t> order = morton_order(p, n);
+          for (size_t i = 0; i < n; ++i) o[i] = order[i];
+        }
+        return out;
+      },
+      py::arg("points"), "(N,3) f32 -> (N,) int64: the points' order along a Z-order curve (ties by index)");
   py::class_<KDTree>(m, "KDTree",
                      "kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.")
       .def(py::init([](const farray& pts, size_t leaf_size) {

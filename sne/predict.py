@@ -41,8 +41,9 @@ from typing import Callable, Iterator, NamedTuple
 import numpy as np
 import torch
 
+from . import _core
 from . import patches as _patches
-from ._validate import as_cloud, check_int
+from ._validate import as_cloud, check_int, resolve_workers
 from .cover import IDENTITY, MIN_COVER_FRACTION, check_cover_fraction, cover, select_centers
 from .dedupe import dedupe
 from .knn import KDTree
@@ -112,30 +113,75 @@ class PatchBatch(NamedTuple):
     predicted: np.ndarray  #: (B, P, 3) float32 model output, in the local frame
 
 
-def _patch_predictions(model, tree: KDTree, centres: np.ndarray, P: int, k: int, *, batch_size: int,
-                       chunk_size: int, dev: torch.device, workers: int, timing: dict) -> Iterator[PatchBatch]:
-    """Stage 4: patches around `centres` `(C,)` int64, `chunk_size` extracted at a time,
-    run through `model` `batch_size` at a time. Adds the model's time to timing["model"]."""
-    for c0 in range(0, centres.size, chunk_size):
-        ctr = centres[c0 : c0 + chunk_size]
-        pt = _patches.extract_at(None, ctr, P, tree=tree, workers=workers)
-        idx_chunk = _as_numpy(pt.indices)
-        local_chunk = _as_numpy(pt.local)
-        rot_chunk = _as_numpy(pt.rotations)
-        rad_chunk = _as_numpy(pt.radii)
+def _run_batches(model, tree: KDTree, ctr: np.ndarray, start: int, P: int, k: int, batch_size: int,
+                 dev: torch.device, kernel_workers: int) -> tuple[list[PatchBatch], float]:
+    """One task of stage 4: the patches around `ctr` `(C,)` int64, run through `model`
+    `batch_size` at a time. Returns the batches and the seconds spent in the model."""
+    pt = _patches.extract_at(None, ctr, P, tree=tree, workers=kernel_workers)
+    idx_chunk = _as_numpy(pt.indices)
+    local_chunk = _as_numpy(pt.local)
+    rot_chunk = _as_numpy(pt.rotations)
+    rad_chunk = _as_numpy(pt.radii)
+    out_batches, t_model = [], 0.0
+    # inference_mode is thread-local: each worker thread enters it itself.
+    with torch.inference_mode():
         for b0 in range(0, ctr.size, batch_size):
             b1 = min(ctr.size, b0 + batch_size)
             local_b = np.ascontiguousarray(local_chunk[b0:b1], dtype=np.float32)
-            g = _as_numpy(_patches.graph(local_b, k, workers=workers))
+            g = _as_numpy(_patches.graph(local_b, k, workers=kernel_workers))
             tm = time.perf_counter()
             out = model(
                 torch.from_numpy(local_b).to(dev),
                 torch.from_numpy(np.ascontiguousarray(g, dtype=np.int64)).to(dev),
             )
             out = out.float().cpu().numpy()
-            timing["model"] += time.perf_counter() - tm
-            yield PatchBatch(c0 + b0, idx_chunk[b0:b1], local_b, rad_chunk[b0:b1],
-                             np.ascontiguousarray(rot_chunk[b0:b1], dtype=np.float32), out)
+            t_model += time.perf_counter() - tm
+            out_batches.append(PatchBatch(start + b0, idx_chunk[b0:b1], local_b, rad_chunk[b0:b1],
+                                          np.ascontiguousarray(rot_chunk[b0:b1], dtype=np.float32), out))
+    return out_batches, t_model
+
+
+def _patch_predictions(model, tree: KDTree, centres: np.ndarray, P: int, k: int, *, batch_size: int,
+                       chunk_size: int, dev: torch.device, workers: int, parallel: str,
+                       timing: dict) -> Iterator[PatchBatch]:
+    """Stage 4: patches around `centres` `(C,)` int64, `chunk_size` extracted at a time and
+    run through `model` `batch_size` at a time, yielded in centre order. Adds the model's
+    time (summed over threads) to timing["model"].
+
+    parallel="batches": `workers` threads each run whole chunks, every kernel and torch
+    op on one thread. There is no barrier between threads, so a core taken by another
+    process slows only the thread on it: a thread pool per op (parallel="intra-op",
+    torch's and the C++ loops' OpenMP teams) waits at every op for its slowest,
+    descheduled thread and collapsed 4-9x under load. Chunks are small then (four
+    batches) so that both threads stay busy to the end.
+    """
+    if parallel == "intra-op" or workers <= 1:
+        for c0 in range(0, centres.size, chunk_size):
+            batches, t = _run_batches(model, tree, centres[c0 : c0 + chunk_size], c0, P, k, batch_size, dev, workers)
+            timing["model"] += t
+            yield from batches
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    step = min(chunk_size, 4 * batch_size)
+    starts = range(0, centres.size, step)
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sne-predict") as pool:
+        pending: list = []
+        it = iter(starts)
+        # A bounded window of chunks in flight keeps memory at O(workers * chunk).
+        for c0 in it:
+            pending.append(pool.submit(_run_batches, model, tree, centres[c0 : c0 + step], c0, P, k,
+                                       batch_size, dev, 1))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            batches, t = pending.pop(0).result()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(pool.submit(_run_batches, model, tree, centres[nxt : nxt + step], nxt, P, k,
+                                           batch_size, dev, 1))
+            timing["model"] += t
+            yield from batches
 
 
 def _merge_cover(batches: Iterator[PatchBatch], n: int, merge_sigma: float, r_min, outlier_ratio,
@@ -194,6 +240,7 @@ def predict_normals(
     query_indices=None,
     batch_size: int = 16,
     threads: int | None = None,
+    parallel: str = "batches",
     device: str | torch.device = "cpu",
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
@@ -218,8 +265,14 @@ def predict_normals(
     batch_size: patches per model call. chunk_size: patches extracted and merged at a
         time (bounds memory; default `max(64 * batch_size, 1024)`); it does not change
         the result.
-    threads: torch intra-op threads and kd-tree/patch workers for this call (restored
-        afterwards); None keeps torch's setting and uses all cores for the C++ parts.
+    threads: threads for this call; None = the CPUs this process may use (affinity,
+        cgroup quota, and at most torch's thread count: `sne._validate.resolve_workers`).
+    parallel: "batches" (default on the CPU): each thread runs whole chunks of patches
+        with every op single-threaded, so the threads never wait for each other and
+        the run degrades gracefully when other processes share the cores.
+        "intra-op": chunks in sequence, each op on a thread team (torch's intra-op
+        pool and the C++ loops); the only mode on a GPU. torch's thread count is
+        restored afterwards in both.
     device: "cpu" or "cuda[:i]" (ValueError when CUDA is not available).
     seed: seeds the cover's visiting order (results are deterministic for a seed).
     progress: called as `progress(done_patches, total_patches)` after each batch.
@@ -263,6 +316,8 @@ def predict_normals(
     batch_size = check_int(batch_size, "batch_size")
     chunk_size = check_int(chunk_size, "chunk_size", allow_none=True)
     threads = check_int(threads, "threads", allow_none=True)
+    if parallel not in ("batches", "intra-op"):
+        raise ValueError(f"parallel must be 'batches' or 'intra-op', got {parallel!r}")
     check_cover_fraction(cover_fraction)
     if not (float(merge_sigma) > 0.0 and math.isfinite(float(merge_sigma))):
         raise ValueError(f"merge_sigma must be a positive number, got {merge_sigma!r}")
@@ -292,7 +347,9 @@ def predict_normals(
     cfg = model.config
     P = int(min(cfg.patch_size, n_unique))
     k = int(min(cfg.k_graph, P))
-    workers = threads if threads is not None else -1
+    workers = resolve_workers(threads if threads is not None else -1)
+    if dev.type != "cpu":
+        parallel = "intra-op"  # one stream of batches feeds the GPU
     if chunk_size is None:
         chunk_size = max(64 * batch_size, 1024)
 
@@ -300,7 +357,9 @@ def predict_normals(
     was_training = model.training
     timing = {"model": 0.0}
     try:
-        if threads is not None:
+        if parallel == "batches":
+            torch.set_num_threads(1)
+        elif threads is not None:
             torch.set_num_threads(threads)
         model.eval()
         model.to(dev)
@@ -312,20 +371,22 @@ def predict_normals(
             # r_min: narrowest cover patch holding each point, for the merge's outlier guard.
             centres, r_min = cover(pts_all, P, cover_fraction, tree=tree, candidates=q_local, seed=seed,
                                    workers=workers, min_radius=outlier_ratio is not None)
+            # Spatially coherent order: each chunk of centres then shares tree nodes and
+            # cache lines (the chunks are small in parallel="batches").
+            centres = centres[_core.morton_order(np.ascontiguousarray(pts_all[centres]))]
         else:
             centres = np.arange(n_unique, dtype=np.int64) if q_local is None else q_local
         t_cover = time.perf_counter() - t_cover
         total = int(centres.size)
         # Stages 4 and 5.
-        with torch.inference_mode():
-            batches = _patch_predictions(model, tree, centres, P, k, batch_size=batch_size, chunk_size=chunk_size,
-                                         dev=dev, workers=workers, timing=timing)
-            if mode == "cover":
-                merged = _merge_cover(batches, n_unique, merge_sigma, r_min, outlier_ratio, workers, progress, total)
-                if q_local is not None:
-                    merged = merged[q_local]
-            else:
-                merged = _centre_predictions(batches, progress, total)
+        batches = _patch_predictions(model, tree, centres, P, k, batch_size=batch_size, chunk_size=chunk_size,
+                                     dev=dev, workers=workers, parallel=parallel, timing=timing)
+        if mode == "cover":
+            merged = _merge_cover(batches, n_unique, merge_sigma, r_min, outlier_ratio, workers, progress, total)
+            if q_local is not None:
+                merged = merged[q_local]
+        else:
+            merged = _centre_predictions(batches, progress, total)
         if expand is not None and q_local is None:
             merged = merged[expand]
         info = {
@@ -339,12 +400,13 @@ def predict_normals(
             "k_graph": k,
             "cover_fraction": float(cover_fraction) if mode == "cover" else None,
             "device": str(dev),
-            "threads": torch.get_num_threads(),
+            "threads": workers,
+            "parallel": parallel,
             "seconds_cover": t_cover,
             "seconds_model": timing["model"],
         }
     finally:
-        if threads is not None:
+        if torch.get_num_threads() != old_threads:
             torch.set_num_threads(old_threads)
         model.train(was_training)
 
