@@ -304,3 +304,24 @@ def test_frame_round_trip():
     f = Frame(np.array([1.0, 2.0, 3.0]), 0.5)
     x = np.array([[0.25, -0.5, 1.0]], np.float32)
     np.testing.assert_array_equal(f.to_internal(f.to_user(x)), x)
+
+
+def test_eval_on_a_georeferenced_pcpnet_folder(tmp_path):
+    """`sne eval` reads .xyz as float64 and goes through the same boundary: a PCPNet
+    folder shifted to UTM scores the same as the centred one (it scored ~60 deg before)."""
+    from sne import io
+    from sne.evaluate import evaluate
+
+    pts, gt = sphere(3000)
+    for folder, offset in (("centred", np.zeros(3)), ("utm", UTM)):
+        d = tmp_path / folder
+        d.mkdir()
+        io.write_xyz(d / "ball.xyz", pts + offset)
+        io.write_normals(d / "ball.normals", gt)
+        io.write_pidx(d / "ball.pidx", np.arange(0, 3000, 3))
+        (d / "testset_no_noise.txt").write_text("ball\n")
+    ref = evaluate(tmp_path / "centred", method="pca", k=24)
+    out = evaluate(tmp_path / "utm", method="pca", k=24)
+    r0 = ref["categories"]["testset_no_noise"]["rmse"]
+    r1 = out["categories"]["testset_no_noise"]["rmse"]
+    assert r0 < 2.0 and abs(r1 - r0) < 0.02, (r0, r1)

@@ -129,8 +129,9 @@ def _table_from(path, text: bytes, columns, dtype, what, finite) -> np.ndarray:
 
 
 def read_xyz(path) -> np.ndarray:
-    """Read a PCPNet `.xyz` file: `(N, 3)` float32 (extra columns are ignored)."""
-    return _read_table(path, 3, np.float32, ".xyz")
+    """Read a PCPNet `.xyz` file: `(N, 3)` float64 (extra columns are ignored). float64 so
+    that georeferenced coordinates keep their precision until the boundary centres them."""
+    return _read_table(path, 3, np.float64, ".xyz")
 
 
 def read_normals(path) -> np.ndarray:
