@@ -46,6 +46,9 @@ def main() -> int:
     with torch.inference_mode():
         for B in (16, 32):
             qkv = torch.randn(B, 256, 3 * 64)
+            # Time only what agrees with the reference.
+            diff = (attention(qkv, 4) - attention_sdpa(qkv, 4)).abs().max().item()
+            assert diff < 1e-4, f"attention kernel disagrees with SDPA by {diff}"
             a = best_ms(lambda: attention(qkv, 4), args.reps)
             b = best_ms(lambda: attention_sdpa(qkv, 4), args.reps)
             print(f"attention B={B} P=256 H=4 D=16: sne {a:.2f} ms, SDPA {b:.2f} ms (x{b / a:.2f})")
@@ -58,11 +61,14 @@ def main() -> int:
             pt = patches.extract_at(pts, np.arange(B) * 100, 256)
             local = torch.from_numpy(np.asarray(pt.local))
             g = torch.from_numpy(np.asarray(patches.graph(np.asarray(pt.local), 16)))
-            res = {}
+            res, out = {}, {}
             for impl in ("auto", "sdpa"):
                 for blk in model.blocks:
                     blk.attention_impl = impl
+                out[impl] = model(local, g)
                 res[impl] = best_ms(lambda: model(local, g), max(2, args.reps // 4))
+            diff = (out["auto"] - out["sdpa"]).abs().max().item()
+            assert diff < 1e-4, f"model output differs between attention implementations by {diff}"
             print(f"model forward B={B}: sne attention {B / res['auto'] * 1e3:.0f} patches/s, "
                   f"SDPA {B / res['sdpa'] * 1e3:.0f} patches/s (x{res['sdpa'] / res['auto']:.2f})")
     return 0

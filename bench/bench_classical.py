@@ -73,7 +73,10 @@ def main():
             ts, ns = best(lambda: classical_normals(p, "pca", k=k), args.repeat)
             tj, _ = best(lambda: classical_normals(p, "jet", k=k), 1)
             cos = np.abs((ns * nb).sum(1)) / np.linalg.norm(nb, axis=1)
-            ang = np.degrees(np.arccos(np.clip(np.median(cos), 0, 1)))
+            angles = np.degrees(np.arccos(np.clip(cos, 0, 1)))
+            ang = float(np.median(angles))
+            # Time only what agrees: the same k-NN PCA, up to float rounding of near-ties.
+            assert np.percentile(angles, 99) < 0.5, f"sne PCA disagrees with {baseline}: p99 {np.percentile(angles, 99):.3f} deg"
             print(f"{n:>9} {k:>3} {tb:8.3f} {ts:9.3f} {tb / ts:6.2f} {tj:9.3f} {ang:20.4f}", flush=True)
 
 

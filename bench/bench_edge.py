@@ -87,11 +87,18 @@ def main() -> None:
             cases.append((impl, impl, args.threads))
         cases.append(("fused workers=1", "fused", 1))
         rows = []
+        m.impl = "torch"
+        ref = m(x, f, graph).detach()
         for name, impl, workers in cases:
             m.impl, m.workers = impl, workers
+            # Time only what agrees with the literal formula.
+            diff = (m(x, f, graph).detach() - ref).abs().max().item()
+            assert diff < 1e-4, f"{name} disagrees with impl='torch' by {diff}"
             fb = time_fb(lambda: m(x, f, graph), x, f, m, args.reps)
             fw = time_fwd(lambda: m(x, f, graph), args.reps)
             rows.append((name, fw, fb))
+        diff = (decomposed_torch(m, x, f, graph).detach() - ref).abs().max().item()
+        assert diff < 1e-4, f"torch-decomposed disagrees with impl='torch' by {diff}"
         fb = time_fb(lambda: decomposed_torch(m, x, f, graph), x, f, m, args.reps)
         fw = time_fwd(lambda: decomposed_torch(m, x, f, graph), args.reps)
         rows.append(("torch-decomposed", fw, fb))
