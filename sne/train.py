@@ -276,7 +276,17 @@ def validate(model, clouds: list[Cloud], queries: list[np.ndarray], device, batc
                                device=device)
         per_variant.setdefault(c.variant, []).append(float(metrics.rmse_deg(pred, c.normals[qi])))
     cats = {v: float(np.mean(r)) for v, r in per_variant.items()}
-    return {"categories": cats, "average": float(np.mean(list(cats.values())))}
+    keys = _average_over(list(cats))
+    return {"categories": cats, "average": float(np.mean([cats[k] for k in keys])), "average_over": keys,
+            "average_all": float(np.mean(list(cats.values())))}
+
+
+def _average_over(val_variants: list[str]) -> list[str]:
+    """The categories the validation average (and so best.pt) is taken over: the PCPNet ones
+    when any are validated, as in `sne eval` (extra categories such as scan are reported apart)."""
+    from .sampling import VARIANTS
+
+    return [v for v in val_variants if v in VARIANTS] or list(val_variants)
 
 
 # --------------------------------------------------------------------------- loop
@@ -461,10 +471,9 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
         state["elapsed"] += now - t_mark
         t_mark = now
 
-    if state.get("val_variants", val_variants) != val_variants:
-        # a different validation set: the best so far is no longer comparable
-        if not quiet:
-            print(f"validation variants changed to {val_variants}: best_val restarts", file=sys.stderr)
+    if _average_over(state.get("val_variants", val_variants)) != _average_over(val_variants):
+        # the average is over other categories: the best so far is no longer comparable
+        print(f"validation average now over {_average_over(val_variants)}: best_val restarts", file=sys.stderr)
         state["best_val"] = math.inf
     state["val_variants"] = val_variants
     if init_weights and val_clouds:
