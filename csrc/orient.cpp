@@ -337,6 +337,39 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
         }
       }
     }
+    // The component's sign: a vote of its most extreme points (2 % per axis direction,
+    // each weighted by |n . axis|) rather than the seed alone, so a few outliers (the
+    // extremes of a scan) cannot flip a whole component.
+    std::vector<size_t> cstart(n_components + 1, 0);
+    for (size_t i = 0; i < n; ++i) ++cstart[size_t(lp[i]) + 1];
+    for (size_t c = 0; c < n_components; ++c) cstart[c + 1] += cstart[c];
+    std::vector<uint32_t> members(n);
+    {
+      std::vector<size_t> fill(cstart.begin(), cstart.end() - 1);
+      for (size_t i = 0; i < n; ++i) members[fill[size_t(lp[i])]++] = static_cast<uint32_t>(i);
+    }
+    for (size_t c = 0; c < n_components; ++c) {
+      uint32_t* b = members.data() + cstart[c];
+      const size_t nc = cstart[c + 1] - cstart[c];
+      const size_t m = std::max<size_t>(1, nc / 50);
+      double vote = 0;
+      for (int s = 0; s < 6; ++s) {
+        const int d = s / 2;
+        const float dir = (s & 1) ? 1.0f : -1.0f;
+        // the m points with the largest dir * coordinate
+        std::nth_element(b, b + (m - 1), b + nc, [&](uint32_t x, uint32_t y) {
+          const float px = dir * P[3 * size_t(x) + d], py = dir * P[3 * size_t(y) + d];
+          return px > py || (px == py && x < y);
+        });
+        for (size_t t = 0; t < m; ++t) {
+          const float v = dir * op[3 * size_t(b[t]) + d];
+          vote += v * std::fabs(v);
+        }
+      }
+      if (vote < 0)
+        for (size_t t = 0; t < nc; ++t)
+          for (int d = 0; d < 3; ++d) op[3 * size_t(b[t]) + d] = -op[3 * size_t(b[t]) + d];
+    }
   }
   py::dict info;
   info["n_edges"] = n_edges;

@@ -13,7 +13,9 @@ Methods
         signs propagated breadth-first over each tree. Every connected component of the
         graph is oriented on its own, from a seed whose sign is known: of the
         component's six axis-extreme points, the one whose normal is most aligned with
-        its axis is made to point away from the component along that axis.
+        its axis is made to point away from the component along that axis; then the
+        component's overall sign is set by a vote of its 2 % most extreme points along
+        each axis direction (so a few outliers at the extremes cannot flip it).
         Confidence: ``|n_i . n_parent|`` over the tree edge that set the sign (the
         seed's: ``|n . axis|``); low values mark the points a wrong flip is likeliest at.
     viewpoint
