@@ -135,6 +135,10 @@ def read_cloud_las(path) -> Cloud:
             with laspy.open(str(path)) as reader:
                 if reader.header.point_count != count:
                     raise CloudFileError(f"{path}: LAS header point count {reader.header.point_count} != {count}")
+                rec_len = struct.unpack_from("<H", head, 105)[0]
+                if reader.header.point_format.size != rec_len:  # e.g. a corrupt extra-bytes descriptor
+                    raise CloudFileError(f"{path}: LAS point records are {rec_len} bytes, but the point format and "
+                                         f"extra-bytes VLR describe {reader.header.point_format.size}")
                 parts, have = _read_laz_points(reader, count)
                 if have != count:
                     raise CloudFileError(f"{path}: LAS header says {count} points, the file holds {have} "
