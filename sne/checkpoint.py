@@ -90,8 +90,8 @@ def read_checkpoint(path: str | os.PathLike | None = None) -> dict:
                              f"{first})") from None
         raise ValueError(f"{path}: truncated or damaged checkpoint ({first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path}: a PyTorch file but not an sne model (no {FORMAT!r} format tag; "
-                         f"it holds {'a dict' if isinstance(ckpt, dict) else type(ckpt).__name__})")
+        raise ValueError(f"{path}: not an sne checkpoint (a PyTorch file, but not an sne model: no {FORMAT!r} "
+                         f"format tag; it holds {'a dict' if isinstance(ckpt, dict) else type(ckpt).__name__})")
     if not all(isinstance(ckpt.get(key), dict) for key in ("config", "state_dict")):
         raise ValueError(f"{path}: damaged sne checkpoint (no model config or no weights)")
     return ckpt

@@ -13,7 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+import sne
+
+# The folder holding the sne under test: the checkout (dev build) or site-packages (CI's -P run).
+SNE_HOME = str(Path(sne.__file__).resolve().parents[1])
 
 
 def _cloud(path: Path, n: int) -> None:
@@ -23,7 +26,7 @@ def _cloud(path: Path, n: int) -> None:
 
 
 def _start(tmp_path: Path, *argv) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": SNE_HOME}
     return subprocess.Popen([sys.executable, "-m", "sne", "estimate", *map(str, argv)], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

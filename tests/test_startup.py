@@ -11,13 +11,16 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+import sne
+
+# The folder holding the sne under test: the checkout (dev build) or site-packages (CI's -P run).
+SNE_HOME = str(Path(sne.__file__).resolve().parents[1])
 
 
 def run_py(code: str, timeout: float = 60) -> dict:
     """Run `code` in a fresh interpreter on the checkout; it prints one JSON line."""
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, timeout=timeout,
+                          check=False, env={**os.environ, "PYTHONPATH": SNE_HOME})
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -103,8 +106,8 @@ def test_main_module_catches_ctrl_c_during_imports(tmp_path):
                     "        if name == 'sne.cli':\n"
                     "            raise KeyboardInterrupt\n"
                     "sys.meta_path.insert(0, _Interrupt())\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
-    proc = subprocess.run([sys.executable, "-m", "sne", "--help"], cwd=ROOT, capture_output=True, text=True,
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), SNE_HOME])}
+    proc = subprocess.run([sys.executable, "-m", "sne", "--help"], cwd=tmp_path, capture_output=True, text=True,
                           env=env, timeout=60, check=False)
     assert proc.returncode == 130
     assert proc.stderr.strip() == "sne: interrupted"
@@ -120,7 +123,7 @@ def test_ctrl_c_while_a_command_module_loads(tmp_path):
                     "        if name == 'sne.estimate_cli':\n"
                     "            raise KeyboardInterrupt\n"
                     "sys.meta_path.insert(0, _Interrupt())\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), SNE_HOME])}
     proc = subprocess.run([sys.executable, "-m", "sne", "estimate", "in.xyz", "-o", "out.xyz"], cwd=tmp_path,
                           capture_output=True, text=True, env=env, timeout=60, check=False)
     assert proc.returncode == 130
