@@ -71,6 +71,11 @@ def __getattr__(name: str):
         from .orient import orient_normals as value
     elif name == "build_info":
         value = dict(_load_core().build_info)
+    elif not name.startswith("__") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+        # `import sne; sne.io.read_cloud(...)`: submodules load on first use too.
+        from importlib import import_module
+
+        value = import_module(f"{__name__}.{name}")
     else:
         raise AttributeError(f"module 'sne' has no attribute {name!r}")
     globals()[name] = value

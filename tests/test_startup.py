@@ -143,3 +143,17 @@ def test_estimate_pca_command_imports_no_torch(tmp_path):
     assert run_py(code) == {"rc": 0, "torch": False}
     normals = np.loadtxt(tmp_path / "out.normals")
     assert normals.shape == (400, 3) and np.allclose(np.abs(normals[:, 2]), 1, atol=1e-5)
+
+
+def test_submodules_load_on_first_use():
+    r = run_py("import json, sys, sne\n"
+               "reader = sne.io.read_cloud\n"
+               "try:\n"
+               "    sne.no_such_module\n"
+               "    missing = 'no error'\n"
+               "except AttributeError as e:\n"
+               "    missing = str(e)\n"
+               "print(json.dumps({'io': callable(reader), 'torch': 'torch' in sys.modules, 'missing': missing, "
+               "'kdtree': sne.KDTree is sne.knn.KDTree}))")
+    assert r == {"io": True, "torch": False, "missing": "module 'sne' has no attribute 'no_such_module'",
+                 "kdtree": True}
