@@ -163,3 +163,26 @@ def test_reader_net_turns_a_stray_exception_into_cloudfileerror(tmp_path, monkey
     (tmp_path / "a.ply").write_bytes(b"ply\n")
     with pytest.raises(sio.CloudFileError, match=r"a\.ply: cannot read the \.ply file \(OverflowError"):
         sio.read_cloud(tmp_path / "a.ply")
+
+
+@pytest.mark.parametrize("field", ["chunk_size", "item_size"])
+def test_corrupt_laszip_vlr_is_refused_before_lazrs(tmp_path, field):
+    """lazrs sizes its buffers from the laszip VLR without checking it: a corrupt chunk size
+    (found by bench/fuzz_io.py) made it abort the whole process on a 206 GB allocation."""
+    pytest.importorskip("lazrs")
+    good = tmp_path / "good.laz"
+    sio.write_cloud(good, np.random.default_rng(0).random((300, 3)))
+    raw = bytearray(good.read_bytes())
+    pos = raw.find(b"laszip encoded") - 2  # the VLR header starts 2 bytes before its user id
+    assert pos > 0
+    body = pos + 54
+    if field == "chunk_size":
+        struct.pack_into("<I", raw, body + 12, 4127245136)
+        match = "chunk size"
+    else:
+        size, = struct.unpack_from("<H", raw, body + 34 + 2)
+        struct.pack_into("<H", raw, body + 34 + 2, size + 7)
+        match = "items"
+    bad = tmp_path / "bad.laz"
+    bad.write_bytes(bytes(raw))
+    _raises_clean(bad, match)

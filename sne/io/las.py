@@ -81,12 +81,26 @@ def _check_header(path, head: bytes, size: int, raw: bytes) -> int:
     return count
 
 
+# LASzip writes 50 000 points per chunk by default; no writer uses chunks anywhere near this.
+_MAX_LAZ_CHUNK = 1 << 24
+
+
+def _laszip_item_bytes(raw: bytes, start: int, length: int) -> int | None:
+    """Bytes per point that the laszip VLR's item list describes (None if the list is cut)."""
+    if length < 34:
+        return None
+    n_items, = struct.unpack_from("<H", raw, start + 32)
+    if 34 + 6 * n_items > length or start + 34 + 6 * n_items > len(raw):
+        return None
+    return sum(struct.unpack_from("<H", raw, start + 34 + 6 * i + 2)[0] for i in range(n_items))
+
+
 def _check_laz_chunks(path, raw: bytes, head: bytes, size: int, offset: int, count: int) -> None:
     """lazrs aborts the process (an allocation failure in Rust) on a corrupt chunk table, so the
     table's chunk count is checked against the laszip VLR's chunk size before lazrs sees the file."""
     header_size, = struct.unpack_from("<H", head, 94)
     n_vlr, = struct.unpack_from("<I", head, 100)
-    pos, chunk_size = header_size, None
+    pos, chunk_size, items = header_size, None, None
     for _ in range(min(n_vlr, 1 << 16)):
         if pos + 54 > len(raw):
             raise CloudFileError(f"{path}: LAS VLRs run past the end of the file")
@@ -94,9 +108,18 @@ def _check_laz_chunks(path, raw: bytes, head: bytes, size: int, offset: int, cou
         rid, length = struct.unpack_from("<HH", raw, pos + 18)
         if uid == b"laszip encoded" and rid == 22204 and length >= 16:
             chunk_size, = struct.unpack_from("<I", raw, pos + 54 + 12)
+            items = _laszip_item_bytes(raw, pos + 54, length)
         pos += 54 + length
     if chunk_size is None:
         raise CloudFileError(f"{path}: compressed LAS points without a laszip VLR")
+    # lazrs sizes its buffers from the chunk size and the item list without checking
+    # them (a corrupt chunk size made it abort on a 206 GB allocation).
+    if chunk_size != 0xFFFFFFFF and chunk_size > _MAX_LAZ_CHUNK:
+        raise CloudFileError(f"{path}: laszip VLR chunk size {chunk_size} is implausible (corrupt VLR?)")
+    record_length, = struct.unpack_from("<H", head, 105)
+    if items is not None and items != record_length:
+        raise CloudFileError(f"{path}: laszip VLR items describe {items}-byte points but the header says "
+                             f"{record_length} (corrupt VLR?)")
     if offset + 8 > size:
         raise CloudFileError(f"{path}: LAZ point data is truncated")
     table, = struct.unpack_from("<q", raw, offset)
