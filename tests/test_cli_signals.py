@@ -25,9 +25,16 @@ def _cloud(path: Path, n: int) -> None:
     np.save(path, np.column_stack([xy, 0.1 * np.sin(3 * xy[:, 0])]))
 
 
+# A job started in the background by a non-interactive shell (as CI may start pytest) inherits
+# SIGINT ignored, and Python then never installs its Ctrl-C handler: restore the default
+# before exec, as an interactive terminal would have it.
+_EXEC_WITH_SIGINT = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                     "os.execv(sys.executable, [sys.executable, '-m', 'sne', 'estimate', *sys.argv[1:]])")
+
+
 def _start(tmp_path: Path, *argv) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": SNE_HOME}
-    return subprocess.Popen([sys.executable, "-m", "sne", "estimate", *map(str, argv)], cwd=tmp_path, env=env,
+    return subprocess.Popen([sys.executable, "-c", _EXEC_WITH_SIGINT, *map(str, argv)], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
