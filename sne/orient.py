@@ -51,11 +51,15 @@ DEFAULT_K = 10
 DEFAULT_DISTANCE_WEIGHT = 0.0
 # Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
 # the cloud's extent, so the grid stays small), doubled while components abstain; a
-# component decides only when at least this fraction of its points (and 8) voted.
+# component decides only when at least this fraction of its points (and 8) voted, by at
+# least this majority. A closed, well-sampled surface votes ~100 % at one level; a
+# 10k-point torus scan with outliers had 19 % voting 4:1 the wrong way (pockets closed
+# off by outliers on a coarse grid), so a minority turnout is not trusted.
 _CELL_FACTOR = 1.5
 _MAX_CELLS_PER_AXIS = 160
 _MIN_CELLS_PER_AXIS = 12
-_MIN_VOTE_FRACTION = 0.01
+_MIN_VOTE_FRACTION = 0.3
+_MIN_MAJORITY = 2.0
 _DILATE = 1
 _MAX_MARCH_CELLS = 8
 
@@ -118,7 +122,9 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     while undecided.any():
         votes = core.orient_outward_votes(pts, oriented, labels, n_comp, cell, _DILATE, _MAX_MARCH_CELLS,
                                           workers)
-        decided = undecided & (votes.sum(axis=1) >= np.maximum(8, _MIN_VOTE_FRACTION * sizes))
+        voted = votes.sum(axis=1)
+        decided = (undecided & (voted >= np.maximum(8, _MIN_VOTE_FRACTION * sizes))
+                   & (votes.max(axis=1) >= _MIN_MAJORITY * votes.min(axis=1)))
         flip[decided & (votes[:, 1] > votes[:, 0])] = -1.0
         final[decided] = votes[decided]
         undecided &= ~decided

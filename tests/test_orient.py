@@ -126,6 +126,20 @@ def test_outward_check_flips_inward_closed_shapes_and_abstains_on_open_ones():
                 assert flip[0] == 1.0 and votes.sum() == 0, shape
 
 
+def test_auto_keeps_a_scan_with_outliers_outward():
+    # A multi-view scan (open, with outliers and mixed pixels): on a coarse grid the
+    # outliers closed off pockets, and a 19 % turnout voted 4:1 for flipping a correctly
+    # oriented torus. A minority turnout must abstain.
+    from sne import scanner
+
+    s = scanner.scan("torus", 10000, np.random.default_rng(7006))
+    n = classical_normals(s.points, "pca", k=30)
+    surface = s.flags == scanner.SURFACE
+    for kwargs in ({}, {"viewpoint": s.origins[s.view]}):
+        out = sne.orient_normals(s.points, n, **kwargs)
+        assert _outward_fraction(out[surface], s.normals[surface]) >= 0.99
+
+
 # --------------------------------------------------------------------------- viewpoint
 def test_viewpoint_flips_towards_the_sensor():
     rng = np.random.default_rng(8)
