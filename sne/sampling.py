@@ -44,8 +44,8 @@ def _import_trimesh():
         import trimesh
     except ImportError as exc:  # pragma: no cover - depends on the install
         raise ImportError(
-            "loading meshes needs trimesh: install the `mesh` extra (`pip install sne[mesh]` "
-            "or `pip install trimesh`)"
+            "loading meshes needs trimesh: pip install trimesh (or, from an sne checkout, "
+            "pip install '.[mesh]')"
         ) from exc
     return trimesh
 

@@ -272,7 +272,9 @@ def test_ctrl_c_stops_a_long_cpp_loop_quickly():
     """SIGINT during a long C++ PCA: the loop polls for signals between blocks, so the
     process stops within a few seconds instead of running to the end."""
     script = textwrap.dedent("""
-        import sys, time, numpy as np, sne
+        import signal, sys, time, numpy as np, sne
+        # A background job (CI) starts children with SIGINT ignored: restore Python's handler.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         pts = np.random.default_rng(0).random((1_500_000, 3))
         t = time.perf_counter()
         print("start", flush=True)
