@@ -5,7 +5,7 @@
 
 1. Unless DATA/benchmark.json exists (or --regen), generates the benchmark:
    `sne make-benchmark DATA --meshes MESHES --analytic --points 100000 --queries 5000 --seed 0 --split test`
-   i.e. the test split (`sne.sampling.shape_catalog(..., seed=0)["test"]`) of the meshes
+   i.e. the test split (`sne.data.sampling.shape_catalog(..., seed=0)["test"]`) of the meshes
    and of the analytic shapes (split separately), six PCPNet variants each.
 2. Runs `sne.evaluate.evaluate(DATA, method=m, k=k)` for every method and k (full cloud,
    scored on the .pidx points), prints a Markdown table (rows: categories + average,
@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sne import cli, metrics, sampling  # noqa: E402
+from sne import cli, metrics  # noqa: E402
 from sne.evaluate import evaluate  # noqa: E402
 
 

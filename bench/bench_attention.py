@@ -2,7 +2,7 @@
 
     python bench/bench_attention.py [--threads 2] [--reps 20]
 
-Times `sne.attention.attention(qkv, heads)` (C++; AVX2 path where the CPU has it)
+Times `sne.nn.attention.attention(qkv, heads)` (C++; AVX2 path where the CPU has it)
 and the SDPA reference including its permute/transpose (what the model ran before),
 for (B, P, heads, head_dim) = (16|32, 256, 4, 16), and the whole shipped model
 forward with either implementation. Best of 3 rounds of `--reps` calls.
@@ -38,8 +38,8 @@ def main() -> int:
     import torch
 
     from sne import patches
-    from sne.attention import attention, attention_sdpa, kernel_name
-    from sne.checkpoint import load_model
+    from sne.nn.attention import attention, attention_sdpa, kernel_name
+    from sne.nn.checkpoint import load_model
 
     torch.set_num_threads(args.threads)
     print(f"threads={args.threads} kernel(head_dim=16)={kernel_name(16)}")

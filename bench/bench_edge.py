@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import torch  # noqa: E402
 import torch.nn.functional as F_  # noqa: E402
 
-from sne.edgeconv import EdgeConv, gather_max_torch  # noqa: E402
+from sne.nn.edgeconv import EdgeConv, gather_max_torch  # noqa: E402
 
 
 def decomposed_torch(m: EdgeConv, x, f, graph):

@@ -5,7 +5,7 @@
 
 Accuracy: the held-out test split (`sampling.shape_catalog(meshes, seed=0)["test"]`:
 meshes and analytic shapes) in the six PCPNet variants (`sampling.make_variant`) and
-the virtual scan (`sne.scanner.scan`, surface points only). Every method orients the
+the virtual scan (`sne.data.scanner.scan`, surface points only). Every method orients the
 same unoriented input: sne PCA normals (k=30). Reported per cloud as the fraction of
 points whose normal has the ground truth's sign, as is ("out") and up to one global
 flip per connected component of sne's k-NN graph ("cons"). Methods: sne mst, sne auto
@@ -25,9 +25,9 @@ import time
 import numpy as np
 
 import sne
-from sne import sampling, scanner
 from sne.classical import classical_normals
-from sne.shapes import sample_analytic
+from sne.data import sampling, scanner
+from sne.data.shapes import sample_analytic
 
 
 def box_with_hole(n, rng):

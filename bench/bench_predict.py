@@ -4,7 +4,7 @@
                                   [--budget 240] [--accuracy-n 20000] [--queries 500]
 
 * Speed: seconds per 100k points in cover mode for each cloud size (a torus sampled
-  with `sne.shapes`), each size in a fresh subprocess so its peak RSS is its own
+  with `sne.data.shapes`), each size in a fresh subprocess so its peak RSS is its own
   (`ru_maxrss`, which includes torch's CPU allocations). A run that would exceed
   `--budget` seconds is stopped there and its time extrapolated from the patches
   done (stated as "extrapolated" in the output); peak memory is then that of the
@@ -45,8 +45,8 @@ class _Stop(Exception):
 def _model(weights):
     import torch
 
-    from sne.checkpoint import DEFAULT_WEIGHTS, load_model
-    from sne.model import ModelConfig, SNETransformer
+    from sne.nn.checkpoint import DEFAULT_WEIGHTS, load_model
+    from sne.nn.model import ModelConfig, SNETransformer
 
     if weights is None and DEFAULT_WEIGHTS.exists():
         weights = DEFAULT_WEIGHTS
@@ -58,7 +58,7 @@ def _model(weights):
 
 
 def _cloud(n, seed=0, noise=0.0):
-    from sne.shapes import sample_analytic
+    from sne.data.shapes import sample_analytic
 
     rng = np.random.default_rng(seed)
     pts, nrm = sample_analytic("torus", n, rng)
@@ -140,8 +140,8 @@ def run_child(task, n, args, extra=()):
 def accuracy(args):
     import torch
 
+    from sne.data.shapes import sample_analytic
     from sne.predict import predict_normals
-    from sne.shapes import sample_analytic
 
     torch.set_num_threads(args.threads)
     model, which = _model(args.weights)
@@ -193,7 +193,7 @@ def main():
         pp = run_child("per-point", n, args)
         o3 = run_child("open3d", n, args)
         pca = run_child("sne-pca", n, args)
-        ex = " (extrapolated from %d/%d patches)" % (cov["patches_done"], cov["n_patches"]) if cov["extrapolated"] else ""
+        ex = f" (extrapolated from {cov['patches_done']}/{cov['n_patches']} patches)" if cov["extrapolated"] else ""
         print(f"N={n:,}: cover {cov['s_per_100k']:.2f} s/100k{ex}, {cov['n_patches']} patches, "
               f"peak RSS {cov['peak_rss_mb']:.0f} MB (before predict {cov['rss_before_mb']:.0f} MB)")
         if pp:

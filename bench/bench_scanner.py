@@ -1,4 +1,4 @@
-"""Virtual scanner speed: points/s of `sne.scanner.scan` for a 100k-point scan.
+"""Virtual scanner speed: points/s of `sne.data.scanner.scan` for a 100k-point scan.
 
     python bench/bench_scanner.py [--mesh PATH] [--subdivide N] [--points 100000] [--repeats 3]
 
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from sne import sampling, scanner
+from sne.data import sampling, scanner
 
 
 def _time(fn, repeats):

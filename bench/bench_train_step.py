@@ -16,9 +16,9 @@ import time
 import numpy as np
 import torch
 
-from sne import sampling
+from sne.data import sampling
 from sne.knn import KDTree
-from sne.model import ModelConfig, SNETransformer, sin_loss
+from sne.nn.model import ModelConfig, SNETransformer, sin_loss
 from sne.train import BatchProducer, Cloud, TrainConfig, make_batch
 
 

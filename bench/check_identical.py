@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 
+# The checkout's sne, not an installed copy (a stale install would compare itself with itself).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 
 def clouds() -> dict[str, np.ndarray]:
-    from sne.shapes import sample_analytic
+    from sne.data.shapes import sample_analytic
 
     rng = np.random.default_rng(0)
     out = {}

@@ -39,7 +39,7 @@ def main() -> int:
 
     import torch
 
-    from sne.checkpoint import load_model
+    from sne.nn.checkpoint import load_model
     from sne.predict import predict_normals
 
     torch.set_num_threads(args.threads)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sne.shapes import sample_analytic
+from sne.data.shapes import sample_analytic
 
 rng = np.random.default_rng(0)
 points, _ = sample_analytic("steps", 25_000, rng)

@@ -56,7 +56,7 @@ class Frame(NamedTuple):
         return np.asarray(internal, dtype=np.float64) * self.scale + self.center
 
     @classmethod
-    def fit(cls, points64: np.ndarray) -> "Frame":
+    def fit(cls, points64: np.ndarray) -> Frame:
         """The frame of finite `(M, 3)` float64 points: bounding-box centre, and the power of
         two at or above the largest half-extent (1 for a single location)."""
         if points64.shape[0] == 0:

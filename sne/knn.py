@@ -13,7 +13,6 @@ and distances are returned in the caller's units, so georeferenced coordinates
 from __future__ import annotations
 
 import numbers
-from typing import Tuple
 
 import numpy as np
 
@@ -55,7 +54,7 @@ class KDTree:
         self._tree = _core.KDTree(cloud.points, leaf_size)
 
     @classmethod
-    def _from_internal(cls, internal: np.ndarray, frame: Frame, leaf_size: int = DEFAULT_LEAF_SIZE) -> "KDTree":
+    def _from_internal(cls, internal: np.ndarray, frame: Frame, leaf_size: int = DEFAULT_LEAF_SIZE) -> KDTree:
         """A tree over points already in the internal frame `(N, 3)` float32 (no copy or checks
         beyond the core's): for the pipeline stages behind the boundary."""
         self = cls.__new__(cls)
@@ -92,7 +91,7 @@ class KDTree:
         """`(M, 3)` query coordinates -> float32 in this tree's internal frame."""
         return as_cloud(queries, name, min_points=0, frame=self.frame).points
 
-    def query(self, queries, k: int = 1, workers: int = -1) -> Tuple[np.ndarray, np.ndarray]:
+    def query(self, queries, k: int = 1, workers: int = -1) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest tree points of each query point.
 
         Parameters

@@ -20,7 +20,7 @@ __all__ = ["CATEGORIES", "DEFAULT_ALPHAS", "EXTRA_CATEGORIES", "angle_errors_deg
            "display_name", "pgp", "rmse_deg"]
 
 #: PCPNet's six test lists, in table order, with display names.
-CATEGORIES: "OrderedDict[str, str]" = OrderedDict(
+CATEGORIES: OrderedDict[str, str] = OrderedDict(
     [
         ("testset_no_noise", "No noise"),
         ("testset_low_noise", "Low noise"),

@@ -34,7 +34,7 @@ max over neighbours includes the centre), then its k-1 nearest other points.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,7 +54,7 @@ class Patches(NamedTuple):
     radii: np.ndarray  #: (B,) float32 r, in the caller's units
 
 
-def _resolve_tree(points, tree: Optional[KDTree]) -> KDTree:
+def _resolve_tree(points, tree: KDTree | None) -> KDTree:
     if tree is None:
         if points is None:
             raise ValueError("points: expected an (N, 3) array (or pass tree=)")
@@ -68,7 +68,7 @@ def _resolve_tree(points, tree: Optional[KDTree]) -> KDTree:
     return tree
 
 
-def extract(points, centers, patch_size: int = 700, *, tree: Optional[KDTree] = None,
+def extract(points, centers, patch_size: int = 700, *, tree: KDTree | None = None,
             workers: int = -1, allow_smaller: bool = False) -> Patches:
     """Extract one canonical patch per centre.
 
@@ -113,7 +113,7 @@ def _extract(tree: KDTree, centers_internal: np.ndarray, patch_size, workers, al
     return Patches(idx, local, rot, rad)
 
 
-def extract_at(points, center_indices, patch_size: int = 700, *, tree: Optional[KDTree] = None,
+def extract_at(points, center_indices, patch_size: int = 700, *, tree: KDTree | None = None,
                workers: int = -1, allow_smaller: bool = False) -> Patches:
     """:func:`extract` with centres given as indices into the cloud, shape (B,)."""
     tree = _resolve_tree(points, tree)

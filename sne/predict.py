@@ -36,7 +36,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable, Iterator, NamedTuple
+from collections.abc import Callable, Iterator
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -77,7 +78,7 @@ def _resolve_model(model, weights, dev: torch.device):
     if model is not None and weights is not None:
         raise ValueError("pass either model= or weights=, not both")
     if model is None:
-        from .checkpoint import DEFAULT_WEIGHTS, load_model
+        from .nn.checkpoint import DEFAULT_WEIGHTS, load_model
 
         if weights is None and not DEFAULT_WEIGHTS.exists():
             raise FileNotFoundError(

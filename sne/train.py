@@ -3,16 +3,15 @@
 Data: clouds sampled on the fly from meshes (`--meshes DIR`, ground truth the
 face normal) and/or the package's analytic shapes, in the six PCPNet variants
 (clean, three Gaussian noise levels, striped and gradient density), made by the
-benchmark generator's own code (`sne.sampling`); or PCPNet-layout folders
+benchmark generator's own code (`sne.data.sampling`); or PCPNet-layout folders
 (`--data DIR --list FILE`). Shapes are split into train / validation by
-`sne.sampling.split_shapes`, so the benchmark's test shapes never reach training.
+`sne.data.sampling.split_shapes`, so the benchmark's test shapes never reach training.
 
 Patches come from the C++ core in a background thread, so patch extraction
 overlaps the model's forward and backward passes.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -35,7 +34,7 @@ from .config import dataclass_from_dict
 
 # torch (via .model) is imported inside functions, so `sne --help` stays fast.
 if TYPE_CHECKING:
-    from .model import ModelConfig
+    from .nn.model import ModelConfig
 
 
 @dataclass
@@ -57,7 +56,7 @@ class TrainConfig:
         "no_noise", "low_noise", "med_noise", "high_noise", "vardensity_striped", "vardensity_gradient"])
     val_variants: list = field(default_factory=list)  # validation categories (empty: the training variants)
     analytic: bool = True  # add the package's analytic shapes to the training shapes
-    split_seed: int = 0  # seed of sne.sampling.split_shapes: must match the benchmark's
+    split_seed: int = 0  # seed of sne.data.sampling.split_shapes: must match the benchmark's
     augment_flips: bool = True  # random sign flips of the local axes
     resample_every: int = 1  # regenerate the clouds (new noise, new samples) every N epochs
     val_queries: int = 200  # query points per validation cloud (per-point protocol)
@@ -75,7 +74,7 @@ def load_config(path: str | os.PathLike) -> tuple[ModelConfig, TrainConfig]:
     """Read a TOML config with `[model]` and `[train]` tables."""
     import tomllib
 
-    from .model import ModelConfig
+    from .nn.model import ModelConfig
 
     path = Path(path)
     try:
@@ -106,7 +105,7 @@ class Cloud:
 class ShapeSource:
     """One shape that can be (re)sampled into any PCPNet variant.
 
-    source: a mesh path or an analytic shape name, as in `sne.sampling.shape_catalog`.
+    source: a mesh path or an analytic shape name, as in `sne.data.sampling.shape_catalog`.
     """
 
     def __init__(self, name: str, source):
@@ -114,7 +113,7 @@ class ShapeSource:
         self._mesh = None
 
     def make(self, variant: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        from . import sampling
+        from .data import sampling
 
         if isinstance(self.source, str):
             return sampling.make_variant(self.source, variant, n, rng)
@@ -125,7 +124,7 @@ class ShapeSource:
 
 def discover_shapes(meshes: str | None, analytic: bool, split_seed: int) -> dict[str, list[ShapeSource]]:
     """Train / val / test shape sources: exactly the benchmark generator's split."""
-    from . import sampling
+    from .data import sampling
 
     catalog = sampling.shape_catalog(meshes, analytic=analytic, seed=split_seed)
     if meshes and not any(not isinstance(src, str) for items in catalog.values() for _, src in items):
@@ -284,7 +283,7 @@ def validate(model, clouds: list[Cloud], queries: list[np.ndarray], device, batc
 def _average_over(val_variants: list[str]) -> list[str]:
     """The categories the validation average (and so best.pt) is taken over: the PCPNet ones
     when any are validated, as in `sne eval` (extra categories such as scan are reported apart)."""
-    from .sampling import VARIANTS
+    from .data.sampling import VARIANTS
 
     return [v for v in val_variants if v in VARIANTS] or list(val_variants)
 
@@ -326,7 +325,7 @@ def plot_log(log_rows: list[dict], path: Path) -> None:
 
 def _warm_start_base(path: str | os.PathLike, mcfg: ModelConfig) -> tuple[dict, dict]:
     """(state_dict, {"path", "train_seconds", "patches"}) of a model to start from; its config must match."""
-    from .checkpoint import read_checkpoint
+    from .nn.checkpoint import read_checkpoint
 
     ckpt = read_checkpoint(path)
     if ckpt["config"] != mcfg.to_dict():
@@ -376,8 +375,8 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
     import torch
     from tqdm import tqdm
 
-    from .checkpoint import read_checkpoint, save_checkpoint
-    from .model import SNETransformer, sin_loss
+    from .nn.checkpoint import read_checkpoint, save_checkpoint
+    from .nn.model import SNETransformer, sin_loss
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but no CUDA device is available")
@@ -590,7 +589,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
         print(f"stopped by SIGTERM at epoch {state['epoch']} step {state['epoch_step']}; resume from {last}",
               file=sys.stderr, flush=True)
     if (out / "best.pt").exists():
-        from .checkpoint import export_model
+        from .nn.checkpoint import export_model
 
         export_model(out / "best.pt", out / "model.pt")  # model-only copy, ready to ship or pass as --weights
     return {**meta_base, **totals(), "log": state["log"], "best_val": state["best_val"], "epoch": state["epoch"],
@@ -607,48 +606,3 @@ def _write_log(out: Path, rows: list[dict]) -> None:
         w.writerows(rows)
     with atomic_write(out / "log.json", "w") as fh:
         json.dump(rows, fh, indent=1)
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="TOML config with [model] and [train] tables (e.g. configs/cpu-default.toml)")
-    p.add_argument("--out", required=True,
-                   help="run folder: checkpoints last.pt/best.pt, model-only model.pt, log.csv, log.json, training.png")
-    p.add_argument("--meshes", help="folder of meshes to sample training clouds from (split by shape)")
-    p.add_argument("--no-analytic", action="store_true", help="do not add the built-in analytic shapes")
-    p.add_argument("--data", help="PCPNet-layout folder to train on instead of meshes")
-    p.add_argument("--list", action="append", dest="lists", help="list file of --data shapes (repeatable)")
-    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="CKPT",
-                   help="continue exactly from a resumable checkpoint (default OUT/last.pt); the config's "
-                        "variants may change, the optimisation recipe may not")
-    p.add_argument("--init-weights", metavar="PATH",
-                   help="start from this model's weights (same model config), e.g. sne/weights/default.pt")
-    p.add_argument("--max-steps", type=int, help="stop cleanly after this many optimizer steps in total")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
-    p.add_argument("--epochs", type=int, help="override [train] epochs")
-    p.add_argument("--patches-per-epoch", type=int, help="override [train] patches_per_epoch")
-    p.add_argument("--time-limit", type=float, help="stop cleanly after this many minutes")
-    p.add_argument("--seed", type=int, help="override [train] seed")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def main(args) -> int:
-    from .model import ModelConfig
-
-    mcfg, tcfg = load_config(args.config) if args.config else (ModelConfig(), TrainConfig())
-    for attr, key in (("epochs", "epochs"), ("patches_per_epoch", "patches_per_epoch"),
-                      ("time_limit", "time_limit_minutes"), ("seed", "seed")):
-        if getattr(args, attr) is not None:
-            setattr(tcfg, key, getattr(args, attr))
-    if args.no_analytic:
-        tcfg.analytic = False
-    result = train(mcfg, tcfg, args.out, meshes=args.meshes, data=args.data, lists=args.lists,
-                   resume=args.resume, init_weights=args.init_weights, device=args.device, threads=args.threads,
-                   quiet=args.quiet, config_path=args.config, max_steps=args.max_steps)
-    print(json.dumps({"best_val_rmse": result["best_val"], "epochs": len(result["log"]), "epoch": result["epoch"],
-                      "epoch_step": result["epoch_step"], "train_seconds_total": result["train_seconds_total"],
-                      "patches_seen_total": result["patches_seen_total"]}))
-    return 0

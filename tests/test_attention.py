@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from sne import _core
-from sne.attention import attention, attention_sdpa, kernel_name
-from sne.model import ModelConfig, SNETransformer
+from sne.nn.attention import attention, attention_sdpa, kernel_name
+from sne.nn.model import ModelConfig, SNETransformer
 
 
 def reference(qkv: np.ndarray, heads: int) -> np.ndarray:

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from sne import io as sio
-from sne.checkpoint import save_checkpoint
 from sne.cli import main
-from sne.model import ModelConfig, SNETransformer
+from sne.data.shapes import sample_analytic
+from sne.nn.checkpoint import save_checkpoint
+from sne.nn.model import ModelConfig, SNETransformer
 from sne.predict import predict_normals
-from sne.shapes import sample_analytic
 
 N = 300
 
@@ -247,7 +247,7 @@ def test_bad_options(tmp_path, pts, extra, needle, capsys):
 
 
 def test_cover_fraction_floor_is_the_librarys():
-    from sne.estimate_cli import _cover_fraction
+    from sne.commands.estimate import _cover_fraction
     from sne.predict import MIN_COVER_FRACTION
 
     assert _cover_fraction(str(MIN_COVER_FRACTION)) == MIN_COVER_FRACTION

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sne import cli
 from sne import io as sio
 from sne.cli import main
+from sne.commands import _common
 
 N = 400
 
@@ -120,12 +120,12 @@ def test_write_error_names_the_output_not_the_temp_file(tmp_path, cloud, monkeyp
 
 
 def test_user_path_translates_temp_names():
-    assert cli.user_path("[Errno 13] Permission denied: '/a/b/.out.ply.k2x_9abc.tmp'") == \
+    assert _common.user_path("[Errno 13] Permission denied: '/a/b/.out.ply.k2x_9abc.tmp'") == \
         "[Errno 13] Permission denied: '/a/b/out.ply'"
-    assert cli.user_path(".scan.v2.las.abcdefgh.tmp") == "scan.v2.las"
-    assert cli.user_path("/data/keep.tmp") == "/data/keep.tmp"      # a user's own .tmp file stays
+    assert _common.user_path(".scan.v2.las.abcdefgh.tmp") == "scan.v2.las"
+    assert _common.user_path("/data/keep.tmp") == "/data/keep.tmp"      # a user's own .tmp file stays
     err = PermissionError(errno.EACCES, "Permission denied", "/x/.o.xyz.abcd1234.tmp")
-    assert cli.describe_error(err) == "/x/o.xyz: permission denied"
+    assert _common.describe_error(err) == "/x/o.xyz: permission denied"
 
 
 # ----------------------------------------------------------------------------- optional packages

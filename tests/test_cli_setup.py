@@ -72,8 +72,9 @@ def test_launcher_prefers_the_checkouts_venv(tmp_path):
     _fake_python(tmp_path / "bin" / "python3", "system")
     env = {**os.environ, "PATH": f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}"}
     env.pop("PYTHON", None)
-    run = lambda **kw: subprocess.run([str(tmp_path / "scripts" / "py"), "-m", "sne", "--help"], capture_output=True,
-                                      text=True, check=True, cwd=tmp_path, **kw).stdout.strip()
+    def run(**kw):
+        return subprocess.run([str(tmp_path / "scripts" / "py"), "-m", "sne", "--help"], capture_output=True,
+                                          text=True, check=True, cwd=tmp_path, **kw).stdout.strip()
     assert run(env=env) == "system -P -m sne --help"
     _fake_python(tmp_path / "other" / "python", "chosen")
     assert run(env={**env, "PYTHON": str(tmp_path / "other" / "python")}) == "chosen -P -m sne --help"

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from sne import io as sio
-from sne.checkpoint import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
 from sne.cli import main
-from sne.model import ModelConfig, SNETransformer
+from sne.nn.checkpoint import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
+from sne.nn.model import ModelConfig, SNETransformer
 
 
 def _make(path, kind):
@@ -66,12 +66,12 @@ def test_bad_weights_file_says_what_is_wrong(tmp_path, kind, needle):
 
 @pytest.mark.parametrize("kind,needle", CASES[:3])
 def test_cli_bad_weights_before_reading_the_cloud(tmp_path, monkeypatch, kind, needle, capsys):
-    import sne.estimate_cli
+    import sne.commands.estimate
 
     path = _make(tmp_path / "w.pt", kind)
     inp = tmp_path / "in.xyz"
     sio.write_cloud(inp, np.random.default_rng(0).normal(size=(300, 3)))
-    monkeypatch.setattr(sne.estimate_cli, "_read", lambda *a: pytest.fail("read the cloud before the weights"))
+    monkeypatch.setattr(sne.commands.estimate, "_read", lambda *a: pytest.fail("read the cloud before the weights"))
     assert main(["estimate", str(inp), "-o", str(tmp_path / "out.ply"), "--weights", str(path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"sne estimate: error: {path}: ") and needle in err

@@ -5,14 +5,7 @@ import torch
 import torch.nn.functional as F_
 
 from sne import _core
-from sne.edgeconv import (
-    IMPLS,
-    EdgeConv,
-    edge_features,
-    edge_features_torch,
-    gather_max,
-    gather_max_torch,
-)
+from sne.nn.edgeconv import IMPLS, EdgeConv, edge_features, edge_features_torch, gather_max, gather_max_torch
 
 
 def make_inputs(B, P, k, F, dtype=torch.float64, seed=0, self_loop=True):

@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from sne import cli, evaluate, io, metrics, sampling
+from sne import cli, evaluate, io, metrics
+from sne.data import sampling
 
 N, Q = 3000, 200
 
@@ -189,9 +190,9 @@ def test_eval_argument_errors(bench, tmp_path, capsys):
 
 def test_eval_sne_with_weights(bench, tmp_path, capsys):
     torch = pytest.importorskip("torch")
-    from sne.checkpoint import save_checkpoint
-    from sne.model import ModelConfig, SNETransformer
     import sne
+    from sne.nn.checkpoint import save_checkpoint
+    from sne.nn.model import ModelConfig, SNETransformer
 
     torch.manual_seed(0)
     model = SNETransformer(ModelConfig(patch_size=32, k_graph=8, dim=8, layers=1, heads=2))

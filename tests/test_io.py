@@ -177,7 +177,7 @@ def test_normals_output_and_unknown_extension(tmp_path, cloud):
         ("h.pcd", "VERSION 0.7\nFIELDS x y z\n", "no DATA line"),
         ("nan.pcd", "FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\n1 2 3\nnan nan nan\n",
          "point 1 has NaN"),
-        ("a.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n",
+        ("a.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n",  # noqa: E501
          "3 vertex, which need at least 17 bytes, but only 12"),
         ("z.npy", b"\x93NUMPY garbage", "not a readable .npy"),
     ],

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from sne import patches, shapes
-from sne.checkpoint import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
-from sne.edgeconv import EdgeConv
-from sne.model import ModelConfig, SNETransformer, sin_loss
+from sne import patches
+from sne.data import shapes
+from sne.nn.checkpoint import DEFAULT_WEIGHTS, load_model, read_checkpoint, save_checkpoint
+from sne.nn.edgeconv import EdgeConv
+from sne.nn.model import ModelConfig, SNETransformer, sin_loss
 
 TINY = ModelConfig(patch_size=48, k_graph=8, dim=16, layers=2, heads=2, ffn_ratio=2.0)
 
@@ -124,7 +125,8 @@ def test_shipped_weights_are_accurate_on_a_noisy_torus():
     # A real quality bar: the shipped model must beat this on a deterministic
     # analytic shape with known normals (0.6% noise, per-point protocol).
     import sne
-    from sne import metrics, sampling
+    from sne import metrics
+    from sne.data import sampling
 
     assert DEFAULT_WEIGHTS.exists(), "the package must ship sne/weights/default.pt"
     ckpt = read_checkpoint(None)

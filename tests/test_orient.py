@@ -12,8 +12,8 @@ from scipy.spatial import cKDTree
 import sne
 from sne import _core
 from sne.classical import classical_normals
+from sne.data.shapes import sample_analytic
 from sne.orient import _outward_flips
-from sne.shapes import sample_analytic
 
 
 def _random_signs(normals, seed=0):
@@ -130,7 +130,7 @@ def test_auto_keeps_a_scan_with_outliers_outward():
     # A multi-view scan (open, with outliers and mixed pixels): on a coarse grid the
     # outliers closed off pockets, and a 19 % turnout voted 4:1 for flipping a correctly
     # oriented torus. A minority turnout must abstain.
-    from sne import scanner
+    from sne.data import scanner
 
     s = scanner.scan("torus", 10000, np.random.default_rng(7006))
     n = classical_normals(s.points, "pca", k=30)

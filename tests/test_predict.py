@@ -8,12 +8,12 @@ from torch import nn
 
 from sne import KDTree, estimate_normals
 from sne import patches as sp
-from sne.model import ModelConfig, SNETransformer
 from sne._validate import as_cloud
+from sne.data.shapes import sample_analytic
 from sne.dedupe import dedupe as _dedupe
 from sne.merge import merge_normals
+from sne.nn.model import ModelConfig, SNETransformer
 from sne.predict import predict_normals, select_centers
-from sne.shapes import sample_analytic
 
 
 def tiny_model(patch_size=64, k_graph=8, seed=0):

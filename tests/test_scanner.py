@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from sne import cli, evaluate, io, metrics, sampling, scanner, shapes
+from sne import cli, evaluate, io, metrics
+from sne.data import sampling, scanner, shapes
 
 
 # --------------------------------------------------------------------------- reference
@@ -320,7 +321,7 @@ def test_make_benchmark_writes_scan_category(bench, tmp_path):
                       io.read_pidx(bench / f"{stem}.pidx"))
         assert p.shape == (N, 3) and nr.shape == (N, 3) and len(np.unique(idx)) == Q
         # the files are the seeded scan, and .pidx holds surface points only
-        from sne.benchmark import _rng
+        from sne.data.benchmark import _rng
 
         s = scanner.scan(nm[len(sampling.ANALYTIC_PREFIX):], N, _rng(5, nm, "scan"))
         np.testing.assert_allclose(p, s.points, atol=1e-6)

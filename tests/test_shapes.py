@@ -1,8 +1,8 @@
-"""sne.shapes and sne.sampling: exact normals, on-surface points, area-uniform sampling, variants, splits."""
+"""sne.data.shapes and sne.data.sampling: exact normals, on-surface points, area-uniform sampling, variants, splits."""
 import numpy as np
 import pytest
 
-from sne import sampling, shapes
+from sne.data import sampling, shapes
 
 
 def _num_grad(name, p, eps=1e-6):

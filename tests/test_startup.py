@@ -120,7 +120,7 @@ def test_ctrl_c_while_a_command_module_loads(tmp_path):
     hook.write_text("import sys\n"
                     "class _Interrupt:\n"
                     "    def find_spec(self, name, path=None, target=None):\n"
-                    "        if name == 'sne.estimate_cli':\n"
+                    "        if name == 'sne.commands.estimate':\n"
                     "            raise KeyboardInterrupt\n"
                     "sys.meta_path.insert(0, _Interrupt())\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), SNE_HOME])}

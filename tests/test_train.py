@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sne import cli
-from sne.checkpoint import load_model, read_checkpoint
+from sne.nn.checkpoint import load_model, read_checkpoint
 from sne.train import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,7 +165,7 @@ def test_warm_start_carries_the_training_totals(tmp_path, capsys):
 
 
 def test_noise_range_variant_draws_log_uniform_sigma():
-    from sne import sampling
+    from sne.data import sampling
 
     prm = sampling.TRAIN_VARIANTS["noise_range"].params
     sigmas = []

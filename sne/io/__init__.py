@@ -25,15 +25,7 @@ checked against the file size before anything is allocated.
 from __future__ import annotations
 
 from .._atomic import atomic_write
-from ._common import (
-    ALLOW_INVALID,
-    NORMAL_NAMES,
-    Cloud,
-    CloudFileError,
-    check_write_inputs,
-    ext_of,
-    reader_errors,
-)
+from ._common import ALLOW_INVALID, NORMAL_NAMES, Cloud, CloudFileError, check_write_inputs, ext_of, reader_errors
 from .las import read_cloud_las, write_cloud_las
 from .npy import read_cloud_npy, write_cloud_npy
 from .pcd import read_cloud_pcd, write_cloud_pcd

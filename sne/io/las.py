@@ -23,14 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_write
-from ._common import (
-    NORMAL_NAMES,
-    Cloud,
-    CloudFileError,
-    finish,
-    open_check,
-    reader_errors,
-)
+from ._common import NORMAL_NAMES, Cloud, CloudFileError, finish, open_check, reader_errors
 
 # (user_id, record_id or None for all): records describing the old container, not the points.
 _DROP_VLRS = (("copc", None), ("laszip encoded", 22204), ("LASF_Spec", 4))  # 4 = ExtraBytes, rebuilt by laspy

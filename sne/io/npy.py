@@ -14,15 +14,7 @@ import math
 import numpy as np
 
 from .._atomic import atomic_write
-from ._common import (
-    NORMAL_NAMES,
-    CloudFileError,
-    finish,
-    from_structured,
-    open_check,
-    reader_errors,
-    structured,
-)
+from ._common import NORMAL_NAMES, CloudFileError, finish, from_structured, open_check, reader_errors, structured
 
 
 def _header(path, fh):

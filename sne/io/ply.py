@@ -21,14 +21,7 @@ import warnings
 import numpy as np
 
 from .._atomic import atomic_write
-from ._common import (
-    NORMAL_NAMES,
-    CloudFileError,
-    finish,
-    float_fmt,
-    point_dtype,
-    read_bytes,
-)
+from ._common import NORMAL_NAMES, CloudFileError, finish, float_fmt, point_dtype, read_bytes
 from .text import check_line, format_rows
 
 _PLY_TYPES = {

@@ -18,15 +18,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from .._atomic import atomic_write
-from ._common import (
-    ALLOW_INVALID,
-    NORMAL_NAMES,
-    CloudFileError,
-    finish,
-    float_fmt,
-    read_bytes,
-    reader_errors,
-)
+from ._common import ALLOW_INVALID, NORMAL_NAMES, CloudFileError, finish, float_fmt, read_bytes, reader_errors
 
 
 def _diagnose_table(path, text: bytes, what: str, first_line: int, ncols: int | None) -> None:

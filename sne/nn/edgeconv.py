@@ -43,8 +43,8 @@ import torch
 import torch.nn.functional as F_
 from torch import nn
 
-from . import _core
-from ._validate import check_workers, resolve_workers
+from .. import _core
+from .._validate import check_workers, resolve_workers
 
 __all__ = [
     "EdgeConv",

@@ -8,7 +8,7 @@ frame, goes through L layers of
     Transformer encoder layer    global self-attention over all P points
 
 and a head predicts an unoriented unit normal for every patch point, in the
-patch's local frame. Checkpoint loading lives in `sne.checkpoint`.
+patch's local frame. Checkpoint loading lives in `sne.nn.checkpoint`.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import dataclass_from_dict
+from ..config import dataclass_from_dict
 from .attention import attention
 from .edgeconv import EdgeConv
 
@@ -40,7 +40,7 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         return dataclass_from_dict(cls, d, "ModelConfig")
 
     def validate(self) -> None:

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import torch
 
-from ._atomic import atomic_write
+from .._atomic import atomic_write
 from .model import ModelConfig, SNETransformer
 
 FORMAT = "sne-checkpoint"
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "default.pt"
 
 
 def save_checkpoint(path: str | os.PathLike, model: SNETransformer, metadata: dict | None = None, **extra) -> None:

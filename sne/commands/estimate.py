@@ -49,7 +49,7 @@ examples:
 
 def _cover_fraction(text: str) -> float:
     """argparse type for --cover-fraction: a number in [MIN_COVER_FRACTION, 1]."""
-    from .predict import MIN_COVER_FRACTION
+    from ..predict import MIN_COVER_FRACTION
 
     try:
         value = float(text)
@@ -102,15 +102,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _error(msg: str):
-    from .cli import CLIError
+    from ._common import CLIError
 
     return CLIError(msg)
 
 
 def _check_paths(inp: Path, out: Path, force: bool) -> None:
     """Input exists, extensions known, output writable: all before any work."""
-    from . import io as sio
-    from .cli import check_output_file
+    from .. import io as sio
+    from ._common import check_output_file
 
     if not inp.exists():
         raise _error(f"{inp}: no such file")
@@ -131,7 +131,7 @@ def _check_paths(inp: Path, out: Path, force: bool) -> None:
 
 def _check_packages(inp: Path, out: Path) -> None:
     """Optional packages the formats need, checked before reading anything."""
-    from .cli import check_package
+    from ._common import check_package
 
     for p in (inp, out):
         ext = p.suffix.lower()
@@ -161,7 +161,7 @@ def _expected_output_bytes(out: Path, n: int, properties: dict) -> int:
 
 def _read(path: Path, drop_invalid: bool):
     """sne.io.read_cloud; with --drop-invalid NaN/inf rows are kept here and dropped downstream."""
-    from . import io as sio
+    from .. import io as sio
 
     try:
         return sio.read_cloud(path, allow_invalid=drop_invalid)
@@ -190,9 +190,9 @@ def _check_options(args: argparse.Namespace) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from . import io as sio
-    from .api import estimate_normals
-    from .cli import cap_threads, check_free_space, user_path
+    from .. import io as sio
+    from ..api import estimate_normals
+    from ._common import cap_threads, check_free_space, user_path
 
     inp, out = Path(args.input), Path(args.output)
     _check_options(args)
@@ -201,7 +201,7 @@ def main(args: argparse.Namespace) -> int:
     threads = cap_threads(args.threads, "--threads", "estimate")
     model = None
     if args.method == "sne" and args.weights is not None:
-        from .checkpoint import load_model
+        from ..nn.checkpoint import load_model
 
         model, _ = load_model(args.weights)   # a bad weights file fails here, before the cloud is read
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from . import _core
+from .. import _core
 
 __all__ = ["attention", "attention_sdpa", "kernel_name", "IMPLS"]
 

@@ -5,7 +5,7 @@ Layout (exactly PCPNet's, so `sne eval` runs unchanged on the real dataset):
 * per shape and variant: `<stem>.xyz` ("x y z" per line), `<stem>.normals`
   ("nx ny nz", ground truth), `<stem>.pidx` (query point indices, one per
   line, random order, drawn without replacement);
-  stem = `<shape>` + the variant's suffix (see `sne.sampling.VARIANTS`):
+  stem = `<shape>` + the variant's suffix (see `sne.data.sampling.VARIANTS`):
   clean `<shape>`, `<shape>_noise_white_1.20e-03`, `_6.00e-03`, `_1.20e-02`,
   `<shape>_ddist_minmax_layers` (striped), `<shape>_ddist_minmax` (gradient);
   and, unless `--no-scan`, `<shape>_scan` (the `scan` category, not a PCPNet one);
@@ -16,22 +16,21 @@ Layout (exactly PCPNet's, so `sne eval` runs unchanged on the real dataset):
 Sampling: a shape's clean cloud is one area-uniform sample of `--points` points;
 the three noise variants add Gaussian noise to that same clean cloud and share
 its `.pidx` (as in PCPNet). Each density variant is a fresh sample with exactly
-`--points` points (see `sne.sampling.make_variant`) and its own `.pidx`. Meshes
+`--points` points (see `sne.data.sampling.make_variant`) and its own `.pidx`. Meshes
 are normalised first (bounding box centred, diagonal 1), like the analytic
 shapes. Every random draw is seeded from (`--seed`, shape name, variant), so a
 shape's files do not depend on which other shapes are written.
 
-The `scan` category is a multi-view virtual range scan (`sne.scanner.scan`, default
+The `scan` category is a multi-view virtual range scan (`sne.data.scanner.scan`, default
 sensor parameters drawn per shape) of exactly `--points` points: occlusion, scan-line
 anisotropy, range- and incidence-dependent depth noise, grazing dropout, mixed
 density, and a few outliers and mixed pixels. Its `.pidx` holds only points on the
-surface (`sne.scanner.SURFACE`): outliers and mixed pixels stay in the cloud, so they
+surface (`sne.data.scanner.SURFACE`): outliers and mixed pixels stay in the cloud, so they
 disturb the estimate around them, but are never scored. `sne eval` reports it as its
 own row, outside the six-category PCPNet average.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import sys
@@ -39,23 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .._atomic import atomic_write
 from . import sampling
-from ._atomic import atomic_write
 
 SPLITS = ("test", "train", "val", "all")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("out", type=Path, help="output folder (created if missing)")
-    p.add_argument("--meshes", type=Path, default=None, help="folder of meshes (.obj .off .stl .ply)")
-    p.add_argument("--analytic", action="store_true", help="include the analytic shapes of sne.shapes")
-    p.add_argument("--points", type=int, default=100000, help="points per cloud (default 100000)")
-    p.add_argument("--queries", type=int, default=5000, help="query indices per cloud in .pidx (default 5000)")
-    p.add_argument("--seed", type=int, default=0, help="seed for the split and all sampling (default 0)")
-    p.add_argument("--split", choices=SPLITS, default="test",
-                   help="which shapes of sne.sampling.split_shapes to write (default test)")
-    p.add_argument("--no-scan", action="store_true",
-                   help="leave out the scan category (virtual range scans; see sne.scanner)")
 
 
 def _rng(seed: int, *keys) -> np.random.Generator:
@@ -131,27 +117,34 @@ def generate_shape(folder: Path, name: str, fn, n_points: int, n_queries: int, s
     return stems
 
 
-def main(args) -> int:
-    from .cli import CLIError
+def make_benchmark(out, *, meshes=None, analytic: bool = False, points: int = 100_000, queries: int = 5000,
+                   seed: int = 0, split: str = "test", scan: bool = True) -> dict:
+    """Write a benchmark folder (see the module doc); returns its manifest (`benchmark.json`).
 
-    if args.meshes is None and not args.analytic:
-        raise CLIError("give --meshes DIR, --analytic, or both")
-    if args.points < 1:
-        raise CLIError(f"--points must be >= 1, got {args.points}")
-    if not 1 <= args.queries <= args.points:
-        raise CLIError(f"--queries must be in [1, --points={args.points}], got {args.queries}")
-    if args.meshes is not None and not args.meshes.is_dir():
-        raise CLIError(f"--meshes {args.meshes}: not a folder")
-    catalog = sampling.shape_catalog(args.meshes, args.analytic, args.seed)
-    chosen = [s for split in ("train", "val", "test") for s in catalog[split]] if args.split == "all" \
-        else catalog[args.split]
+    out: folder (created if missing). meshes: folder of meshes or None; analytic: add
+    the analytic shapes; points / queries: per cloud; split: which shapes of
+    `sampling.split_shapes` (or "all"); scan: also the `scan` category.
+    ValueError for arguments that cannot work (and when no shape could be written).
+    """
+    if meshes is None and not analytic:
+        raise ValueError("give meshes, analytic shapes, or both")
+    if points < 1:
+        raise ValueError(f"points must be >= 1, got {points}")
+    if not 1 <= queries <= points:
+        raise ValueError(f"queries must be in [1, points={points}], got {queries}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
+    if meshes is not None and not Path(meshes).is_dir():
+        raise ValueError(f"meshes {meshes}: not a folder")
+    catalog = sampling.shape_catalog(meshes, analytic, seed)
+    chosen = [s for sp in ("train", "val", "test") for s in catalog[sp]] if split == "all" else catalog[split]
     chosen = sorted(chosen, key=lambda s: s[0])
     if not chosen:
-        raise CLIError(f"no shapes in the {args.split} split")
-    out: Path = args.out
+        raise ValueError(f"no shapes in the {split} split")
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
-    with_scan = not getattr(args, "no_scan", False)
+    with_scan = bool(scan)
     lists: dict[str, list[str]] = {v: [] for v in sampling.VARIANTS}
     if with_scan:
         lists[sampling.SCAN_VARIANT.name] = []
@@ -163,16 +156,16 @@ def main(args) -> int:
             print(f"sne make-benchmark: warning: skipping {src}: {exc}", file=sys.stderr)
             skipped.append(name)
             continue
-        stems = generate_shape(out, name, fn, args.points, args.queries, args.seed)
+        stems = generate_shape(out, name, fn, points, queries, seed)
         for vname, stem in zip(sampling.VARIANTS, stems):
             lists[vname].append(stem)
         if with_scan:
-            stem, scans[name] = generate_scan(out, name, scan_source, args.points, args.queries, args.seed)
+            stem, scans[name] = generate_scan(out, name, scan_source, points, queries, seed)
             lists[sampling.SCAN_VARIANT.name].append(stem)
         written.append(name)
         print(f"[{i + 1}/{len(chosen)}] {name}", file=sys.stderr)
     if not written:
-        raise CLIError("no shape could be written")
+        raise ValueError("no shape could be written")
 
     every = []
     for vname, stems in lists.items():
@@ -180,8 +173,8 @@ def main(args) -> int:
         every += stems
     _write_lines(out / "testset_all.txt", every)
     manifest = {
-        "seed": args.seed, "split": args.split, "points": args.points, "queries": args.queries,
-        "meshes": str(args.meshes) if args.meshes is not None else None, "analytic": bool(args.analytic),
+        "seed": seed, "split": split, "points": points, "queries": queries,
+        "meshes": str(meshes) if meshes is not None else None, "analytic": bool(analytic),
         "shapes": written, "skipped": skipped,
         "variants": {k: {"suffix": v.suffix, "kind": v.kind, **v.params} for k, v in sampling.VARIANTS.items()},
     }
@@ -193,7 +186,7 @@ def main(args) -> int:
     with atomic_write(out / "benchmark.json", "w") as fh:
         json.dump(manifest, fh, indent=2)
     print(f"wrote {len(written)} shapes x {len(lists)} variants to {out}", file=sys.stderr)
-    return 0
+    return manifest
 
 
 def _write_lines(path: Path, lines: list[str]) -> None:

@@ -2,7 +2,7 @@
 
 Every shape is defined in its own natural coordinates with a known axis-aligned
 bounding box, and returned **normalised: its bounding box is centred at the
-origin and has diagonal 1** (the same convention `sne.sampling.normalize_vertices`
+origin and has diagonal 1** (the same convention `sne.data.sampling.normalize_vertices`
 applies to meshes). Sampling is area-uniform (exactly for flat pieces, by
 rejection for curved ones); normals are exact and outward (the benchmark metric
 is unoriented, but outward orientation is kept consistent anyway).
@@ -27,8 +27,8 @@ use it, and it is handy to check a generator.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -6,7 +6,7 @@ data distribution and the same train/val/test split.
 Conventions
 -----------
 * Ground-truth normals are the sampled triangle's face normal (meshes) or the
-  exact analytic normal (`sne.shapes`), unit length, float32.
+  exact analytic normal (`sne.data.shapes`), unit length, float32.
 * Noise: Gaussian with sigma = `sigma_frac` x bounding-box diagonal of the clean
   cloud (PCPNet: 0.0012, 0.006, 0.012); normals unchanged.
 * Density variants keep a random subset. `make_variant` draws the random
@@ -21,9 +21,9 @@ from __future__ import annotations
 import hashlib
 import os
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -93,7 +93,7 @@ def _face_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def normalize_vertices(vertices: np.ndarray) -> np.ndarray:
-    """Centre the bounding box at the origin and scale its diagonal to 1 (like `sne.shapes`)."""
+    """Centre the bounding box at the origin and scale its diagonal to 1 (like `sne.data.shapes`)."""
     v = np.asarray(vertices, dtype=np.float64)
     lo, hi = v.min(axis=0), v.max(axis=0)
     diag = float(np.linalg.norm(hi - lo))
@@ -232,7 +232,7 @@ class Variant:
     params: dict = field(default_factory=dict)
 
 
-VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
+VARIANTS: OrderedDict[str, Variant] = OrderedDict(
     (v.name, v)
     for v in (
         Variant("no_noise", "", "clean"),
@@ -246,7 +246,7 @@ VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
 
 
 # Training-only variants (not benchmark categories): make_variant accepts these names too.
-TRAIN_VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
+TRAIN_VARIANTS: OrderedDict[str, Variant] = OrderedDict(
     (v.name, v)
     for v in (
         # sigma log-uniform in [0.0005, 1.5] % of the diagonal, 10 % of clouds exactly clean:
@@ -256,7 +256,7 @@ TRAIN_VARIANTS: "OrderedDict[str, Variant]" = OrderedDict(
 )
 
 
-#: The virtual range scanner (`sne.scanner.scan`): the benchmark's `scan` category and a
+#: The virtual range scanner (`sne.data.scanner.scan`): the benchmark's `scan` category and a
 #: training variant. It ray-casts, so it needs a (vertices, faces) pair or an analytic name.
 SCAN_VARIANT = Variant("scan", "_scan", "scan")
 
@@ -280,7 +280,7 @@ def make_variant(source, variant: str | Variant, n_points: int, rng=None, oversa
     """Make one benchmark/training cloud of exactly `n_points` points.
 
     source: a callable `(n, rng) -> (points, normals)` (e.g. a partial of
-        `sne.shapes.sample_analytic`), a `(vertices, faces)` pair, or an analytic
+        `sne.data.shapes.sample_analytic`), a `(vertices, faces)` pair, or an analytic
         shape name.
     variant: a key of `VARIANTS` (or a `Variant`).
     Returns `(points (n_points, 3) float32, normals (n_points, 3) float32)`;
@@ -413,7 +413,7 @@ def shape_catalog(meshes_dir=None, analytic: bool = True, seed: int = 0,
     split they fell in, so dropping them never moves another shape between
     splits. A mesh that fails to load is kept here (the benchmark skips it with
     a warning). Returns `{split: [(name, source), ...]}` where source is a mesh
-    `Path` or an analytic shape name (`str`, for `sne.shapes`).
+    `Path` or an analytic shape name (`str`, for `sne.data.shapes`).
     """
     out = {"train": [], "val": [], "test": []}
     if meshes_dir is not None:

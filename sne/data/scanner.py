@@ -2,7 +2,7 @@
 
 `scan(source, n_points, rng)` ray-casts the source from several viewpoints and returns
 exactly `n_points` points with ground-truth normals and a per-point flag. It is the
-`"scan"` variant of `sne.sampling.make_variant` (training) and the `scan` category of
+`"scan"` variant of `sne.data.sampling.make_variant` (training) and the `scan` category of
 `sne make-benchmark`.
 
 The sensor model (all lengths relative to the source's bounding-box diagonal D, so a
@@ -33,9 +33,9 @@ mesh in millimetres and a normalised shape scan alike):
   Flag `OUTLIER`.
 
 Ground truth: the unit face normal of the hit triangle (right-hand winding) for
-meshes. Analytic shapes (`sne.shapes`) are ray-cast against a fine triangulation and
+meshes. Analytic shapes (`sne.data.shapes`) are ray-cast against a fine triangulation and
 each hit is then projected onto the exact surface (Newton steps on
-`sne.shapes.implicit`), with the exact normal there, so a scan of a sphere lies on the
+`sne.data.shapes.implicit`), with the exact normal there, so a scan of a sphere lies on the
 sphere, not on its facets. Polyhedral shapes (box, octahedron, tetrahedron, l_block,
 steps) are triangulated exactly and keep face normals. **Outliers and mixed pixels
 carry the normal of the surface their ray hit** (a defined unit vector for every row),
@@ -54,8 +54,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import _core
-from ._validate import check_int, resolve_workers
+from .. import _core
+from .._validate import check_int, resolve_workers
 
 __all__ = ["DEFAULTS", "MIXED", "OUTLIER", "SURFACE", "RayHits", "RayMesh", "Scan", "ScanTarget",
            "analytic_mesh", "prepare", "scan"]
@@ -230,8 +230,8 @@ def _extrusion_mesh(polygon, rects, depth):
 
 
 def _natural_mesh(name: str, spacing: float):
-    """(vertices, faces, exact) of shape `name` in its natural coordinates (see sne.shapes;
-    the tests check every vertex lies on `sne.shapes.implicit`'s zero set)."""
+    """(vertices, faces, exact) of shape `name` in its natural coordinates (see sne.data.shapes;
+    the tests check every vertex lies on `sne.data.shapes.implicit`'s zero set)."""
     if name == "sphere":
         return (*_rounded_box_mesh((0, 0, 0), 1.0, spacing), False)
     if name == "ellipsoid":
@@ -313,7 +313,7 @@ ANALYTIC_SPACING = 1 / 100
 
 @cache
 def analytic_mesh(name: str, spacing: float = ANALYTIC_SPACING) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Triangulation of the normalised analytic shape `name` (`sne.shapes`).
+    """Triangulation of the normalised analytic shape `name` (`sne.data.shapes`).
 
     Returns `(vertices (V, 3) float64, faces (F, 3) int64, exact)`; `exact` is True for the
     polyhedra (the mesh is the shape), False for curved shapes (vertices on the surface).
@@ -344,7 +344,7 @@ def _implicit_grad(name: str, p: np.ndarray, h: float = 1e-7):
 
 
 def _project_to_shape(name: str, p: np.ndarray, steps: int = 3):
-    """Newton steps onto the zero set of `sne.shapes.implicit`; returns (points, unit normals)."""
+    """Newton steps onto the zero set of `sne.data.shapes.implicit`; returns (points, unit normals)."""
     for _ in range(steps):
         f, g = _implicit_grad(name, p)
         p = p - (f / np.maximum(np.sum(g * g, axis=1), 1e-300))[:, None] * g
@@ -371,7 +371,7 @@ def _analytic_target(name: str) -> ScanTarget:
 
 def prepare(source) -> ScanTarget:
     """A `ScanTarget` for an analytic shape name, a `(vertices, faces)` pair, a mesh file
-    path (`pathlib.Path`, loaded with `sne.sampling.load_mesh`), a `RayMesh` or a `ScanTarget`.
+    path (`pathlib.Path`, loaded with `sne.data.sampling.load_mesh`), a `RayMesh` or a `ScanTarget`.
     Analytic targets are cached."""
     if isinstance(source, ScanTarget):
         return source
@@ -531,7 +531,7 @@ def _background_depth(t, jump):
 def scan(source, n_points: int, rng=None, **params) -> Scan:
     """Scan `source` with the virtual range scanner; exactly `n_points` points.
 
-    source: an analytic shape name (`sne.shapes.ANALYTIC_SHAPES`), a `(vertices (V, 3),
+    source: an analytic shape name (`sne.data.shapes.ANALYTIC_SHAPES`), a `(vertices (V, 3),
         faces (F, 3))` pair, a mesh path, or a `ScanTarget` from `prepare` (reuse it to
         scan one mesh many times without rebuilding its BVH).
     rng: a `numpy.random.Generator` or a seed; the scan is a deterministic function of it.
