@@ -24,6 +24,7 @@ COMMANDS = {
     "eval": ("sne.commands.eval", "score a method or predicted normals with the PCPNet protocol"),
     "make-benchmark": ("sne.commands.make_benchmark", "generate a PCPNet-layout benchmark from meshes and analytic shapes"),
     "train": ("sne.commands.train", "train an SNEtransformer model"),
+    "reconstruct": ("sne.commands.reconstruct", "estimate and orient normals, then mesh the cloud (screened Poisson)"),
 }
 
 EXIT_INPUT = 2

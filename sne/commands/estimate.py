@@ -44,6 +44,8 @@ examples:
   sne estimate scan.xyz -o scan.normals --method pca --k 20
   sne estimate big.las -o big_normals.las --threads 2 --batch-size 32
   sne estimate cloud.ply -o cloud.ply --force      (overwrite the input in place)
+  sne estimate part.ply -o part_oriented.ply --orient          (consistent, outward normals)
+  sne estimate scan.las -o scan.ply --orient --viewpoint 0 0 1.8   (towards the scanner)
 """
 
 
@@ -95,6 +97,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drop-invalid", action="store_true",
                         help="leave points with NaN/inf coordinates out of the estimate (reported) "
                              "instead of failing; they keep their output row, with NaN normals")
+    parser.add_argument("--orient", nargs="?", const="auto", choices=("auto", "mst", "viewpoint"), default=None,
+                        help="orient the normals consistently (sne.orient_normals): auto (default when the flag "
+                             "is given: towards --viewpoint when one is known, else a minimum spanning tree "
+                             "with an outward check for closed shapes), mst, or viewpoint. Without the flag "
+                             "the normals are unoriented")
+    parser.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                        help="sensor position for --orient auto/viewpoint, in the cloud's coordinates "
+                             "(a .pcd's VIEWPOINT is used when this is not given)")
+    parser.add_argument("--orient-k", type=int, default=None, metavar="K",
+                        help="--orient mst/auto: neighbours per point in the spanning-tree graph (default 10)")
     parser.add_argument("--force", action="store_true",
                         help="allow OUTPUT to be the INPUT file (overwritten in place)")
     parser.add_argument("-q", "--quiet", action="store_true",
@@ -187,6 +199,29 @@ def _check_options(args: argparse.Namespace) -> None:
         raise _error(f"--batch-size must be a positive integer, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
         raise _error(f"--threads must be a positive integer, got {args.threads}")
+    if args.orient is None and (args.viewpoint is not None or args.orient_k is not None):
+        raise _error("--viewpoint and --orient-k apply with --orient only")
+    if args.orient == "mst" and args.viewpoint is not None:
+        raise _error("--orient mst ignores --viewpoint; use --orient viewpoint or auto")
+    if args.orient_k is not None and args.orient_k < 1:
+        raise _error(f"--orient-k must be a positive integer, got {args.orient_k}")
+    if args.viewpoint is not None and not np.isfinite(args.viewpoint).all():
+        raise _error(f"--viewpoint must be finite, got {args.viewpoint}")
+
+
+def _viewpoint(args: argparse.Namespace, cloud):
+    """The sensor position: --viewpoint, else a .pcd's VIEWPOINT when it is not the default origin."""
+    if args.viewpoint is not None:
+        return np.asarray(args.viewpoint, dtype=np.float64)
+    vp = cloud.meta.get("viewpoint") if cloud.meta.get("format") == ".pcd" else None
+    if vp:
+        try:
+            xyz = np.asarray([float(v) for v in vp[:3]])
+        except (TypeError, ValueError):
+            return None
+        if np.isfinite(xyz).all() and np.any(xyz != 0):
+            return xyz
+    return None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -245,6 +280,17 @@ def main(args: argparse.Namespace) -> int:
         if state.get("bar") is not None:
             state["bar"].close()
     normals, info = result if isinstance(result, tuple) else (result, {})
+    oriented = ""
+    if args.orient is not None:
+        from ..orient import orient_normals
+
+        viewpoint = _viewpoint(args, cloud)
+        if args.orient == "viewpoint" and viewpoint is None:
+            raise _error("--orient viewpoint needs --viewpoint X Y Z (or a .pcd input with a VIEWPOINT)")
+        normals, oinfo = orient_normals(points, normals, method=args.orient, k=args.orient_k, viewpoint=viewpoint,
+                                        drop_invalid=bool(n_dropped), workers=threads if threads else -1,
+                                        return_info=True)
+        oriented = f", oriented ({oinfo.get('method', args.orient)})"
     seconds = time.perf_counter() - t0
 
     # Every input row is written, in order; dropped points keep their coordinates and get NaN normals.
@@ -266,7 +312,7 @@ def main(args: argparse.Namespace) -> int:
         dropped = f", {n_dropped} invalid point(s) left out (NaN normals)" if n_dropped else ""
         print(
             f"sne estimate: {n} points in {seconds:.2f} s ({n / max(seconds, 1e-9):,.0f} points/s), "
-            f"method {args.method}{extra}{dropped} -> {out}",
+            f"method {args.method}{extra}{oriented}{dropped} -> {out}",
             file=sys.stderr,
         )
     return 0

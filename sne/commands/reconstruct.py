@@ -1,0 +1,107 @@
+"""`sne reconstruct INPUT -o MESH`: normals, orientation and a screened Poisson mesh.
+
+Estimates normals (`sne.estimate_normals`), orients them (`sne.orient_normals`, auto:
+towards `--viewpoint` when given, else a spanning tree with an outward check) and
+meshes the cloud (`sne.reconstruct.poisson_mesh`, Open3D). The mesh is written
+atomically (a temporary file renamed into place) as .ply, .obj, .off or .stl.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._common import CLIError, cap_threads, check_output_file, check_package
+
+MESH_FORMATS = (".ply", ".obj", ".off", ".stl")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", metavar="INPUT", help="point cloud: .xyz .ply .pcd .npy .las/.laz")
+    p.add_argument("-o", "--output", required=True, metavar="MESH", help="mesh file: .ply .obj .off .stl")
+    p.add_argument("--method", choices=("sne", "pca", "jet"), default="sne", help="normal estimator (default sne)")
+    p.add_argument("--k", type=int, default=None, help="neighbourhood size for --method pca/jet")
+    p.add_argument("--weights", default=None, metavar="PATH", help="SNEtransformer checkpoint (default: shipped)")
+    p.add_argument("--orient", choices=("auto", "mst", "viewpoint"), default="auto",
+                   help="orientation method (default auto)")
+    p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="sensor position for --orient auto/viewpoint")
+    p.add_argument("--depth", type=int, default=9, help="Poisson octree depth, 4..12 (default 9)")
+    p.add_argument("--trim", type=float, default=0.02, metavar="Q",
+                   help="remove the vertices of the lowest Q density quantile (default 0.02; 0 keeps all)")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all available)")
+    p.add_argument("--force", action="store_true", help="overwrite MESH if it exists")
+    p.add_argument("-q", "--quiet", action="store_true", help="no summary line")
+
+
+def main(args) -> int:
+    inp, out = Path(args.input), Path(args.output)
+    if out.suffix.lower() not in MESH_FORMATS:
+        raise CLIError(f"{out}: unknown mesh extension {out.suffix or '(none)'!r}; expected one of "
+                       f"{' '.join(MESH_FORMATS)}")
+    if not inp.is_file():
+        raise CLIError(f"{inp}: no such file")
+    if out.exists() and not args.force:
+        raise CLIError(f"{out}: exists; pass --force to overwrite it")
+    if args.orient == "viewpoint" and args.viewpoint is None:
+        raise CLIError("--orient viewpoint needs --viewpoint X Y Z")
+    if args.method == "sne" and args.k is not None:
+        raise CLIError("--k applies to --method pca/jet only")
+    if not 4 <= args.depth <= 12:
+        raise CLIError(f"--depth must be in 4..12, got {args.depth}")
+    if not 0.0 <= args.trim < 0.5:
+        raise CLIError(f"--trim must be in [0, 0.5), got {args.trim}")
+    check_package("open3d", "sne reconstruct (screened Poisson)", "open3d")   # before any work
+    check_output_file(out, what="mesh")
+    threads = cap_threads(args.threads, "--threads", "reconstruct")
+
+    from .. import io as sio
+    from ..api import estimate_normals
+    from ..orient import orient_normals
+    from ..reconstruct import poisson_mesh
+
+    t0 = time.perf_counter()
+    cloud = sio.read_cloud(inp)
+    opts = {"threads": threads} if threads else {}
+    if args.weights is not None:
+        opts["weights"] = args.weights
+    normals = estimate_normals(cloud.points, method=args.method, k=args.k, **opts)
+    viewpoint = None if args.viewpoint is None else np.asarray(args.viewpoint, dtype=np.float64)
+    normals = orient_normals(cloud.points, normals, method=args.orient, viewpoint=viewpoint,
+                             workers=threads or -1)
+    vertices, faces = poisson_mesh(cloud.points, normals, depth=args.depth, trim_quantile=args.trim,
+                                   workers=threads or -1)
+    _write_mesh(out, vertices, faces)
+    if not args.quiet:
+        print(f"sne reconstruct: {len(cloud)} points -> {len(vertices)} vertices, {len(faces)} faces in "
+              f"{time.perf_counter() - t0:.1f} s -> {out}", file=sys.stderr)
+    return 0
+
+
+def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Through Open3D into a temporary file next to `path`, renamed into place (atomic)."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent if str(path.parent) else ".")
+    os.close(fd)
+    try:
+        if not o3d.io.write_triangle_mesh(tmp, mesh):
+            raise CLIError(f"{path}: Open3D could not write the mesh")
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

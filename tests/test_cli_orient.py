@@ -1,0 +1,84 @@
+"""`sne estimate --orient` and `sne reconstruct`: oriented output through the CLI."""
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from sne import io as sio
+from sne.cli import main
+from sne.data.shapes import implicit, sample_analytic
+
+UTM = np.array([512345.0, 4512345.0, 120.0])
+
+
+@pytest.fixture()
+def torus_file(tmp_path):
+    pts, nrm = sample_analytic("torus", 8000, 0)
+    path = tmp_path / "torus.ply"
+    sio.write_cloud(path, pts.astype(np.float64) + UTM)
+    return path, nrm
+
+
+def test_estimate_orient_gives_outward_normals(torus_file, tmp_path):
+    path, gt = torus_file
+    out = tmp_path / "o.ply"
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient", "-q"]) == 0
+    n = sio.read_cloud(out).normals
+    assert np.mean(np.sum(n * gt, axis=1) > 0) > 0.99
+    # without --orient the signs follow PCA's convention, not the surface
+    plain = tmp_path / "p.ply"
+    assert main(["estimate", str(path), "-o", str(plain), "--method", "pca", "-q"]) == 0
+    assert np.mean(np.sum(sio.read_cloud(plain).normals * gt, axis=1) > 0) < 0.9
+
+
+def test_estimate_orient_viewpoint(torus_file, tmp_path):
+    path, _ = torus_file
+    out = tmp_path / "o.ply"
+    vp = UTM + np.array([0.0, 0.0, 5.0])
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient", "viewpoint",
+                 "--viewpoint", *map(str, vp), "-q"]) == 0
+    c = sio.read_cloud(out)
+    assert (np.sum(c.normals * (vp - c.points), axis=1) >= 0).all()
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--orient", "viewpoint"], "needs --viewpoint"),
+    (["--viewpoint", "0", "0", "1"], "with --orient only"),
+    (["--orient", "mst", "--viewpoint", "0", "0", "1"], "ignores --viewpoint"),
+    (["--orient", "--orient-k", "0"], "--orient-k"),
+])
+def test_estimate_orient_bad_options(torus_file, tmp_path, capsys, extra, match):
+    path, _ = torus_file
+    out = tmp_path / "o.ply"
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", *extra]) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_reconstruct_sphere(tmp_path):
+    pytest.importorskip("open3d")
+    pts, _ = sample_analytic("sphere", 6000, 1)
+    path = tmp_path / "ball.xyz"
+    sio.write_cloud(path, pts.astype(np.float64) + UTM)
+    out = tmp_path / "ball_mesh.ply"
+    assert main(["reconstruct", str(path), "-o", str(out), "--method", "pca", "--depth", "6", "-q"]) == 0
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(out))
+    v = np.asarray(mesh.vertices) - UTM
+    assert len(mesh.triangles) > 500
+    # on the surface (the sphere has diameter ~0.577 after normalisation), not a blob
+    assert np.percentile(np.abs(implicit("sphere", v)), 95) < 0.01
+    assert not list(tmp_path.glob(".*.ply"))  # no temporary file left
+
+
+def test_reconstruct_names_the_missing_package(tmp_path, capsys, monkeypatch):
+    pts, _ = sample_analytic("sphere", 500, 1)
+    path = tmp_path / "ball.xyz"
+    sio.write_cloud(path, pts)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "open3d" else real(name, *a))
+    assert main(["reconstruct", str(path), "-o", str(tmp_path / "m.ply"), "--method", "pca"]) == 2
+    assert "pip install open3d" in capsys.readouterr().err
