@@ -1,9 +1,9 @@
 """sne.patches against NumPy references: kNN patches, PCA frames, sign rule, graph."""
 import numpy as np
 import pytest
-from sne._core import eig_sym3
 
 from sne import patches as sp
+from sne._core import eig_sym3
 from sne.knn import KDTree
 
 

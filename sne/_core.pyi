@@ -1,0 +1,138 @@
+# Type stub of the compiled core, generated with pybind11-stubgen (pip install pybind11-stubgen;
+# PYTHONPATH=. pybind11-stubgen sne._core -o /tmp/stubs). tests/test_core_stub.py checks it names every binding.
+"""
+sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, merge, ray casting, orientation
+"""
+from __future__ import annotations
+import numpy
+import numpy.typing
+import typing
+__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'patch_graph']
+class KDTree:
+    """
+    kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
+    """
+    def __init__(self, points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], leaf_size: typing.SupportsInt | typing.SupportsIndex) -> None:
+        ...
+    def query(self, queries: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, zorder: bool = True) -> tuple:
+        """
+        (M,3) -> (dist (M,k) float32, idx (M,k) int64), ascending
+        """
+    def query_hybrid(self, queries: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], r: typing.SupportsFloat | typing.SupportsIndex, max_nn: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+        """
+        (M,3) -> (dist (M,max_nn), idx (M,max_nn), count (M,)): up to max_nn nearest within r, padded with inf / -1
+        """
+    @property
+    def data(self) -> numpy.typing.NDArray[numpy.float32]:
+        """
+        (N, 3) float32 read-only view of the tree's points (original order)
+        """
+    @property
+    def leaf_size(self) -> int:
+        ...
+    @property
+    def n(self) -> int:
+        ...
+class TriangleBVH:
+    """
+    BVH over (F,3) triangles of (V,3) float64 vertices (own copy). Private: use sne.scanner.RayMesh.
+    """
+    def __init__(self, vertices: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], faces: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], leaf_size: typing.SupportsInt | typing.SupportsIndex = 4) -> None:
+        ...
+    def intersect(self, origins: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], directions: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], t_min: typing.SupportsFloat | typing.SupportsIndex, t_max: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+        """
+        (R,3) origins, (R,3) directions -> (t (R,) f64, tri (R,) i64, bary (R,2) f64); closest hit in (t_min, t_max], misses t=inf, tri=-1
+        """
+    @property
+    def depth(self) -> int:
+        ...
+    @property
+    def leaf_size(self) -> int:
+        ...
+    @property
+    def n_nodes(self) -> int:
+        ...
+    @property
+    def n_triangles(self) -> int:
+        ...
+def attention_f32(qkv: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], scale: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False) -> numpy.typing.NDArray[numpy.float32]:
+    """
+    out (B,P,H,D) = softmax(scale q k^T) v per (batch, head), from qkv (B,P,3,H,D) float32
+    """
+def attention_kernel(D: typing.SupportsInt | typing.SupportsIndex, portable: bool = False) -> str:
+    """
+    which attention kernel runs for head dim D: 'avx2' or 'portable'
+    """
+def classical_normals(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], method: typing.SupportsInt | typing.SupportsIndex, k: typing.SupportsInt | typing.SupportsIndex, radius: typing.SupportsFloat | typing.SupportsIndex, order: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+    """
+    PCA / n-jet normals. points (N, 3) float32; method 0 = pca, 1 = jet; k neighbour cap (0 = radius only); radius <= 0 = pure kNN. Returns (normals (N, 3) float32 unit, status (N,) uint8: 0 ok, 1 jet fell back to PCA, 2 collinear, 3 identical; neighbour counts (N,) int32).
+    """
+def edge_gather_backward_f32(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], F: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> tuple:
+    """
+    (dx (B,P,3), df (B,P,F)) from dE (B,P,k,9+2F)
+    """
+def edge_gather_backward_f64(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], F: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> tuple:
+    """
+    (dx (B,P,3), df (B,P,F)) from dE (B,P,k,9+2F)
+    """
+def edge_gather_f32(x: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], f: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float32]:
+    """
+    E (B,P,k,9+2F) = [x_j-x_c, x_c, x_j, f_j, f_j-f_c] for j = graph[b,c,:]
+    """
+def edge_gather_f64(x: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], f: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float64]:
+    """
+    E (B,P,k,9+2F) = [x_j-x_c, x_c, x_j, f_j, f_j-f_c] for j = graph[b,c,:]
+    """
+def eig_sym3(A: typing.Annotated[numpy.typing.ArrayLike, numpy.float64]) -> numpy.typing.NDArray[numpy.float64]:
+    """
+    symmetric 3x3 -> (4,3): row 0 eigenvalues (descending), rows 1..3 eigenvectors as columns
+    """
+def extract_patches(tree: KDTree, centers: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], patch_size: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+    """
+    (tree, centers (B,3), P, workers) -> (indices (B,P) int64, local (B,P,3) f32, rotations (B,3,3) f32, radii (B,) f32)
+    """
+def gather_max_backward_f32(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], out: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], argmax: typing.Annotated[numpy.typing.ArrayLike, numpy.int32], negative_slope: typing.SupportsFloat | typing.SupportsIndex = 1.0, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float32]:
+    """
+    d ac (B,P,2C) from d out (B,P,C)
+    """
+def gather_max_backward_f64(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], out: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], argmax: typing.Annotated[numpy.typing.ArrayLike, numpy.int32], negative_slope: typing.SupportsFloat | typing.SupportsIndex = 1.0, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float64]:
+    """
+    d ac (B,P,2C) from d out (B,P,C)
+    """
+def gather_max_f32(ac: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], negative_slope: typing.SupportsFloat | typing.SupportsIndex = 1.0, workers: typing.SupportsInt | typing.SupportsIndex = -1, with_argmax: bool = True) -> tuple:
+    """
+    (out, argmax): out (B,P,C) = leaky_relu(ac[...,C:] + max_s ac[graph[b,c,s], :C]), argmax (B,P,C) int32 point indices (shape (0,0,0) when with_argmax is false)
+    """
+def gather_max_f64(ac: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], negative_slope: typing.SupportsFloat | typing.SupportsIndex = 1.0, workers: typing.SupportsInt | typing.SupportsIndex = -1, with_argmax: bool = True) -> tuple:
+    """
+    (out, argmax): out (B,P,C) = leaky_relu(ac[...,C:] + max_s ac[graph[b,c,s], :C]), argmax (B,P,C) int32 point indices (shape (0,0,0) when with_argmax is false)
+    """
+def merge_add(acc: numpy.typing.NDArray[numpy.float64], best_w: numpy.typing.NDArray[numpy.float64], best_n: numpy.typing.NDArray[numpy.float64], indices: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], weights: typing.Annotated[numpy.typing.ArrayLike, numpy.float64]) -> None:
+    """
+    in place: acc[i] += w n n^T (xx xy xz yy yz zz), best_* keep the largest-weight contribution
+    """
+def merge_finish(acc: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], best_w: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], best_n: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float32]:
+    """
+    (N,3) f32: principal eigenvector of acc per point, signed like best_n; NaN where best_w <= 0
+    """
+def morton_order(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]) -> numpy.typing.NDArray[numpy.int64]:
+    """
+    (N,3) f32 -> (N,) int64: the points' order along a Z-order curve (ties by index)
+    """
+def orient_graph(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weight: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+    """
+    (N,3), (N,3) -> (edges (E,2) int64, cost (E,) float32): the symmetrised k-NN graph, each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)
+    """
+def orient_mst(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weight: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+    """
+    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component
+    """
+def orient_outward_votes(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], labels: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], n_components: typing.SupportsInt | typing.SupportsIndex, cell: typing.SupportsFloat | typing.SupportsIndex, dilate: typing.SupportsInt | typing.SupportsIndex, max_steps: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> numpy.typing.NDArray[numpy.int64]:
+    """
+    -> (C, 2) int64: per component, points whose normal points outward / inward by a voxel flood-fill parity test
+    """
+def patch_graph(local: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, method: typing.SupportsInt | typing.SupportsIndex = 0) -> numpy.typing.NDArray[numpy.int64]:
+    """
+    method: 0 auto, 1 brute force, 2 per-patch kd-tree. local (B,P,3) f32 -> (B,P,k) int64: self first, then k-1 nearest in the patch
+    """
+build_info: dict = {'nanoflann_version': '1.4.2', 'nanoflann_version_macro': 322, 'threads': 'openmp', 'hardware_concurrency': 2, 'native_build': False, 'compiler': '12.2.0'}
