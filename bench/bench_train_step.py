@@ -19,7 +19,7 @@ import torch
 from sne.data import sampling
 from sne.knn import KDTree
 from sne.nn.model import ModelConfig, SNETransformer, sin_loss
-from sne.train import BatchProducer, Cloud, TrainConfig, make_batch
+from sne.train import BatchProducer, TrainConfig, TrainingCloud, make_batch
 
 
 def main():
@@ -29,7 +29,7 @@ def main():
     args = ap.parse_args()
     mcfg = ModelConfig(patch_size=256, k_graph=16, dim=64, layers=4, heads=4, ffn_ratio=2.0)
     pts, nrm = sampling.make_variant("torus", "med_noise", 100_000, 0)
-    cloud = Cloud("torus", "med_noise", pts, nrm, KDTree(pts))
+    cloud = TrainingCloud("torus", "med_noise", pts, nrm, KDTree(pts))
     rng = np.random.default_rng(0)
     B = 32
     res = {}

@@ -94,7 +94,7 @@ def load_config(path: str | os.PathLike) -> tuple[ModelConfig, TrainConfig]:
 
 
 @dataclass
-class Cloud:
+class TrainingCloud:
     name: str
     variant: str
     points: np.ndarray  # (N, 3) float32
@@ -118,7 +118,10 @@ class ShapeSource:
         if isinstance(self.source, str):
             return sampling.make_variant(self.source, variant, n, rng)
         if self._mesh is None:
-            self._mesh = sampling.load_mesh(self.source)
+            # One rule for every mesh we sample, as the benchmark does: bounding box centred,
+            # diagonal 1 (noise and scanner settings are relative to the diagonal anyway).
+            v, f = sampling.load_mesh(self.source)
+            self._mesh = (sampling.normalize_vertices(v), f)
         return sampling.make_variant(self._mesh, variant, n, rng)
 
 
@@ -144,7 +147,7 @@ def _seed(*parts) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(ints))
 
 
-def build_clouds(sources, variants, n, seed: int, generation: int) -> list[Cloud]:
+def build_clouds(sources, variants, n, seed: int, generation: int) -> list[TrainingCloud]:
     """One cloud per (source, variant), each sampled from its own `(seed, generation, name, variant)` stream."""
     from .knn import KDTree
 
@@ -152,12 +155,12 @@ def build_clouds(sources, variants, n, seed: int, generation: int) -> list[Cloud
     for src in sources:
         for v in variants:
             pts, nrm = src.make(v, n, _seed(seed, generation, src.name, v))
-            clouds.append(Cloud(src.name, v, np.ascontiguousarray(pts, np.float32),
+            clouds.append(TrainingCloud(src.name, v, np.ascontiguousarray(pts, np.float32),
                                 np.ascontiguousarray(nrm, np.float32), KDTree(pts)))
     return clouds
 
 
-def load_pcpnet_clouds(data_dir: str, list_files: list[str]) -> list[Cloud]:
+def load_pcpnet_clouds(data_dir: str, list_files: list[str]) -> list[TrainingCloud]:
     """Clouds from a PCPNet-layout folder: `<name>.xyz` + `<name>.normals` per list entry."""
     from . import io
     from .knn import KDTree
@@ -171,13 +174,13 @@ def load_pcpnet_clouds(data_dir: str, list_files: list[str]) -> list[Cloud]:
             nrm = io.read_normals(Path(data_dir) / f"{name}.normals")
             if len(pts) != len(nrm):
                 raise ValueError(f"{name}: {len(pts)} points but {len(nrm)} normals")
-            clouds.append(Cloud(name, lp.stem, pts, nrm, KDTree(pts)))
+            clouds.append(TrainingCloud(name, lp.stem, pts, nrm, KDTree(pts)))
     if not clouds:
         raise ValueError(f"--data {data_dir}: the list files name no shapes")
     return clouds
 
 
-def make_batch(cloud: Cloud, centers: np.ndarray, mcfg: ModelConfig, center_weight: float, workers: int,
+def make_batch(cloud: TrainingCloud, centers: np.ndarray, mcfg: ModelConfig, center_weight: float, workers: int,
                rng: np.random.Generator | None = None):
     """One training batch: (local (B,P,3), graph (B,P,k), target (B,P,3), weight (B,P) | None).
 
@@ -210,7 +213,7 @@ class BatchProducer:
     epoch resumed at step b continues with exactly the batches it would have seen.
     """
 
-    def __init__(self, clouds: list[Cloud], mcfg: ModelConfig, tcfg: TrainConfig, n_batches: int, epoch: int,
+    def __init__(self, clouds: list[TrainingCloud], mcfg: ModelConfig, tcfg: TrainConfig, n_batches: int, epoch: int,
                  start: int = 0):
         self.q: queue.Queue = queue.Queue(maxsize=4)
         self.error: BaseException | None = None
@@ -256,12 +259,12 @@ class BatchProducer:
 # --------------------------------------------------------------------------- validation
 
 
-def validation_queries(clouds: list[Cloud], n_queries: int, seed: int) -> list[np.ndarray]:
+def validation_queries(clouds: list[TrainingCloud], n_queries: int, seed: int) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     return [rng.choice(len(c.points), size=min(n_queries, len(c.points)), replace=False) for c in clouds]
 
 
-def validate(model, clouds: list[Cloud], queries: list[np.ndarray], device, batch_size=64) -> dict:
+def validate(model, clouds: list[TrainingCloud], queries: list[np.ndarray], device, batch_size=64) -> dict:
     """Per-point protocol on held-out clouds: per-cloud angle RMSE, mean per variant, average.
 
     Uses the predictor's own per-point mode, so validation scores what users run.
@@ -397,7 +400,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
         if not lists:
             raise ValueError("--data needs at least one --list FILE")
         fixed_clouds = load_pcpnet_clouds(data, lists)
-        val_clouds: list[Cloud] = []
+        val_clouds: list[TrainingCloud] = []
         sources = None
         recipe = {"data": str(data), "lists": list(lists)}
     else:
@@ -496,7 +499,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
     t_session = time.time()
     last_ckpt = time.time()
     cloud_key = None
-    train_clouds: list[Cloud] = []
+    train_clouds: list[TrainingCloud] = []
     stop = False
     while state["epoch"] < tcfg.epochs and not stop:
         epoch = state["epoch"]

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_write
+from ..io import write_normals, write_pidx, write_xyz
 from . import sampling
 
 SPLITS = ("test", "train", "val", "all")
@@ -49,21 +50,12 @@ def _rng(seed: int, *keys) -> np.random.Generator:
     return np.random.default_rng([int.from_bytes(h[i:i + 4], "little") for i in range(0, 16, 4)])
 
 
-def _write_table(path: Path, array: np.ndarray, fmt: str) -> None:
-    """Fast atomic text writer: one `%`-format over the whole array (much faster than np.savetxt)."""
-    a = np.asarray(array)
-    cols = 1 if a.ndim == 1 else a.shape[1]
-    line = " ".join([fmt] * cols) + "\n"
-    text = (line * len(a)) % tuple(a.ravel().tolist())
-    with atomic_write(path, "wb") as fh:
-        fh.write(text.encode("ascii"))
-
-
-def write_cloud(folder: Path, stem: str, points, normals, pidx) -> None:
-    """Write `<stem>.xyz`, `<stem>.normals` and `<stem>.pidx` into `folder` (atomically each)."""
-    _write_table(folder / f"{stem}.xyz", np.asarray(points, dtype=np.float64), "%.6f")
-    _write_table(folder / f"{stem}.normals", np.asarray(normals, dtype=np.float64), "%.6f")
-    _write_table(folder / f"{stem}.pidx", np.asarray(pidx, dtype=np.int64), "%d")
+def write_shape_files(folder: Path, stem: str, points, normals, pidx) -> None:
+    """Write `<stem>.xyz`, `<stem>.normals` and `<stem>.pidx` into `folder` (atomically each),
+    with sne.io's one text writer."""
+    write_xyz(folder / f"{stem}.xyz", points)
+    write_normals(folder / f"{stem}.normals", normals)
+    write_pidx(folder / f"{stem}.pidx", pidx)
 
 
 def _sources(kind_source):
@@ -90,7 +82,7 @@ def generate_scan(folder: Path, name: str, scan_source, n_points: int, n_queries
         raise ValueError(f"{name}: the scan has only {len(surface)} surface points, fewer than --queries")
     pidx = rng.choice(surface, size=n_queries, replace=False)
     stem = name + sampling.SCAN_VARIANT.suffix
-    write_cloud(folder, stem, s.points, s.normals, pidx)
+    write_shape_files(folder, stem, s.points, s.normals, pidx)
     info = dict(s.params, outliers=int(np.sum(s.flags == scanner.OUTLIER)),
                 mixed_pixels=int(np.sum(s.flags == scanner.MIXED)))
     return stem, info
@@ -112,7 +104,7 @@ def generate_shape(folder: Path, name: str, fn, n_points: int, n_queries: int, s
             rng = _rng(seed, name, vname)
             p, nr = sampling.make_variant(fn, var, n_points, rng)
             pidx = rng.choice(n_points, size=n_queries, replace=False)
-        write_cloud(folder, stem, p, nr, pidx)
+        write_shape_files(folder, stem, p, nr, pidx)
         stems.append(stem)
     return stems
 
