@@ -231,7 +231,8 @@ def test_write_is_atomic(tmp_path, cloud, monkeypatch):
     assert not (tmp_path / "c.pcd").exists()
 
 
-def test_large_text_is_fast_enough(tmp_path):
+def test_large_text_round_trips_exactly(tmp_path):
+    """50k rows through the one text writer and the reader: coordinates come back bit-exact."""
     rng = np.random.default_rng(1)
     pts = rng.random((50000, 3))
     sio.write_cloud(tmp_path / "big.xyz", pts, pts.astype(np.float32))

@@ -420,7 +420,6 @@ def test_api_single_code_path():
 
 
 def test_api_classical_nan_handling():
-    pytest.importorskip("sne.classical")
     pts = cloud(400).astype(np.float64)
     pts[7] = np.nan
     with pytest.raises(ValueError, match="1 row"):

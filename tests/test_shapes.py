@@ -75,7 +75,7 @@ def test_torus_area_weighting():
 def test_sample_analytic_rejects_bad_input():
     with pytest.raises(ValueError, match="name"):
         shapes.sample_analytic("teapot", 10, 0)
-    with pytest.raises(ValueError, match="n must"):
+    with pytest.raises(ValueError, match="n: expected an int"):
         shapes.sample_analytic("sphere", 0, 0)
 
 
@@ -118,7 +118,7 @@ def test_sample_mesh_validation():
         sampling.sample_mesh(v, f + 10, 10, 0)
     with pytest.raises(TypeError, match="integer"):
         sampling.sample_mesh(v, f.astype(float), 10, 0)
-    with pytest.raises(ValueError, match="n must"):
+    with pytest.raises(ValueError, match="n: expected an int"):
         sampling.sample_mesh(v, f, 0, 0)
 
 

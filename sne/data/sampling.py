@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._validate import check_int
+
 __all__ = [
     "MESH_EXTENSIONS", "load_mesh", "normalize_vertices", "sample_mesh", "add_gaussian_noise",
     "striped_density", "gradient_density", "Variant", "VARIANTS", "TRAIN_VARIANTS", "SCAN_VARIANT",
@@ -102,12 +104,6 @@ def normalize_vertices(vertices: np.ndarray) -> np.ndarray:
     return (v - (lo + hi) / 2) / diag
 
 
-def _check_n(n, name="n"):
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"{name} must be a positive integer, got {n!r}")
-    return int(n)
-
-
 def sample_mesh(vertices, faces, n: int, rng: np.random.Generator | int | None = None):
     """Area-uniform sample of `n` points on a triangle mesh.
 
@@ -115,7 +111,7 @@ def sample_mesh(vertices, faces, n: int, rng: np.random.Generator | int | None =
     triangle's unit face normal (right-hand winding). Zero-area faces are never
     picked. Returns `(points (n, 3) float32, normals (n, 3) float32)`.
     """
-    n = _check_n(n)
+    n = check_int(n, "n")
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
     if v.ndim != 2 or v.shape[1] != 3:
@@ -286,7 +282,7 @@ def make_variant(source, variant: str | Variant, n_points: int, rng=None, oversa
     Returns `(points (n_points, 3) float32, normals (n_points, 3) float32)`;
     normals are the clean ground truth.
     """
-    n_points = _check_n(n_points, "n_points")
+    n_points = check_int(n_points, "n_points")
     if isinstance(variant, str):
         known = {**VARIANTS, **TRAIN_VARIANTS, SCAN_VARIANT.name: SCAN_VARIANT}
         if variant not in known:

@@ -7,7 +7,7 @@ exactly what ``F.scaled_dot_product_attention`` plus the surrounding permutes
 computes, without mask or dropout.
 
 Inference on CPU in float32 runs the C++ kernel ``sne._core.attention_f32``
-(GIL released, one thread per (batch, head) pair, ``torch.get_num_threads()``
+(GIL released, one thread per (batch, head) pair, ``sne._validate.resolve_workers(-1)`` (the available CPUs, at most torch's thread count)
 threads; an AVX2+FMA path is picked at run time for head dims 8/16/24/32). It
 reads ``qkv`` in place, so the permute/transpose copies around SDPA disappear;
 on the shipped model's shapes it is about 1.2x faster than SDPA on a 2-core
@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import _core
+from .._validate import resolve_workers
 
 __all__ = ["attention", "attention_sdpa", "kernel_name", "IMPLS"]
 
@@ -72,7 +73,7 @@ def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bo
         raise TypeError("impl='core' needs a CPU float32 tensor and no gradient (inference)")
     D = C3 // (3 * heads)
     arr = qkv.detach().contiguous().numpy().reshape(B, P, 3, heads, D)
-    out = _core.attention_f32(arr, D**-0.5, torch.get_num_threads(), portable)
+    out = _core.attention_f32(arr, D**-0.5, resolve_workers(-1), portable)
     return torch.from_numpy(out).view(B, P, C3 // 3)
 
 
