@@ -218,9 +218,19 @@ def orient_normals(
         from . import _core
 
         kk = min(k, m - 1) if m > 1 else 1
-        unit32 = np.ascontiguousarray(unit, dtype=np.float32)
-        oriented, conf, labels, _parent, mst_info = _core.orient_mst(pts, unit32, kk, float(distance_weight),
-                                                                     nthreads)
+        # Graph, tree and propagation run over the points renumbered along a Morton curve:
+        # neighbours then sit near each other in memory (input order made the passes over
+        # 1M points and ~6M edges cache-bound), and the results are mapped back.
+        order = _core.morton_order(pts)
+        unit32 = np.ascontiguousarray(unit[order], dtype=np.float32)
+        oriented_m, conf_m, labels_m, _parent, mst_info = _core.orient_mst(
+            np.ascontiguousarray(pts[order]), unit32, kk, float(distance_weight), nthreads)
+        oriented = np.empty_like(oriented_m)
+        oriented[order] = oriented_m
+        conf = np.empty_like(conf_m)
+        conf[order] = conf_m
+        labels = np.empty_like(labels_m)
+        labels[order] = labels_m
         sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), unit) < 0, -1.0, 1.0)
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
