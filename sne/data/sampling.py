@@ -105,38 +105,15 @@ def normalize_vertices(vertices: np.ndarray) -> np.ndarray:
 
 
 def sample_mesh(vertices, faces, n: int, rng: np.random.Generator | int | None = None):
-    """Area-uniform sample of `n` points on a triangle mesh.
+    """Area-uniform sample of `n` points on a triangle mesh (`sne.data.shapes.sample_triangles`).
 
     vertices `(V, 3)`, faces `(F, 3)` integer. Ground truth normal = the sampled
     triangle's unit face normal (right-hand winding). Zero-area faces are never
     picked. Returns `(points (n, 3) float32, normals (n, 3) float32)`.
     """
-    n = check_int(n, "n")
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise TypeError(f"faces must be integer indices, got {f.dtype}")
-    f = f.astype(np.int64)
-    if f.min() < 0 or f.max() >= len(v):
-        raise ValueError(f"faces index vertices out of range [0, {len(v)})")
-    rng = np.random.default_rng(rng)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cross = np.cross(b - a, c - a)
-    area = 0.5 * np.linalg.norm(cross, axis=1)
-    total = area.sum()
-    if not np.isfinite(total) or total <= 0:
-        raise ValueError("faces: the mesh has zero total area")
-    cdf = np.cumsum(area)
-    idx = np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right")
-    idx = np.minimum(idx, len(f) - 1)
-    u = np.sqrt(rng.random(n))
-    w = rng.random(n)
-    pts = (1 - u)[:, None] * a[idx] + (u * (1 - w))[:, None] * b[idx] + (u * w)[:, None] * c[idx]
-    nrm = cross[idx] / (2 * area[idx])[:, None]
+    from .shapes import sample_triangles
+
+    pts, nrm = sample_triangles(vertices, faces, n, rng)
     return pts.astype(np.float32), nrm.astype(np.float32)
 
 

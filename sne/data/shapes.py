@@ -32,7 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ANALYTIC_SHAPES", "SMOOTH_SHAPES", "CREASED_SHAPES", "sample_analytic", "implicit", "shape_bbox"]
+from .._validate import check_int
+
+__all__ = ["ANALYTIC_SHAPES", "SMOOTH_SHAPES", "CREASED_SHAPES", "sample_analytic", "sample_triangles", "implicit",
+           "shape_bbox"]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -72,18 +75,42 @@ def _disc(m, rng, radius):
     return np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
 
 
-def _triangle_mesh_sample(vertices, faces, n, rng):
+def sample_triangles(vertices, faces, n: int, rng: np.random.Generator | int | None = None):
+    """Area-uniform sample of `n` points on a triangle mesh.
+
+    vertices `(V, 3)`, faces `(F, 3)` integer. Ground truth normal = the sampled
+    triangle's unit face normal (right-hand winding). Zero-area faces are never
+    picked. The one triangle sampler: meshes (`sne.data.sampling.sample_mesh`) and the
+    polyhedral analytic shapes both use it. Returns `(points (n, 3) float64, normals (n, 3)
+    float64)`.
+    """
+    n = check_int(n, "n")
     v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise TypeError(f"faces must be integer indices, got {f.dtype}")
+    f = f.astype(np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"faces index vertices out of range [0, {len(v)})")
+    rng = np.random.default_rng(rng)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cr = np.cross(b - a, c - a)
-    area = 0.5 * np.linalg.norm(cr, axis=1)
-    idx = _choose_parts(n, area, rng)
-    u = rng.random(n)
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    total = area.sum()
+    if not np.isfinite(total) or total <= 0:
+        raise ValueError("faces: the mesh has zero total area")
+    cdf = np.cumsum(area)
+    idx = np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right")
+    idx = np.minimum(idx, len(f) - 1)
+    u = np.sqrt(rng.random(n))
     w = rng.random(n)
-    su = np.sqrt(u)
-    p = (1 - su)[:, None] * a[idx] + (su * (1 - w))[:, None] * b[idx] + (su * w)[:, None] * c[idx]
-    return p, _unit(cr[idx])
+    pts = (1 - u)[:, None] * a[idx] + (u * (1 - w))[:, None] * b[idx] + (u * w)[:, None] * c[idx]
+    nrm = cross[idx] / (2 * area[idx])[:, None]
+    return pts, nrm
 
 
 # --------------------------------------------------------------------------- shapes
@@ -262,7 +289,7 @@ def _box_mesh(lo, hi):
 def _box():
     lo, hi = (-0.5, -0.35, -0.25), (0.5, 0.35, 0.25)
     v, f = _box_mesh(lo, hi)
-    return _Shape(lambda n, rng: _triangle_mesh_sample(v, f, n, rng),
+    return _Shape(lambda n, rng: sample_triangles(v, f, n, rng),
                   lambda p: _box_implicit(p, lo, hi), lo, hi)
 
 
@@ -319,7 +346,7 @@ def _convex_polyhedron(vertices, faces):
     off = np.sum(nrm * a, axis=1)
     if np.any(off <= 0):  # pragma: no cover - guards the tables below
         raise AssertionError("polyhedron faces must wind outward around the origin")
-    return _Shape(lambda n, rng: _triangle_mesh_sample(v, f, n, rng),
+    return _Shape(lambda n, rng: sample_triangles(v, f, n, rng),
                   lambda p: np.max(p @ nrm.T - off, axis=1), tuple(v.min(0)), tuple(v.max(0)))
 
 
@@ -363,7 +390,7 @@ def _extrusion(polygon, rects, depth):
     def implicit_fn(p):
         return np.min([_box_implicit(p, lo, hi) for lo, hi in boxes], axis=0)
 
-    return _Shape(lambda n, rng: _triangle_mesh_sample(v, f, n, rng), implicit_fn,
+    return _Shape(lambda n, rng: sample_triangles(v, f, n, rng), implicit_fn,
                   tuple(v.min(0)), tuple(v.max(0)))
 
 
@@ -430,8 +457,7 @@ def sample_analytic(name: str, n: int, rng: np.random.Generator | int | None = N
     normals (n, 3) float32)`, normals unit length and outward.
     """
     shape = _get(name)
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
+    n = check_int(n, "n")
     rng = np.random.default_rng(rng)
     p, nr = shape.sample(int(n), rng)
     centre, scale = _transform(shape)
