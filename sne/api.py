@@ -20,6 +20,7 @@ def estimate_normals(
     k: int | None = None,
     *,
     drop_invalid: bool = False,
+    tile_size: float | None = None,
     **options,
 ) -> np.ndarray:
     """Estimate unoriented unit normals for a point cloud.
@@ -33,6 +34,10 @@ def estimate_normals(
         its patch size and graph k from the model, so `k` must be None there.
     drop_invalid: rows with NaN/inf coordinates raise ValueError (with their count)
         by default; with True they are left out and their output rows are NaN.
+    tile_size: None (default) estimates the whole cloud at once; a size in the cloud's
+        units estimates it one x-y tile (plus a halo) at a time with
+        `sne.tiles.estimate_normals_tiled` (PCA/jet results identical; options["progress"]
+        then receives a `sne.tiles.TileReport` per tile).
     options: passed on to `sne.predict.predict_normals` ("sne": model, weights, mode,
         query_indices, batch_size, threads, device, seed, progress, chunk_size, ...)
         or `sne.classical.classical_normals` ("pca"/"jet").
@@ -43,7 +48,12 @@ def estimate_normals(
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     o3d_cloud = points if type(points).__module__.startswith("open3d") else None
-    if method == "sne":
+    if tile_size is not None:
+        from .tiles import estimate_normals_tiled
+
+        result = estimate_normals_tiled(points, tile_size, method, k, drop_invalid=drop_invalid, **options)
+        normals = result[0] if isinstance(result, tuple) else result
+    elif method == "sne":
         if k is not None:
             raise ValueError("k is not used by method 'sne' (the model fixes its patch size and graph k)")
         from .predict import MIN_POINTS, predict_normals

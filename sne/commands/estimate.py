@@ -107,6 +107,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(a .pcd's VIEWPOINT is used when this is not given)")
     parser.add_argument("--orient-k", type=int, default=None, metavar="K",
                         help="--orient mst/auto: neighbours per point in the spanning-tree graph (default 10)")
+    parser.add_argument("--tile-size", type=float, default=None, metavar="S",
+                        help="estimate one x-y tile of S x S (cloud units) at a time, each with a halo "
+                             "derived from the data (sne.tiles): pca/jet results are identical to the "
+                             "whole-cloud run; a progress line per tile unless --quiet")
     parser.add_argument("--force", action="store_true",
                         help="allow OUTPUT to be the INPUT file (overwritten in place)")
     parser.add_argument("-q", "--quiet", action="store_true",
@@ -207,6 +211,8 @@ def _check_options(args: argparse.Namespace) -> None:
         raise _error(f"--orient-k must be a positive integer, got {args.orient_k}")
     if args.viewpoint is not None and not np.isfinite(args.viewpoint).all():
         raise _error(f"--viewpoint must be finite, got {args.viewpoint}")
+    if args.tile_size is not None and not (np.isfinite(args.tile_size) and args.tile_size > 0):
+        raise _error(f"--tile-size must be a finite number > 0 (the cloud's units), got {args.tile_size:g}")
 
 
 def _viewpoint(args: argparse.Namespace, cloud):
@@ -263,7 +269,7 @@ def main(args: argparse.Namespace) -> int:
             options["model"] = model
         if args.cover_fraction is not None:
             options["cover_fraction"] = args.cover_fraction
-        if not args.quiet:
+        if not args.quiet and args.tile_size is None:
             from tqdm import tqdm
 
             def progress(done, total):
@@ -274,6 +280,15 @@ def main(args: argparse.Namespace) -> int:
                 bar.update(done - bar.n)
 
             options["progress"] = progress
+    if args.tile_size is not None:
+        options.update(tile_size=args.tile_size, return_info=True)
+        if not args.quiet:
+            def tile_progress(r):
+                print(f"sne estimate: tile {r.number}/{r.n_tiles} {r.cell}: {r.n_interior:,} points + "
+                      f"{r.n_halo:,} halo ({r.halo:.4g} wide), {r.seconds:.2f} s; "
+                      f"{r.points_done:,}/{r.n_points:,} points done", file=sys.stderr, flush=True)
+
+            options["progress"] = tile_progress
     try:
         result = estimate_normals(points, method=args.method, k=args.k, drop_invalid=args.drop_invalid, **options)
     finally:
@@ -309,6 +324,8 @@ def main(args: argparse.Namespace) -> int:
         extra = ""
         if info.get("n_patches") is not None:
             extra = f", {info['mode']} mode, {info['n_patches']} patches"
+        if info.get("n_tiles") is not None:
+            extra += f", {info['n_tiles']} tiles (halo up to {info['halo_max']:.4g})"
         dropped = f", {n_dropped} invalid point(s) left out (NaN normals)" if n_dropped else ""
         print(
             f"sne estimate: {n} points in {seconds:.2f} s ({n / max(seconds, 1e-9):,.0f} points/s), "
