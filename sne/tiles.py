@@ -42,11 +42,12 @@ One exception: two candidates at exactly the same float32 distance competing for
 k-th place (exact duplicates, lattice data) are chosen by kd-tree position, which
 differs between a tile and the whole cloud.
 
-The model (method "sne") sees complete patches around every interior centre, but its
-cover (which centres, hence which patches reach a point) is chosen per tile, and halo
-points are not centres, so points near tile borders get somewhat different merges; only
-interior points are covered (`query_indices`), so the halo costs kNN work, not patches.
-`bench/RESULTS.md` ("Tiling") gives the measured difference.
+The model (method "sne") sees complete patches around every interior centre (the reach
+is the P-th neighbour distance), but its cover (which centres, hence which patches reach
+a point) is chosen per tile by the cover's seeded random visiting order, so tiled and
+whole-cloud normals differ everywhere, by as much as two whole-cloud runs with different
+cover seeds differ (`bench/RESULTS.md`, "Tiling"); the accuracy is the same. Only interior
+points are covered (`query_indices`), so the halo costs kNN work, not patches.
 """
 from __future__ import annotations
 
@@ -101,8 +102,8 @@ class TileGrid:
 
     points: `(M, 3)` float32 internal coordinates (`as_cloud(...).points`).
     size: tile edge in internal units (> 0).
-    Memory: three `(M,)` int64 arrays (the tile-sorted row order and the sorted cell ids;
-    the third only while sorting).
+    Memory: two `(M,)` int64 arrays (the tile-sorted row order and the sorted cell ids),
+    a few more `(M,)` while sorting.
     """
 
     def __init__(self, points: np.ndarray, size: float):
@@ -119,12 +120,11 @@ class TileGrid:
                 f"tile_size: {counts[0]:.3g} x {counts[1]:.3g} tiles over the cloud are too many; "
                 "use a larger tile_size")
         self.nx, self.ny = int(counts[0]), int(counts[1])
-        ix = np.minimum(np.floor((x - self.lo[0]) / self.size), self.nx - 1).astype(np.int64)
+        cell = np.minimum(np.floor((x - self.lo[0]) / self.size), self.nx - 1).astype(np.int64)
         del x
-        iy = np.minimum(np.floor((y - self.lo[1]) / self.size), self.ny - 1).astype(np.int64)
+        cell *= self.ny
+        cell += np.minimum(np.floor((y - self.lo[1]) / self.size), self.ny - 1).astype(np.int64)
         del y
-        cell = ix * self.ny + iy
-        del ix, iy
         # Stable: each tile's rows stay ascending, i.e. in input order.
         self.order = np.argsort(cell, kind="stable")
         self.sorted_cell = cell[self.order]
@@ -321,7 +321,6 @@ def estimate_normals_tiled(
         if options.get("query_indices") is not None:
             raise ValueError("query_indices is not supported with tile_size; estimate the whole cloud instead")
         options.pop("query_indices", None)
-        options.pop("progress", None)
         from .predict import MIN_POINTS, _check_device, _resolve_model
 
         # Loaded once, not per tile.
@@ -340,8 +339,9 @@ def estimate_normals_tiled(
         if kk is not None:
             kk = check_int(kk, "k", lo=3)
         if (kk is not None and kk > n_valid) or n_valid == 1:
-            # Let the whole-cloud path raise its own error for a cloud that small.
-            return estimate_normals(cloud, method=method, k=k, return_info=want_info, **options)
+            # Too small to tile: the whole-cloud path (which says what is wrong, if anything).
+            return estimate_normals(points, method=method, k=k, drop_invalid=drop_invalid, return_info=want_info,
+                                    **options)
         if radius is not None:
             radius = float(radius)
             if not (math.isfinite(radius) and radius > 0):
@@ -351,13 +351,14 @@ def estimate_normals_tiled(
     pts = cloud.points
     n_valid = pts.shape[0]
     grid = TileGrid(pts, tile_size / cloud.frame.scale)
+    n_tiles = len(grid)
     extremes = _extreme_rows(pts) if method != "sne" else None
 
     est = np.empty((n_valid, 3), dtype=np.float32)
     status = np.empty(n_valid, dtype=np.uint8) if (want_info and method != "sne") else None
     halo_start = 0.0
     halo_max, halo_points, n_patches, done, t_halo = 0.0, 0, 0, 0, 0.0
-    for t in range(len(grid)):
+    for t in range(n_tiles):
         t0 = time.perf_counter()
         interior = grid.interior(t)
         rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers)
@@ -383,7 +384,7 @@ def estimate_normals_tiled(
         halo_points += int(rows.size - interior.size)
         done += int(interior.size)
         if progress is not None:
-            progress(TileReport(t + 1, len(grid), grid.cell(t), int(interior.size), int(rows.size - interior.size),
+            progress(TileReport(t + 1, n_tiles, grid.cell(t), int(interior.size), int(rows.size - interior.size),
                                 h * cloud.frame.scale, done, n_valid, time.perf_counter() - t0))
     del grid
 
@@ -396,7 +397,7 @@ def estimate_normals_tiled(
     if not want_info:
         return normals
     info = {
-        "method": method, "n_tiles": int(t + 1), "tile_size": tile_size,
+        "method": method, "n_tiles": n_tiles, "tile_size": tile_size,
         "halo_max": halo_max * cloud.frame.scale, "halo_points": halo_points,
         "n_points": cloud.n_input, "n_valid": n_valid, "n_invalid": cloud.n_input - n_valid,
         "seconds_halo": t_halo,
