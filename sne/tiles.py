@@ -356,7 +356,14 @@ def estimate_normals_tiled(
 
     est = np.empty((n_valid, 3), dtype=np.float32)
     status = np.empty(n_valid, dtype=np.uint8) if (want_info and method != "sne") else None
-    halo_start = 0.0
+    # First guess for the first tile: three times the reach on an evenly sampled surface of the
+    # tile's density (k points in a disc of radius r); later tiles start from their
+    # neighbour's halo. A guess only saves a pass: the halo is derived either way.
+    if reach_k == 0:
+        halo_start = float(radius)
+    else:
+        m0 = grid.interior(0).size
+        halo_start = 3.0 * grid.size * math.sqrt(reach_k / (math.pi * m0))
     halo_max, halo_points, n_patches, done, t_halo = 0.0, 0, 0, 0, 0.0
     for t in range(n_tiles):
         t0 = time.perf_counter()
