@@ -42,6 +42,22 @@ def test_identical_to_whole_cloud_uneven_density(cloud, method, k):
     assert np.array_equal(got, ref)
 
 
+def test_duplicates_identical_lattice_ties_close():
+    """Exact duplicates are harmless (a tie between copies picks the same coordinates); on
+    an exact lattice, equal distances competing for the k-th place are settled by kd-tree
+    position (the documented exception), so there the normals are only close."""
+    rng = np.random.default_rng(4)
+    xy = rng.random((5000, 2)) * 20.0
+    p = np.c_[xy, np.sin(xy[:, 0])]
+    dup = np.concatenate([p, p[:2000]])[rng.permutation(7000)]
+    assert np.array_equal(estimate_normals_tiled(dup, 4.0, "pca", 30), sne.estimate_normals(dup, method="pca", k=30))
+    g = np.stack(np.meshgrid(np.arange(60.0), np.arange(60.0)), -1).reshape(-1, 2)
+    lattice = np.c_[g, 0.1 * np.sin(g[:, 0] / 5.0)]
+    a = estimate_normals_tiled(lattice, 10.0, "pca", 30)
+    b = sne.estimate_normals(lattice, method="pca", k=30)
+    assert np.min(np.abs(np.sum(a.astype(np.float64) * b, axis=1))) > np.cos(np.radians(0.1))
+
+
 def test_identical_georeferenced_float64(cloud):
     pts = cloud + UTM  # UTM-sized coordinates: float32 would keep ~0.5 m of them
     ref = sne.estimate_normals(pts, method="pca", k=16)
