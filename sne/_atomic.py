@@ -1,8 +1,9 @@
 """Atomic file writes, shared by every module that writes a file.
 
 In: a target path and an open mode. Out: a file object for a temporary file in the
-target's folder; on success it is fsynced and renamed onto the target, on any
-exception it is removed and the target is left untouched.
+target's folder (`atomic_write`), or the temporary file's name for writers that take
+a path (`atomic_path`, e.g. Open3D's mesh writer); on success it is renamed onto the
+target, on any exception it is removed and the target is left untouched.
 """
 from __future__ import annotations
 
@@ -14,29 +15,35 @@ from pathlib import Path
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
-    """Open a temporary file next to `path`; rename it onto `path` on success.
-
-    On any exception the temporary file is removed and `path` is untouched.
-    """
+def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
+    """A temporary file name next to `path` (ending in `suffix`, for writers that pick the
+    format from it); renamed onto `path` when the block succeeds, removed otherwise."""
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"{path}: output path is a directory")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise FileNotFoundError(f"{path}: output folder {parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=parent)
+    os.close(fd)
     try:
         # mkstemp creates the file 0600; give it the permissions a plain open() would.
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
-        with os.fdopen(fd, mode) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
+    """Open a temporary file next to `path`; rename it onto `path` on success (after an
+    fsync). On any exception the temporary file is removed and `path` is untouched."""
+    with atomic_path(path) as tmp, open(tmp, mode) as fh:
+        yield fh
+        fh.flush()
+        os.fsync(fh.fileno())

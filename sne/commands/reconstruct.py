@@ -8,9 +8,7 @@ atomically (a temporary file renamed into place) as .ply, .obj, .off or .stl.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -87,21 +85,9 @@ def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Through Open3D into a temporary file next to `path`, renamed into place (atomic)."""
     import open3d as o3d
 
+    from .._atomic import atomic_path
+
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent if str(path.parent) else ".")
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=path.suffix) as tmp:
         if not o3d.io.write_triangle_mesh(tmp, mesh):
             raise CLIError(f"{path}: Open3D could not write the mesh")
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

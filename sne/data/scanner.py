@@ -56,6 +56,7 @@ import numpy as np
 
 from .. import _core
 from .._validate import check_int, resolve_workers
+from . import shapes
 
 __all__ = ["DEFAULTS", "MIXED", "OUTLIER", "SURFACE", "RayHits", "RayMesh", "Scan", "ScanTarget",
            "analytic_mesh", "prepare", "scan"]
@@ -212,23 +213,6 @@ def _disc_mesh(radius, z, n_theta, n_rings, offset):
     return v, np.concatenate([fan, rest]) + offset
 
 
-def _extrusion_mesh(polygon, rects, depth):
-    verts, faces = [], []
-
-    def quad(a, b, c, d):
-        i = len(verts)
-        verts.extend([a, b, c, d])
-        faces.extend([[i, i + 1, i + 2], [i, i + 2, i + 3]])
-
-    for x0, y0, x1, y1 in rects:
-        quad((x0, y0, depth), (x1, y0, depth), (x1, y1, depth), (x0, y1, depth))
-        quad((x0, y0, 0), (x0, y1, 0), (x1, y1, 0), (x1, y0, 0))
-    for i in range(len(polygon)):
-        (ax, ay), (bx, by) = polygon[i], polygon[(i + 1) % len(polygon)]
-        quad((ax, ay, 0), (bx, by, 0), (bx, by, depth), (ax, ay, depth))
-    return np.array(verts, dtype=np.float64), np.array(faces, dtype=np.int64)
-
-
 def _natural_mesh(name: str, spacing: float):
     """(vertices, faces, exact) of shape `name` in its natural coordinates (see sne.data.shapes;
     the tests check every vertex lies on `sne.data.shapes.implicit`'s zero set)."""
@@ -297,10 +281,10 @@ def _natural_mesh(name: str, spacing: float):
         f = [[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]]
         return np.array(v, dtype=np.float64), np.array(f, dtype=np.int64), True
     if name == "l_block":
-        return (*_extrusion_mesh([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)],
+        return (*shapes.extrusion_mesh([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)],
                                  [(0, 0, 2, 1), (0, 1, 1, 2)], 0.8), True)
     if name == "steps":
-        return (*_extrusion_mesh([(0, 0), (3, 0), (3, 1), (2, 1), (2, 2), (1, 2), (1, 3), (0, 3)],
+        return (*shapes.extrusion_mesh([(0, 0), (3, 0), (3, 1), (2, 1), (2, 2), (1, 2), (1, 3), (0, 3)],
                                  [(0, 0, 3, 1), (0, 1, 2, 2), (0, 2, 1, 3)], 1.2), True)
     raise ValueError(f"no triangulation for analytic shape {name!r}")  # pragma: no cover
 
@@ -319,8 +303,6 @@ def analytic_mesh(name: str, spacing: float = ANALYTIC_SPACING) -> tuple[np.ndar
     polyhedra (the mesh is the shape), False for curved shapes (vertices on the surface).
     Arrays are read-only (cached).
     """
-    from . import shapes
-
     if name not in shapes.ANALYTIC_SHAPES:
         raise ValueError(f"name must be one of {', '.join(shapes.ANALYTIC_SHAPES)}, got {name!r}")
     shape = shapes._get(name)

@@ -362,14 +362,11 @@ def _tetrahedron():
     return _convex_polyhedron(v, f)
 
 
-def _extrusion(polygon, rects, depth):
-    """Closed mesh of a rectilinear polygon (CCW, xy) extruded along z, plus its implicit.
-
-    `rects` is a decomposition of the polygon into axis-aligned rectangles
-    (x0, y0, x1, y1); caps are triangulated from them and the implicit is the
-    min over the rectangles' boxes (a union).
-    """
-    poly = np.asarray(polygon, dtype=np.float64)
+def extrusion_mesh(polygon, rects, depth):
+    """Closed triangle mesh of a rectilinear polygon (CCW, xy) extruded along z by `depth`:
+    `(vertices (V, 3) float64, faces (F, 3) int64)`, faces CCW seen from outside. `rects`
+    is a decomposition of the polygon into axis-aligned rectangles (x0, y0, x1, y1), from
+    which the caps are triangulated. (Also the ray-casting mesh of `sne.data.scanner`.)"""
     verts, faces = [], []
 
     def quad(a, b, c, d):  # CCW seen from outside
@@ -380,11 +377,16 @@ def _extrusion(polygon, rects, depth):
     for x0, y0, x1, y1 in rects:
         quad((x0, y0, depth), (x1, y0, depth), (x1, y1, depth), (x0, y1, depth))
         quad((x0, y0, 0), (x0, y1, 0), (x1, y1, 0), (x1, y0, 0))
-    for i in range(len(poly)):
-        (ax, ay), (bx, by) = poly[i], poly[(i + 1) % len(poly)]
+    for i in range(len(polygon)):
+        (ax, ay), (bx, by) = polygon[i], polygon[(i + 1) % len(polygon)]
         quad((ax, ay, 0), (bx, by, 0), (bx, by, depth), (ax, ay, depth))
-    v = np.array(verts, dtype=np.float64)
-    f = np.array(faces, dtype=np.int64)
+    return np.array(verts, dtype=np.float64), np.array(faces, dtype=np.int64)
+
+
+def _extrusion(polygon, rects, depth):
+    """`extrusion_mesh` as an analytic shape: area-uniform samples plus its implicit, the
+    min over the rectangles' boxes (a union)."""
+    v, f = extrusion_mesh([tuple(map(float, q)) for q in polygon], rects, depth)
     boxes = [((x0, y0, 0.0), (x1, y1, depth)) for x0, y0, x1, y1 in rects]
 
     def implicit_fn(p):
