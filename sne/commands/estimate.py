@@ -43,6 +43,7 @@ examples:
   sne estimate scan.ply -o scan_normals.ply
   sne estimate scan.xyz -o scan.normals --method pca --k 20
   sne estimate big.las -o big_normals.las --threads 2 --batch-size 32
+  sne estimate big.las -o big_normals.las --method pca --tile-size 50   (50 x 50 tiles, one at a time)
   sne estimate cloud.ply -o cloud.ply --force      (overwrite the input in place)
   sne estimate part.ply -o part_oriented.ply --orient          (consistent, outward normals)
   sne estimate scan.las -o scan.ply --orient --viewpoint 0 0 1.8   (towards the scanner)
