@@ -9,7 +9,8 @@ the angle between tiled and whole-cloud normals (RMSE, max, share within 0.5 deg
 same between two whole-cloud runs whose covers differ only by seed (the cover's own
 variation), and each run's unoriented RMSE against the true normals. `speed`: a wavy 100 x 100 terrain
 (cloud units) with UTM offsets, its normals by PCA k=30 in memory and tiled; each run in
-its own process, with seconds and peak RSS (resource.getrusage ru_maxrss); the tiled
+its own process reading the cloud from a .npy, with seconds and peak RSS
+(resource.getrusage ru_maxrss; "base" is a process that only loads the cloud); the tiled
 normals are compared bit for bit with the whole-cloud ones.
 """
 from __future__ import annotations
@@ -37,13 +38,16 @@ def terrain(n, seed=0):
     return np.c_[xy, z] + UTM
 
 
-def child(kind, n, tile_size, out):
+def child(kind, src, tile_size, out):
     import resource
 
     import sne
 
-    pts = terrain(n)
+    pts = np.load(src)  # (N, 3) float64: the input, without its generation's temporaries
     t0 = time.perf_counter()
+    if kind == "base":  # the input alone
+        print(json.dumps({"kind": kind, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+        return
     if kind == "whole":
         normals = sne.estimate_normals(pts, method="pca", k=30)
         info = {}
@@ -62,19 +66,13 @@ def speed(args):
     from pathlib import Path
 
     with tempfile.TemporaryDirectory() as tmp:
-        res = {}
-        for kind in ("whole", "tiled"):
+        src = Path(tmp) / "cloud.npy"
+        np.save(src, terrain(args.n))
+        for kind in ("base", "whole", "tiled"):
             out = Path(tmp) / f"{kind}.npy"
-            cmd = [sys.executable, __file__, "_child", kind, str(args.n), str(args.tile_size), str(out)]
-            res[kind] = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
-            print(res[kind], flush=True)
-        same = np.array_equal(np.load(Path(tmp) / "whole.npy"), np.load(Path(tmp) / "tiled.npy"))
-    # The baseline: a process that only builds the cloud (the input array alone).
-    base = subprocess.run([sys.executable, "-c", "import resource, sys; sys.path.insert(0, 'bench');"
-                           f"import bench_tiles; p = bench_tiles.terrain({args.n}); import sne;"
-                           "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)"],
-                          check=True, capture_output=True, text=True).stdout.strip()
-    print(f"identical: {same}; process with the input only: {float(base):.0f} MB")
+            cmd = [sys.executable, __file__, "_child", kind, str(src), str(args.tile_size), str(out)]
+            print(json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout), flush=True)
+        print(f"identical: {np.array_equal(np.load(Path(tmp) / 'whole.npy'), np.load(Path(tmp) / 'tiled.npy'))}")
 
 
 def model(args):
@@ -101,8 +99,8 @@ def model(args):
 
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "_child":
-        kind, n, tile_size, out = sys.argv[2:6]
-        return child(kind, int(n), float(tile_size), out)
+        kind, src, tile_size, out = sys.argv[2:6]
+        return child(kind, src, float(tile_size), out)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=("model", "speed"))
     ap.add_argument("--n", type=int, default=None)

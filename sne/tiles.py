@@ -71,6 +71,7 @@ _ABS_SLACK = 64 * float(np.finfo(np.float32).eps)
 _QUERY_CHUNK = 16384  # interior points per reach query (bounds the (chunk, k) buffers)
 _MAX_PASSES = 64
 _ANCHOR_RUN = 16  # interior points per anchor of the cheap reach bound
+_COARSE = 8  # the anchors' reach is bounded on every 8th point of the tile plus halo
 
 
 class TileReport(NamedTuple):
@@ -206,18 +207,20 @@ def _kth_distance(tree, queries: np.ndarray, k: int, workers: int) -> np.ndarray
     return out
 
 
-def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray, border: np.ndarray, k: int,
-                 radius: float | None, workers: int) -> float:
+def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray, box: np.ndarray,
+                 border: np.ndarray, k: int, radius: float | None, workers: int) -> float:
     """The halo the interior points need, judged on the subset `points[rows]`: the
     largest `reach - border` (>= 0; inf when the subset has fewer than k points). The
     reach is the k-th neighbour distance in the subset (capped by `radius`; `radius`
-    alone when k == 0), an upper bound on the whole cloud's.
+    alone when k == 0), an upper bound on the whole cloud's; `box` is the tile's square.
 
-    Cheaply first: along the Morton curve every 16th interior point is an anchor with
-    its exact reach, and a point's reach is at most its distance to its run's anchor
-    plus that anchor's reach (the anchor's k neighbours are all that close). Only points
-    whose bound crosses the border (typically a band a few spacings wide) get their
-    exact reach."""
+    Cheaply first, with upper bounds (the k-th distance within any subset is one):
+    along the Morton curve every 16th interior point is an anchor, its reach bounded on
+    an eighth of the subset, and a point's reach is at most its distance to an anchor
+    plus that anchor's reach (the anchor's k neighbours are all that close): its run's
+    anchor, or where that bound crosses the border its nearest one. Only
+    points whose bound crosses the border (a band a few spacings wide) get their exact
+    reach, from a kd-tree over the band that holds each one's bounding ball."""
     from . import _core
     from .knn import KDTree
 
@@ -225,26 +228,39 @@ def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray,
         return max(float(np.max(_slack(np.full(border.shape, float(radius))) - border)), 0.0)
     if rows.size < k:
         return math.inf
-    sub = np.ascontiguousarray(points[rows])
-    tree = KDTree._from_internal(sub, None)
-    order = _core.morton_order(np.ascontiguousarray(sub[interior_pos]))
-    queries = sub[interior_pos[order]]
+    interior = rows[interior_pos]
+    order = _core.morton_order(np.ascontiguousarray(points[interior]))
+    queries = np.ascontiguousarray(points[interior[order]])
     border = border[order]
     run = _ANCHOR_RUN if queries.shape[0] >= 4 * _ANCHOR_RUN else 1
-    anchor_reach = _kth_distance(tree, queries[::run], k, workers)
-    if radius is not None:
-        np.minimum(anchor_reach, radius, out=anchor_reach)
-    if run == 1:
-        return max(float(np.max(_slack(anchor_reach) - border)), 0.0)
+    coarse = rows[::_COARSE] if rows.size >= _COARSE * k else rows
+    anchor_reach = _kth_distance(KDTree._from_internal(points[coarse], None), queries[::run], k, workers)
+    # Through the run's own anchor first (cheap); where that crosses the border, through
+    # the nearest anchor (a run can straddle a jump of the Morton curve).
     group = np.arange(queries.shape[0]) // run
-    offset = np.linalg.norm(queries.astype(np.float64) - queries[group * run].astype(np.float64), axis=1)
-    bound = offset + anchor_reach[group]
+    bound = np.linalg.norm(queries.astype(np.float64) - queries[group * run].astype(np.float64), axis=1)
+    bound += anchor_reach[group]
+    bound = _slack(bound)
     if radius is not None:
-        np.minimum(bound, radius, out=bound)
-    refine = np.flatnonzero(_slack(bound) > border)  # ascending: still in Morton order
+        np.minimum(bound, _slack(radius), out=bound)
+    cand = np.flatnonzero(bound > border)
+    if cand.size:
+        atree = KDTree._from_internal(queries[::run], None)
+        for s in range(0, cand.size, _QUERY_CHUNK):
+            c = cand[s:s + _QUERY_CHUNK]
+            d, i = atree._query_internal(queries[c], 1, workers)
+            bound[c] = np.minimum(bound[c], _slack(d[:, 0].astype(np.float64) + anchor_reach[i[:, 0]]))
+    refine = cand[bound[cand] > border[cand]]  # ascending: still in Morton order
     if refine.size == 0:
         return 0.0
-    reach = _kth_distance(tree, queries[refine], k, workers)
+    # Every point within `bound` of a refined point lies within `width` of the border
+    # (the border distance is 1-Lipschitz); points outside the square are all kept.
+    width = float(np.max(border[refine] + bound[refine]))
+    xy = points[rows, :2].astype(np.float64)
+    inside = np.minimum(np.minimum(xy[:, 0] - box[0], box[1] - xy[:, 0]),
+                        np.minimum(xy[:, 1] - box[2], box[3] - xy[:, 1]))
+    band = rows[inside <= width]
+    reach = _kth_distance(KDTree._from_internal(points[band], None), queries[refine], k, workers)
     if radius is not None:
         np.minimum(reach, radius, out=reach)
     return max(float(np.max(_slack(reach) - border[refine])), 0.0)
@@ -265,7 +281,7 @@ def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | 
         if rows.size < min(max(need, k), n_all):  # too few to hold a neighbourhood: widen
             margin = max(2.0 * margin, grid.size)
             continue
-        h = _halo_needed(grid.points, rows, np.searchsorted(rows, interior), border, k, radius, workers)
+        h = _halo_needed(grid.points, rows, np.searchsorted(rows, interior), box, border, k, radius, workers)
         if h <= margin:
             xy = grid.points[rows, :2].astype(np.float64)
             keep = ((xy[:, 0] >= box[0] - h) & (xy[:, 0] <= box[1] + h)
