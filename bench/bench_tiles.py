@@ -10,7 +10,8 @@ same between two whole-cloud runs whose covers differ only by seed (the cover's 
 variation), and each run's unoriented RMSE against the true normals. `speed`: a wavy 100 x 100 terrain
 (cloud units) with UTM offsets, its normals by PCA k=30 in memory and tiled; each run in
 its own process reading the cloud from a .npy, with seconds and peak RSS
-(resource.getrusage ru_maxrss; "base" is a process that only loads the cloud); the tiled
+(resource.getrusage ru_maxrss; "base" is a process that only loads the cloud) and the RSS
+the estimate added above the loaded input (VmHWM after resetting it, Linux); the tiled
 normals are compared bit for bit with the whole-cloud ones.
 """
 from __future__ import annotations
@@ -38,12 +39,32 @@ def terrain(n, seed=0):
     return np.c_[xy, z] + UTM
 
 
+def _status_mb(field):
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _reset_peak():
+    """Linux: reset VmHWM to the current RSS, so the peak measured is the estimate's."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def child(kind, src, tile_size, out):
     import resource
 
     import sne
 
     pts = np.load(src)  # (N, 3) float64: the input, without its generation's temporaries
+    before = _status_mb("VmRSS")
+    reset = _reset_peak()
     t0 = time.perf_counter()
     if kind == "base":  # the input alone
         print(json.dumps({"kind": kind, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
@@ -56,7 +77,9 @@ def child(kind, src, tile_size, out):
     seconds = time.perf_counter() - t0
     np.save(out, normals)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(json.dumps({"kind": kind, "seconds": seconds, "peak_rss_mb": rss, "n_tiles": info.get("n_tiles"),
+    added = _status_mb("VmHWM") - before if reset else None
+    print(json.dumps({"kind": kind, "seconds": seconds, "peak_rss_mb": rss, "rss_added_mb": added,
+                      "n_tiles": info.get("n_tiles"),
                       "halo_points": info.get("halo_points"), "halo_max": info.get("halo_max"),
                       "seconds_halo": info.get("seconds_halo")}))
 

@@ -11,7 +11,7 @@ a tile is an infinite prism); every point belongs to exactly one tile, its *inte
 Each tile is estimated on its interior plus a *halo* (the points within `halo` of the
 tile's square in x and y) and only the interior's normals are kept. One tile is in
 flight at a time: apart from the input, its internal float32 copy, the output and a
-per-point tile index (int64 order and cell arrays), memory is bounded by the largest
+per-point tile order (int64), memory is bounded by the largest
 tile plus its halo.
 
 Halo, derived from the data, never guessed. A point `p` of the interior needs the
@@ -104,7 +104,7 @@ class TileGrid:
 
     points: `(M, 3)` float32 internal coordinates (`as_cloud(...).points`).
     size: tile edge in internal units (> 0).
-    Memory: two `(M,)` int64 arrays (the tile-sorted row order and the sorted cell ids),
+    Memory: one `(M,)` int64 array (the rows in tile order) and a few per non-empty tile;
     a few more `(M,)` while sorting.
     """
 
@@ -129,10 +129,11 @@ class TileGrid:
         del y
         # Stable: each tile's rows stay ascending, i.e. in input order.
         self.order = np.argsort(cell, kind="stable")
-        self.sorted_cell = cell[self.order]
+        sorted_cell = cell[self.order]
         del cell
-        self.cells, self.starts = np.unique(self.sorted_cell, return_index=True)
-        self.ends = np.append(self.starts[1:], self.sorted_cell.size)
+        # Per non-empty tile only: its cell id and its run in `order`.
+        self.cells, self.starts = np.unique(sorted_cell, return_index=True)
+        self.ends = np.append(self.starts[1:], sorted_cell.size)
 
     def __len__(self) -> int:
         return int(self.cells.size)
@@ -164,10 +165,12 @@ class TileGrid:
         cx = np.clip(np.floor((np.array(ex) - self.lo[0]) / self.size), 0, self.nx - 1).astype(np.int64)
         cy = np.clip(np.floor((np.array(ey) - self.lo[1]) / self.size), 0, self.ny - 1).astype(np.int64)
         cols = np.arange(cx[0], cx[1] + 1, dtype=np.int64) * self.ny
-        a = np.searchsorted(self.sorted_cell, cols + cy[0], side="left")
-        b = np.searchsorted(self.sorted_cell, cols + cy[1], side="right")
-        rows = np.concatenate([self.order[i:j] for i, j in zip(a, b) if j > i]) if np.any(b > a) \
-            else np.zeros(0, dtype=np.int64)
+        # Per column, the non-empty tiles in [cy0, cy1] are one run of `cells`, whose
+        # points are one run of `order`.
+        a = np.searchsorted(self.cells, cols + cy[0], side="left")
+        b = np.searchsorted(self.cells, cols + cy[1], side="right")
+        runs = [(self.starts[i], self.ends[j - 1]) for i, j in zip(a, b) if j > i]
+        rows = np.concatenate([self.order[i:j] for i, j in runs]) if runs else np.zeros(0, dtype=np.int64)
         xy = self.points[rows, :2].astype(np.float64)
         keep = (xy[:, 0] >= ex[0]) & (xy[:, 0] <= ex[1]) & (xy[:, 1] >= ey[0]) & (xy[:, 1] <= ey[1])
         return np.sort(rows[keep])
