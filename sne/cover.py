@@ -76,7 +76,7 @@ def _lloyd(points, cand, centres, tree, cand_tree, iterations, workers) -> np.nd
     ps = np.ascontiguousarray(points[cand])
     pc = ps.astype(np.float64)
     for _ in range(iterations):
-        _, a = KDTree._from_internal(points[centres], IDENTITY).query(ps, k=1, workers=workers)
+        _, a = KDTree._from_internal(points[centres], IDENTITY)._query_internal(ps, 1, workers)
         a = np.asarray(a, dtype=np.int64).reshape(-1)
         m = centres.size
         cnt = np.bincount(a, minlength=m)
