@@ -356,3 +356,29 @@ def test_eval_reports_scan_separately(bench, capsys):
     avg = next(i for i, ln in enumerate(table) if "Average" in ln)
     assert any("| Scan |" in ln for ln in table[avg + 1:])
     assert not any("| Scan |" in ln for ln in table[:avg])
+
+
+def test_scan_redraws_views_when_the_mesh_is_barely_visible(monkeypatch):
+    """A training run died when one random set of views could barely see a mesh: the scan
+    now draws new views (same stream) a few times, and only then gives up, with a clear error."""
+    from sne.data import scanner as sc
+
+    real = sc._scan_once
+    calls = []
+
+    def flaky(*args):
+        calls.append(1)
+        if len(calls) < 3:
+            raise sc._TooLittleVisible("source: too little of the mesh is visible to the scanner")
+        return real(*args)
+
+    monkeypatch.setattr(sc, "_scan_once", flaky)
+    out = sc.scan("sphere", 500, 0)
+    assert len(calls) == 3 and len(out.points) == 500
+
+    def never(*args):
+        raise sc._TooLittleVisible("source: too little of the mesh is visible to the scanner")
+
+    monkeypatch.setattr(sc, "_scan_once", never)
+    with pytest.raises(ValueError, match="too little of the mesh"):
+        sc.scan("sphere", 500, 0)

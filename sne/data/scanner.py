@@ -83,6 +83,7 @@ DEFAULTS = {
 _PILOT = 40  # pilot grid side per view
 _OVERSHOOT = 1.12  # aim for this many times the needed surface points
 _MAX_RAYS_PER_POINT = 60
+_VIEW_ATTEMPTS = 5  # view draws before a scan gives up on a barely visible mesh
 
 
 # --------------------------------------------------------------------------- ray casting
@@ -531,7 +532,24 @@ def scan(source, n_points: int, rng=None, **params) -> Scan:
     if not diag > 0:
         raise ValueError("source: the mesh has no extent")
     radius = 0.5 * diag * 1.02
+    # Random view directions can all but miss a mesh (a thin part seen edge-on from afar):
+    # draw new views, from the same stream, a few times before giving up. Scans that
+    # succeed first time, i.e. every fixed-direction scan, are unchanged by the retries.
+    attempts = 1 if prm["directions"] is not None else _VIEW_ATTEMPTS
+    for attempt in range(attempts):
+        try:
+            return _scan_once(target, n_points, rng, prm, diag, centre, radius)
+        except _TooLittleVisible:
+            if attempt == attempts - 1:
+                raise
 
+
+class _TooLittleVisible(ValueError):
+    """The drawn views would need more than _MAX_RAYS_PER_POINT rays per returned point."""
+
+
+def _scan_once(target, n_points, rng, prm, diag, centre, radius) -> Scan:
+    """One scan with freshly drawn views (see `scan`)."""
     if prm["directions"] is not None:
         dirs = prm["directions"]
     else:
@@ -568,13 +586,13 @@ def scan(source, n_points: int, rng=None, **params) -> Scan:
         yields.append(float(np.mean(np.where(np.isfinite(t), _keep_probability(cos_inc, prm["grazing"]), 0.0))))
     yields = np.asarray(yields)
     if not np.any(yields > 0):
-        raise ValueError("source: no ray of the pilot scan hit the mesh (is it degenerate?)")
+        raise _TooLittleVisible("source: no ray of the pilot scan hit the mesh (is it degenerate?)")
     scale = _OVERSHOOT * n_need / float(np.sum(weights * yields))
 
     for _attempt in range(10):
         if scale * weights.sum() > _MAX_RAYS_PER_POINT * n_points:
-            raise ValueError("source: too little of the mesh is visible to the scanner "
-                             f"(would need more than {_MAX_RAYS_PER_POINT} rays per point)")
+            raise _TooLittleVisible("source: too little of the mesh is visible to the scanner "
+                                    f"(would need more than {_MAX_RAYS_PER_POINT} rays per point)")
         cand = _scan_views(target, views, scale, noise, prm, rng, diag)
         if len(cand["flags"]) >= n_need:
             break
