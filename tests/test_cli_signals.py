@@ -48,6 +48,18 @@ def _finish(proc: subprocess.Popen, timeout: float = 30) -> tuple[int, str]:
     return proc.returncode, err
 
 
+def _filled_temp_exists(folder: Path) -> bool:
+    """A temp file with data in it. The writer may rename it between listing and stat."""
+    for p in folder.iterdir():
+        if p.name.endswith(".tmp"):
+            try:
+                if p.stat().st_size > 0:
+                    return True
+            except FileNotFoundError:
+                pass
+    return False
+
+
 def _leftovers(folder: Path, out: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp") or p == out)
 
@@ -62,7 +74,7 @@ def test_signal_while_writing_removes_the_temp_file(tmp_path, sig, code, word):
     sent = False
     while proc.poll() is None and time.monotonic() < deadline:
         # Not the empty probe the up-front writability check makes: a temp file with data.
-        if any(p.name.endswith(".tmp") and p.stat().st_size > 0 for p in tmp_path.iterdir() if p.exists()):
+        if _filled_temp_exists(tmp_path):
             proc.send_signal(sig)
             sent = True
             break
