@@ -14,16 +14,26 @@ from collections.abc import Iterator
 from pathlib import Path
 
 
+def output_folder(path: str | os.PathLike, what: str = "output") -> Path:
+    """The folder an output file `path` goes in, after checking that `path` is not a folder
+    and the folder exists (IsADirectoryError, FileNotFoundError, NotADirectoryError)."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: {what} path is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.exists():
+        raise FileNotFoundError(f"{path}: {what} folder {parent} does not exist")
+    if not parent.is_dir():
+        raise NotADirectoryError(f"{path}: {what} folder {parent} is not a folder")
+    return parent
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
     """A temporary file name next to `path` (ending in `suffix`, for writers that pick the
     format from it); renamed onto `path` when the block succeeds, removed otherwise."""
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(f"{path}: output path is a directory")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise FileNotFoundError(f"{path}: output folder {parent} does not exist")
+    parent = output_folder(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=parent)
     os.close(fd)
     try:

@@ -13,6 +13,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from .._atomic import output_folder
+
 __all__ = ["CLIError", "user_path", "describe_error", "check_output_file", "check_free_space",
            "check_package", "cap_threads"]
 
@@ -56,13 +58,10 @@ def check_output_file(path: str | os.PathLike, *, expected_bytes: int | None = N
     CLIError naming `path`.
     """
     path = Path(path)
-    if path.is_dir():
-        raise CLIError(f"{path}: {what} path is a directory")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.exists():
-        raise CLIError(f"{path}: {what} folder {parent} does not exist")
-    if not parent.is_dir():
-        raise CLIError(f"{path}: {what} folder {parent} is not a folder")
+    try:
+        parent = output_folder(path, what)
+    except OSError as exc:
+        raise CLIError(str(exc)) from None
     try:
         fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     except OSError as exc:
