@@ -2,7 +2,7 @@
 
     python bench/acceptance.py [--data data/bench-test] [--meshes /work/shared/data/meshes]
         [--ks 16 32 64 128 256 500] [--model shipped=sne/weights/default.pt --model best=training/best.pt]
-        [--classical-only] [--report-only]
+        [--classical-only | --models-only] [--report-only]
 
 1. Unless DATA/benchmark.json exists, generates the held-out test benchmark
    (`sne make-benchmark DATA --meshes MESHES --analytic --points 100000 --queries 5000 --seed 0
@@ -44,6 +44,8 @@ def main() -> int:
     ap.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
                     help="a model to evaluate (repeatable); PATH 'default' is the shipped model")
     ap.add_argument("--classical-only", action="store_true")
+    ap.add_argument("--models-only", action="store_true",
+                    help="evaluate only the --model entries (the classical sweep can run later)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
 
@@ -67,7 +69,7 @@ def main() -> int:
         cache_path.write_text(json.dumps(cache, indent=1))
         print(f"{key}: PCPNet average {res['average']:.2f} ({res['seconds']:.0f} s)", file=sys.stderr, flush=True)
 
-    for m in ("pca", "jet"):
+    for m in () if args.models_only else ("pca", "jet"):
         for k in args.ks:
             run(f"{m} k={k}", method=m, k=k)
     models = []
