@@ -116,6 +116,20 @@ def _check_xf(x, f) -> None:
         raise ValueError(f"x must be non-empty, got shape {tuple(x.shape)}")
 
 
+def _check_edge_inputs(x, f, graph, *, torch_impl: bool = False,
+                       in_features: int | None = None) -> tuple[torch.Tensor, bool]:
+    """The checks shared by `edge_features` and `EdgeConv.forward`. Returns (graph as int64,
+    whether the C++ core runs). The C++ kernels check the index range themselves; torch
+    needs it checked here."""
+    _check_xf(x, f)
+    core = _uses_core(x) and not torch_impl
+    if in_features is not None and f.shape[2] != in_features:
+        raise ValueError(f"f must have {in_features} channels, got shape {tuple(f.shape)}")
+    if not isinstance(graph, torch.Tensor) or graph.device != x.device:
+        raise ValueError(f"graph must be a tensor on the same device as x ({x.device})")
+    return _check_graph(graph, x.shape[0], x.shape[1], check_range=not core), core
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     """Zero-copy NumPy view of a CPU tensor (copied once if not contiguous)."""
     return t.detach().contiguous().numpy()
@@ -209,13 +223,10 @@ def edge_features(x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor, *, work
     other devices it runs :func:`edge_features_torch`.
     """
     workers = resolve_workers(workers)
-    _check_xf(x, f)
-    if not isinstance(graph, torch.Tensor) or graph.device != x.device:
-        raise ValueError(f"graph must be a tensor on the same device as x ({x.device})")
-    graph = _check_graph(graph, x.shape[0], x.shape[1], check_range=not _uses_core(x))
+    graph, core = _check_edge_inputs(x, f, graph)
     _check_finite("x", x)
     _check_finite("f", f)
-    if not _uses_core(x):
+    if not core:
         return edge_features_torch(x, f, graph)
     return _EdgeGather.apply(x, f, graph, workers)
 
@@ -293,8 +304,7 @@ class EdgeConv(nn.Module):
         super().__init__()
         if int(in_features) < 0 or int(out_features) < 1:
             raise ValueError(f"need in_features >= 0 and out_features >= 1, got {in_features}, {out_features}")
-        if not negative_slope >= 0:
-            raise ValueError(f"negative_slope must be >= 0 (monotone activation), got {negative_slope}")
+        _check_slope(negative_slope)
         self.in_features = int(in_features)
         self.out_features = int(out_features)
         self.negative_slope = float(negative_slope)
@@ -317,13 +327,7 @@ class EdgeConv(nn.Module):
                 f"negative_slope={self.negative_slope}, impl={self.impl!r}")
 
     def forward(self, x: torch.Tensor, f: torch.Tensor, graph: torch.Tensor) -> torch.Tensor:
-        _check_xf(x, f)
-        if f.shape[2] != self.in_features:
-            raise ValueError(f"f must have {self.in_features} channels, got shape {tuple(f.shape)}")
-        if not isinstance(graph, torch.Tensor) or graph.device != x.device:
-            raise ValueError(f"graph must be a tensor on the same device as x ({x.device})")
-        core = _uses_core(x) and self.impl != "torch"
-        graph = _check_graph(graph, x.shape[0], x.shape[1], check_range=not core)
+        graph, core = _check_edge_inputs(x, f, graph, torch_impl=self.impl == "torch", in_features=self.in_features)
         slope = self.negative_slope
         if self.impl == "torch":
             E = edge_features_torch(x, f, graph)
