@@ -256,28 +256,23 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
   int32_t* cn = counts.mutable_data();
   {
     py::gil_scoped_release release;
-    // Centre on the bounding-box midpoint while copying into the tree, so
-    // neighbour offsets keep float32 resolution near the origin.
-    double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
-    for (size_t i = 0; i < n; ++i)
-      for (int d = 0; d < 3; ++d) {
-        lo[d] = std::min(lo[d], static_cast<double>(src[3 * i + d]));
-        hi[d] = std::max(hi[d], static_cast<double>(src[3 * i + d]));
-      }
-    double centre[3];
-    for (int d = 0; d < 3; ++d) centre[d] = n ? 0.5 * (lo[d] + hi[d]) : 0.0;
+    // No re-centring: sne._validate already puts the cloud in a centred frame with
+    // coordinates in [-1, 1], and keeping those exact float32 values is what makes a
+    // tile (sne.tiles) see bit for bit the coordinates of the whole-cloud run.
     // Spatially coherent order (Morton code of a 2^21 grid): the tree's points
     // and the query sequence then share cache lines, which matters for large
     // clouds stored in scan or random order. Results go back to input order.
     std::vector<uint32_t> order_idx = morton_order(src, n);
     std::vector<float> pts(3 * n);
+    double mag = 1.0;  // the internal frame's bound; larger raw coordinates raise it
     for (size_t i = 0; i < n; ++i) {
       const size_t j = order_idx[i];
-      for (int d = 0; d < 3; ++d) pts[3 * i + d] = static_cast<float>(src[3 * j + d] - centre[d]);
+      for (int d = 0; d < 3; ++d) {
+        pts[3 * i + d] = src[3 * j + d];
+        mag = std::max(mag, std::fabs(static_cast<double>(src[3 * j + d])));
+      }
     }
-    // Float32 resolution of the input coordinates.
-    double mag = 0;
-    for (int d = 0; d < 3 && n; ++d) mag = std::max({mag, std::fabs(lo[d]), std::fabs(hi[d])});
+    // Float32 resolution of the coordinates: the same for a tile and its whole cloud.
     const double res = 4.0 * 1.1920929e-7 * mag;
     const double scale2 = res * res;
 

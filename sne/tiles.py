@@ -29,13 +29,10 @@ then trimmed to `h`. (A 1e-5 relative and a float32-resolution absolute allowanc
 the rounding of float32 distances.)
 
 Identity for PCA and jet. Besides the same neighbours, the C++ fit must see the same
-float32 coordinates: it re-centres its input on the input's bounding-box centre. Each
-tile is therefore passed with the whole cloud's extreme points (per axis, the points of
-minimum and maximum coordinate; at most 6) appended when they are not in the tile
-already: the tile's bounding box is then the cloud's, the re-centred coordinates are
-bit for bit those of the whole-cloud run, and these points lie outside the halo, hence
-(by the bound above) farther from every interior point than its reach, so they are no
-interior point's neighbours. Neighbours come back sorted by distance with ties ordered
+float32 coordinates: it fits in the internal frame as given (no re-centring of its own;
+csrc/normals.cpp), so a tile's points are bit for bit those of the whole-cloud run, and
+so is its float32-resolution threshold (fixed by the frame's [-1, 1] bound, not by the
+tile's extent). Neighbours come back sorted by distance with ties ordered
 by input row, and a tile keeps the input's row order, so the fit sums in the same
 order. Interior normals are then identical to `estimate_normals` on the whole cloud.
 One exception: distinct points at exactly the same float32 distance competing for the
@@ -98,6 +95,28 @@ def check_tile_size(tile_size, name: str = "tile_size") -> float:
     return value
 
 
+def grid_layout(lo_xy, hi_xy, size: float) -> tuple[np.ndarray, int, int]:
+    """The grid over internal x-y bounds `lo_xy`, `hi_xy` (float32 values): its origin
+    `(2,)` float64 and its tile counts nx, ny."""
+    lo = np.asarray(lo_xy, dtype=np.float32).astype(np.float64)
+    span = np.asarray(hi_xy, dtype=np.float32).astype(np.float64) - lo
+    with np.errstate(over="ignore"):
+        counts = np.floor(span / size) + 1
+    if not np.isfinite(counts).all() or float(counts[0]) * float(counts[1]) > 2.0**62:
+        raise ValueError(
+            f"tile_size: {counts[0]:.3g} x {counts[1]:.3g} tiles over the cloud are too many; "
+            "use a larger tile_size")
+    return lo, int(counts[0]), int(counts[1])
+
+
+def cell_ids(points: np.ndarray, lo: np.ndarray, size: float, nx: int, ny: int) -> np.ndarray:
+    """`(M,)` int64 cell id (column * ny + row) of `(M, 3)` float32 internal points."""
+    cell = np.minimum(np.floor((points[:, 0].astype(np.float64) - lo[0]) / size), nx - 1).astype(np.int64)
+    cell *= ny
+    cell += np.minimum(np.floor((points[:, 1].astype(np.float64) - lo[1]) / size), ny - 1).astype(np.int64)
+    return cell
+
+
 class TileGrid:
     """The x-y grid of square tiles over `(M, 3)` internal points, and the lookup of the
     points in a tile's square widened by a halo.
@@ -108,25 +127,14 @@ class TileGrid:
     a few more `(M,)` while sorting.
     """
 
-    def __init__(self, points: np.ndarray, size: float):
+    def __init__(self, points: np.ndarray, size: float, layout: tuple | None = None):
         self.points = points
         self.size = float(size)
-        x = points[:, 0].astype(np.float64)
-        y = points[:, 1].astype(np.float64)
-        self.lo = np.array([x.min(), y.min()])
-        span = np.array([x.max(), y.max()]) - self.lo
-        with np.errstate(over="ignore"):
-            counts = np.floor(span / self.size) + 1
-        if not np.isfinite(counts).all() or float(counts[0]) * float(counts[1]) > 2.0**62:
-            raise ValueError(
-                f"tile_size: {counts[0]:.3g} x {counts[1]:.3g} tiles over the cloud are too many; "
-                "use a larger tile_size")
-        self.nx, self.ny = int(counts[0]), int(counts[1])
-        cell = np.minimum(np.floor((x - self.lo[0]) / self.size), self.nx - 1).astype(np.int64)
-        del x
-        cell *= self.ny
-        cell += np.minimum(np.floor((y - self.lo[1]) / self.size), self.ny - 1).astype(np.int64)
-        del y
+        if layout is None:
+            self.lo, self.nx, self.ny = grid_layout(points[:, :2].min(axis=0), points[:, :2].max(axis=0), self.size)
+        else:  # a part of a larger cloud, on that cloud's grid (sne.tiles.estimate_normals_file)
+            self.lo, self.nx, self.ny = np.asarray(layout[0], dtype=np.float64), int(layout[1]), int(layout[2])
+        cell = cell_ids(points, self.lo, self.size, self.nx, self.ny)
         # Stable: each tile's rows stay ascending, i.e. in input order.
         self.order = np.argsort(cell, kind="stable")
         sorted_cell = cell[self.order]
@@ -269,15 +277,28 @@ def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray,
     return max(float(np.max(_slack(reach) - border[refine])), 0.0)
 
 
+class _NeedWider(Exception):
+    """`_halo` wants points beyond the part of the cloud that is loaded."""
+
+    def __init__(self, margin: float):
+        super().__init__(margin)
+        self.margin = margin
+
+
 def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, need: int,
-          start: float, workers: int) -> tuple[np.ndarray, float]:
+          start: float, workers: int, n_total: int | None = None,
+          complete: float = math.inf) -> tuple[np.ndarray, float]:
     """The rows (ascending) of tile `t` plus a provably sufficient halo, and its width
-    (internal units); see the module doc. `need`: fewest points the estimate takes."""
+    (internal units); see the module doc. `need`: fewest points the estimate takes.
+    When `grid` holds only part of a cloud of `n_total` points, `complete` is the margin
+    up to which it holds every point; a wider one raises `_NeedWider`."""
     box = grid.square(t, interior)
     border = _border_distance(grid.points[interior, :2].astype(np.float64), box)
-    n_all = grid.points.shape[0]
+    n_all = grid.points.shape[0] if n_total is None else int(n_total)
     margin = max(float(start), 0.0)
     for _ in range(_MAX_PASSES):
+        if margin > complete:
+            raise _NeedWider(margin)
         rows = grid.within(box, margin)
         if rows.size == n_all:  # the whole cloud: nothing is missing
             return rows, margin
@@ -295,9 +316,21 @@ def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | 
     raise RuntimeError(f"tile {grid.cell(t)}: the halo did not settle in {_MAX_PASSES} passes")  # pragma: no cover
 
 
-def _extreme_rows(points: np.ndarray) -> np.ndarray:
-    """Rows of minimum and maximum coordinate on each axis (at most 6, ascending)."""
-    return np.unique(np.concatenate([points.argmin(axis=0), points.argmax(axis=0)]).astype(np.int64))
+def _estimate_tile(pts: np.ndarray, rows: np.ndarray, pos: np.ndarray, frame, method: str, k, options: dict,
+                   want_status: bool = False):
+    """One tile: the estimate on `pts[rows]` (the tile plus its halo, internal frame),
+    kept at the interior positions `pos`. Returns (`(m, 3)` float32 normals, or with
+    `want_status` (normals, `(m,)` status), and the number of model patches)."""
+    from .api import estimate_normals
+
+    sub = InternalCloud(np.ascontiguousarray(pts[rows]), frame, None, int(rows.size))
+    if method == "sne":
+        res = estimate_normals(sub, method="sne", query_indices=pos, return_info=True, **options)
+        return res[0], int(res[1].get("n_patches", 0))
+    res = estimate_normals(sub, method=method, k=k, return_info=want_status, **options)
+    if want_status:
+        return (res[0][pos], res[1]["status"][pos]), 0
+    return res[pos], 0
 
 
 def estimate_normals_tiled(
@@ -372,7 +405,6 @@ def estimate_normals_tiled(
     n_valid = pts.shape[0]
     grid = TileGrid(pts, tile_size / cloud.frame.scale)
     n_tiles = len(grid)
-    extremes = _extreme_rows(pts) if method != "sne" else None
 
     est = np.empty((n_valid, 3), dtype=np.float32)
     status = np.empty(n_valid, dtype=np.uint8) if (want_info and method != "sne") else None
@@ -393,21 +425,12 @@ def estimate_normals_tiled(
         halo_start = 1.25 * h  # the next tile's first guess: likely enough, so one pass
         halo_max = max(halo_max, h)
         pos = np.searchsorted(rows, interior)
-        if method == "sne":
-            sub = InternalCloud(np.ascontiguousarray(pts[rows]), cloud.frame, None, int(rows.size))
-            res = estimate_normals(sub, method="sne", query_indices=pos, return_info=True, **options)
-            est[interior] = res[0]
-            n_patches += int(res[1].get("n_patches", 0))
+        res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options, status is not None)
+        n_patches += n_p
+        if status is not None:
+            est[interior], status[interior] = res
         else:
-            ghosts = extremes[~np.isin(extremes, rows)]
-            fed = np.concatenate([rows, ghosts]) if ghosts.size else rows
-            sub = InternalCloud(np.ascontiguousarray(pts[fed]), cloud.frame, None, int(fed.size))
-            res = estimate_normals(sub, method=method, k=k, return_info=status is not None, **options)
-            if status is not None:
-                est[interior] = res[0][pos]
-                status[interior] = res[1]["status"][pos]
-            else:
-                est[interior] = res[pos]
+            est[interior] = res
         halo_points += int(rows.size - interior.size)
         done += int(interior.size)
         if progress is not None:
@@ -437,3 +460,602 @@ def estimate_normals_tiled(
                     degenerate=int(bc[2] + bc[3]))
     return normals, info
 
+
+
+# --------------------------------------------------------------------------- out of core
+#
+# `estimate_normals_file`: the same tiles, from a file, with memory bounded by the tile
+# size. Three passes over the input (sne.io.stream reads it in chunks): bounds (the
+# frame, so internal coordinates are those of the whole-cloud run), bucketing (each
+# valid point's input row and internal float32 coordinates appended to its cell's file,
+# 20 bytes a point, in input order), and the output pass (the input again, with its
+# properties, merged with the tiles' normals in input order). In between, one task per
+# non-empty tile (`run_tile`): it loads its cell and the neighbouring cells its halo
+# reaches, derives the halo exactly as `estimate_normals_tiled` does, estimates, and
+# returns its interior rows and normals, which the driver saves as a part file. The
+# tasks share nothing but the work folder, so they run one after the other here or on
+# a Dask cluster (sne.distributed) with identical results.
+
+_BUCKET = np.dtype([("row", "<i8"), ("xyz", "<f4", (3,))])
+_FILE_CHUNK = 1 << 19  # rows per chunk of the bounds, bucketing and output passes
+#: Peak bytes per point of an in-memory `sne estimate` (RESULTS: 1M points, model 421 MB;
+#: 20M points, PCA 2.74 GB), and of the process without a cloud.
+BYTES_PER_POINT = {"sne": 450, "pca": 140, "jet": 160}
+_BASE_BYTES = {"sne": 400 << 20, "pca": 150 << 20, "jet": 150 << 20}
+_MIN_TILE_POINTS = 20_000
+_MANIFEST = "sne-tiles.json"
+
+
+def parse_memory(text) -> int:
+    """Bytes from "800M", "1.5G", "2GiB", "1e9" or a number (K, M, G, T are powers of 1024)."""
+    if isinstance(text, numbers.Real) and not isinstance(text, bool):
+        value = float(text)
+    else:
+        t = str(text).strip().upper().removesuffix("B").removesuffix("I")
+        mult = 1
+        if t and t[-1] in "KMGT":
+            mult = 1024 ** ("KMGT".index(t[-1]) + 1)
+            t = t[:-1]
+        try:
+            value = float(t) * mult
+        except ValueError:
+            raise ValueError(f"memory_limit: expected bytes or a size such as 800M or 2G, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 1 << 20):
+        raise ValueError(f"memory_limit: expected at least 1M, got {text!r}")
+    return int(value)
+
+
+def available_memory() -> int:
+    """Bytes this process may still use: MemAvailable, capped by a cgroup limit."""
+    avail = None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    if avail is None:
+        import os
+
+        try:
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            avail = 4 << 30
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path) as fh:
+                limit = fh.read().strip()
+            if limit.isdigit() and int(limit) < 1 << 60:
+                with open(path.replace("memory.max", "memory.current").replace("limit_in_bytes", "usage_in_bytes")) as fh:
+                    avail = min(avail, int(limit) - int(fh.read().strip()))
+        except (OSError, ValueError):
+            pass
+    return max(int(avail), 1 << 28)
+
+
+def default_memory_limit() -> int:
+    """Half of `available_memory()`: the default budget of `sne estimate`."""
+    return available_memory() // 2
+
+
+def whole_cloud_bytes(n_points: int, method: str, file_bytes: int = 0) -> int:
+    """Rough peak of an in-memory estimate of `n_points` (plus the file read whole)."""
+    return int(_BASE_BYTES[method] + n_points * BYTES_PER_POINT[method] + file_bytes)
+
+
+def tile_points_for(memory_limit: int, method: str) -> int:
+    """Points per tile that keep a tiled run under `memory_limit`: a tile is estimated
+    with its halo (~1.5x) and loaded with its neighbour cells (20 B a point, ~9x)."""
+    per_point = 1.6 * BYTES_PER_POINT[method] + 9 * _BUCKET.itemsize
+    return max(int((memory_limit - _BASE_BYTES[method]) / per_point), _MIN_TILE_POINTS)
+
+
+class TilePlan(NamedTuple):
+    """Everything a tile task needs (small and picklable: sent to Dask workers)."""
+
+    work: str  #: the work folder, on storage every worker sees
+    center: np.ndarray  #: (3,) float64, the frame of the whole cloud
+    scale: float
+    lo: np.ndarray  #: (2,) float64 grid origin (internal units)
+    size: float  #: tile edge (internal units)
+    nx: int
+    ny: int
+    cells: np.ndarray  #: (T,) int64 non-empty cell ids, ascending
+    counts: np.ndarray  #: (T,) int64 points per cell
+    n_valid: int
+    method: str
+    k: int | None
+    reach_k: int
+    radius: float | None  #: internal units
+    need: int
+    options: dict  #: estimate_normals options (picklable; "weights" a path or None for "sne")
+
+    def cell_file(self, cell: int) -> str:
+        return f"{self.work}/cells/{int(cell)}.bin"
+
+    def part_file(self, t: int) -> str:
+        return f"{self.work}/parts/{int(t)}.bin"
+
+
+class TileResult(NamedTuple):
+    """What a tile task returns."""
+
+    t: int
+    rows: np.ndarray  #: (m,) int64 input rows of the interior, ascending
+    normals: np.ndarray  #: (m, 3) float32
+    n_halo: int
+    halo: float  #: cloud units
+    n_patches: int
+    seconds: float
+
+
+class TileError(RuntimeError):
+    """A tile failed: the message names it."""
+
+
+def _load_cells(plan: TilePlan, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points of `cells`: `(m,)` int64 input rows, ascending, and `(m, 3)` float32."""
+    parts = [np.fromfile(plan.cell_file(c), dtype=_BUCKET) for c in cells]
+    rec = np.concatenate(parts) if len(parts) > 1 else parts[0]
+    order = np.argsort(rec["row"], kind="stable")
+    rec = rec[order]
+    return np.ascontiguousarray(rec["row"]), np.ascontiguousarray(rec["xyz"])
+
+
+def _cells_near(plan: TilePlan, box: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
+    """Non-empty cells whose columns and rows `box` widened by `margin` touches (as
+    `TileGrid.within` picks them), and whether that is every cell."""
+    ex = np.array([box[0] - margin, box[1] + margin])
+    ey = np.array([box[2] - margin, box[3] + margin])
+    cx = np.clip(np.floor((ex - plan.lo[0]) / plan.size), 0, plan.nx - 1).astype(np.int64)
+    cy = np.clip(np.floor((ey - plan.lo[1]) / plan.size), 0, plan.ny - 1).astype(np.int64)
+    col = plan.cells // plan.ny
+    row = plan.cells % plan.ny
+    pick = (col >= cx[0]) & (col <= cx[1]) & (row >= cy[0]) & (row <= cy[1])
+    everything = cx[0] == 0 and cy[0] == 0 and cx[1] == plan.nx - 1 and cy[1] == plan.ny - 1
+    return plan.cells[pick], bool(everything)
+
+
+def _tile_model(plan: TilePlan, model):
+    if plan.method != "sne" or model is not None:
+        return model
+    from .distributed import cached_model
+
+    return cached_model(plan.options.get("weights"), plan.options.get("device", "cpu"))
+
+
+def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> TileResult:
+    """Tile `t` of `plan`: read its cell and the cells its halo reaches from the work
+    folder, derive the halo (the same passes as `estimate_normals_tiled`), estimate.
+    Depends on nothing but `plan` and `t` (the first halo guess comes from the tile's
+    own density), so every engine gives the same result."""
+    t0 = time.perf_counter()
+    cell = int(plan.cells[t])
+    workers = threads or -1
+    rows_i, pts_i = _load_cells(plan, np.array([cell]))
+    cx, cy = cell // plan.ny, cell % plan.ny
+    x0, y0 = plan.lo[0] + cx * plan.size, plan.lo[1] + cy * plan.size
+    xy = pts_i[:, :2].astype(np.float64)
+    box = np.array([min(x0, xy[:, 0].min()), max(x0 + plan.size, xy[:, 0].max()),
+                    min(y0, xy[:, 1].min()), max(y0 + plan.size, xy[:, 1].max())])
+    del rows_i, pts_i, xy
+    if plan.reach_k == 0:
+        start = float(plan.radius)
+    else:
+        start = 3.0 * plan.size * math.sqrt(plan.reach_k / (math.pi * int(plan.counts[t])))
+    loaded = 1.5 * start
+    for _ in range(_MAX_PASSES):
+        near, everything = _cells_near(plan, box, loaded)
+        g_rows, pts = _load_cells(plan, near)
+        grid = TileGrid(pts, plan.size, layout=(plan.lo, plan.nx, plan.ny))
+        tl = int(np.searchsorted(grid.cells, cell))
+        interior = grid.interior(tl)
+        try:
+            rows, h = _halo(grid, tl, interior, plan.reach_k, plan.radius, plan.need, start, workers,
+                            n_total=plan.n_valid, complete=math.inf if everything else loaded)
+            break
+        except _NeedWider as wider:
+            loaded = 1.5 * wider.margin
+    else:  # pragma: no cover
+        raise RuntimeError(f"tile {cx, cy}: the halo did not settle in {_MAX_PASSES} passes")
+    del grid
+    options = dict(plan.options)
+    options.pop("weights", None)
+    if threads is not None:
+        options["threads"] = threads
+    if plan.method == "sne":
+        options["model"] = _tile_model(plan, model)
+    from ._validate import Frame
+
+    pos = np.searchsorted(rows, interior)
+    normals, n_patches = _estimate_tile(pts, rows, pos, Frame(plan.center, plan.scale), plan.method, plan.k, options)
+    return TileResult(t, g_rows[interior], np.asarray(normals, dtype=np.float32), int(rows.size - interior.size),
+                      h * plan.scale, n_patches, time.perf_counter() - t0)
+
+
+def _save_part(plan: TilePlan, res: TileResult) -> None:
+    """rows (int64) then normals (float32), atomically: a part file is a finished tile."""
+    import os
+
+    path = plan.part_file(res.t)
+    with open(path + ".tmp", "wb") as fh:
+        fh.write(np.ascontiguousarray(res.rows, dtype="<i8").tobytes())
+        fh.write(np.ascontiguousarray(res.normals, dtype="<f4").tobytes())
+    os.replace(path + ".tmp", path)
+
+
+class _PartReader:
+    """A part file read forwards in row order, a block at a time."""
+
+    _BLOCK = 1 << 16
+
+    def __init__(self, path: str, m: int):
+        self.path, self.m, self.pos = path, int(m), 0
+        self.rows = np.zeros(0, dtype=np.int64)
+        self.normals = np.zeros((0, 3), dtype=np.float32)
+
+    def take_below(self, end: int) -> tuple[np.ndarray, np.ndarray]:
+        out_r, out_n = [], []
+        while True:
+            if not self.rows.size:
+                if self.pos >= self.m:
+                    break
+                c = min(self._BLOCK, self.m - self.pos)
+                with open(self.path, "rb") as fh:
+                    fh.seek(8 * self.pos)
+                    self.rows = np.fromfile(fh, dtype="<i8", count=c)
+                    fh.seek(8 * self.m + 12 * self.pos)
+                    self.normals = np.fromfile(fh, dtype="<f4", count=3 * c).reshape(c, 3)
+                self.pos += c
+            j = int(np.searchsorted(self.rows, end))
+            out_r.append(self.rows[:j])
+            out_n.append(self.normals[:j])
+            self.rows, self.normals = self.rows[j:], self.normals[j:]
+            if self.rows.size:
+                break
+        if not out_r:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=np.float32)
+        return np.concatenate(out_r), np.concatenate(out_n)
+
+
+def _manifest(input_path, method, k, tile_size, options) -> dict:
+    import os
+
+    st = os.stat(input_path)
+    keep = {key: (str(v) if key == "weights" and v is not None else v) for key, v in options.items()
+            if isinstance(v, (str, int, float, bool, type(None)))}
+    return {"input": os.path.abspath(input_path), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+            "method": method, "k": k, "tile_size": tile_size, "options": keep, "version": 1}
+
+
+def _bounds_pass(src, drop_invalid: bool):
+    """Pass 1: row count, invalid rows, and the finite bounds `(3,)` lo, hi (float64)."""
+    from .io import CloudFileError
+
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    n = n_bad = 0
+    first_bad = None
+    for ch in src.chunks(_FILE_CHUNK, properties=False):
+        ok = np.isfinite(ch.xyz).all(axis=1)
+        bad = int(ok.size - np.count_nonzero(ok))
+        if bad and first_bad is None:
+            first_bad = ch.start + int(np.flatnonzero(~ok)[0])
+        n_bad += bad
+        good = ch.xyz[ok] if bad else ch.xyz
+        if good.shape[0]:
+            np.minimum(lo, good.min(axis=0), out=lo)
+            np.maximum(hi, good.max(axis=0), out=hi)
+        n += len(ch)
+    if n == 0:
+        raise CloudFileError(f"{src.path}: empty point cloud (0 points)")
+    if n_bad and not drop_invalid:
+        raise CloudFileError(f"{src.path}: point {first_bad} has NaN or inf coordinates ({n_bad} such points); "
+                             "remove invalid points first")
+    if n_bad == n:
+        raise ValueError(f"{src.path}: every point has NaN or inf coordinates")
+    return n, n_bad, lo, hi
+
+
+def _bucket_pass(src, plan_frame, layout, size: float, work: str) -> tuple[np.ndarray, np.ndarray]:
+    """Pass 2: each valid point appended to its cell's file; returns cells and counts."""
+    import os
+
+    lo, nx, ny = layout
+    os.makedirs(f"{work}/cells", exist_ok=True)
+    counts: dict[int, int] = {}
+    for ch in src.chunks(_FILE_CHUNK, properties=False):
+        ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
+        internal = plan_frame.to_internal(ch.xyz[ok])
+        cell = cell_ids(internal, lo, size, nx, ny)
+        order = np.argsort(cell, kind="stable")
+        cell = cell[order]
+        rec = np.empty(order.size, dtype=_BUCKET)
+        rec["row"] = ch.start + ok[order]
+        rec["xyz"] = internal[order]
+        cut = np.flatnonzero(np.diff(cell)) + 1
+        for a, b in zip(np.concatenate([[0], cut]), np.concatenate([cut, [cell.size]])):
+            if b <= a:
+                continue
+            c = int(cell[a])
+            with open(f"{work}/cells/{c}.bin", "ab") as fh:
+                fh.write(rec[a:b].tobytes())
+            counts[c] = counts.get(c, 0) + int(b - a)
+    cells = np.array(sorted(counts), dtype=np.int64)
+    return cells, np.array([counts[c] for c in cells], dtype=np.int64)
+
+
+def estimate_normals_file(
+    input_path,
+    output_path,
+    method: str = "sne",
+    k: int | None = None,
+    *,
+    tile_size: float | None = None,
+    memory_limit=None,
+    drop_invalid: bool = False,
+    client=None,
+    resume=None,
+    progress: Callable[[TileReport], None] | None = None,
+    log: Callable[[str], None] | None = None,
+    **options,
+) -> dict:
+    """Normals for a point cloud file, written to `output_path`, in tiles when it is large
+    (see the section comment above and `sne.api.estimate_normals_file`)."""
+    import os
+    import shutil
+    import tempfile
+
+    from . import io as sio
+    from ._atomic import atomic_write
+    from ._validate import Frame
+    from .api import METHODS
+    from .io import stream
+
+    t_start = time.perf_counter()
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method == "sne" and k is not None:
+        raise ValueError("k is not used by method 'sne' (the model fixes its patch size and graph k)")
+    if options.get("query_indices") is not None:
+        raise ValueError("query_indices is not supported for files; use sne.estimate_normals")
+    options.pop("query_indices", None)
+    options.pop("return_info", None)
+    if tile_size is not None:
+        tile_size = check_tile_size(tile_size)
+    limit = parse_memory(memory_limit) if memory_limit is not None else default_memory_limit()
+    say = log or (lambda text: None)
+    model = options.pop("model", None)
+    if client is not None and model is not None:
+        raise ValueError("with client=, pass weights= (a path every worker can read), not model=")
+    if method == "sne" and model is None:
+        from .distributed import cached_model
+        from .predict import _check_device
+
+        model = cached_model(options.get("weights"), options.get("device", "cpu"))  # a bad file fails now
+        _check_device(options.get("device", "cpu"))
+    threads = options.get("threads")
+    check_int(threads, "threads", allow_none=True)
+
+    src = stream.open_source(input_path)
+    try:
+        file_bytes = os.path.getsize(input_path)
+        tiled = tile_size is not None or client is not None or resume is not None
+        if not tiled and whole_cloud_bytes(src.size_hint(), method, file_bytes) <= limit:
+            src.close()
+            return _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start)
+
+        work_made, work = False, None
+        if resume is not None:
+            work = os.path.abspath(os.fspath(resume))
+            os.makedirs(work, exist_ok=True)
+        try:
+            manifest = _manifest(input_path, method, k, tile_size, options)
+            plan = _load_plan(work, manifest) if work else None
+            if plan is None:
+                say(f"reading {input_path} (bounds)")
+                n, n_bad, lo, hi = _bounds_pass(src, drop_invalid)
+                frame = Frame.fit(np.stack([lo, hi]))
+                if tile_size is None:
+                    area = float(max(hi[0] - lo[0], 1e-300) * max(hi[1] - lo[1], 1e-300))
+                    per_tile = tile_points_for(limit, method)
+                    tile_size = max(math.sqrt(area * per_tile / max(n - n_bad, 1)), frame.scale * 2.0**-20)
+                size = tile_size / frame.scale
+                ilo, ihi = frame.to_internal(lo[None]), frame.to_internal(hi[None])
+                layout = grid_layout(ilo[0, :2], ihi[0, :2], size)
+                if work is None:
+                    parent = os.path.dirname(os.path.abspath(output_path))
+                    work = tempfile.mkdtemp(prefix=f".{os.path.basename(output_path)}.sne-tiles-", dir=parent)
+                    work_made = True
+                else:
+                    for sub in ("cells", "parts"):
+                        shutil.rmtree(os.path.join(work, sub), ignore_errors=True)
+                say(f"bucketing {n - n_bad:,} points into {size * frame.scale:.4g}-wide tiles")
+                cells, counts = _bucket_pass(src, frame, layout, size, work)
+                plan = _make_plan(work, frame, layout, size, cells, counts, n - n_bad, method, k, options, model)
+                _save_plan(work, manifest, plan, n, n_bad, lo, hi)
+            else:
+                say(f"resuming from {work}")
+            os.makedirs(f"{work}/parts", exist_ok=True)
+            meta = _plan_meta(work)
+            n, n_bad, lo, hi = meta["n"], meta["n_invalid"], np.array(meta["lo"]), np.array(meta["hi"])
+            if n_bad and sio.ext_of(output_path) in (".las", ".laz"):
+                raise ValueError(f"{output_path}: LAS cannot store the {n_bad} point(s) with NaN/inf coordinates "
+                                 "that drop_invalid keeps in place; write .ply, .pcd, .xyz, .npy or .normals")
+            info = _run_tiles(plan, client, model, threads, progress)
+            say(f"writing {output_path}")
+            with atomic_write(output_path, "wb") as fh:
+                writer = stream.open_writer(output_path, fh, src, n, lo, hi)
+                readers = [_PartReader(plan.part_file(t), plan.counts[t]) for t in range(len(plan.cells))]
+                for ch in src.chunks(_FILE_CHUNK, properties=True):
+                    end = ch.start + len(ch)
+                    normals = np.full((len(ch), 3), np.nan, dtype=np.float32)
+                    filled = 0
+                    for r in readers:
+                        rows, nrm = r.take_below(end)
+                        normals[rows - ch.start] = nrm
+                        filled += rows.size
+                    if filled != np.count_nonzero(np.isfinite(ch.xyz).all(axis=1)):  # the input changed?
+                        raise RuntimeError(f"{input_path}: rows {ch.start}..{end - 1} do not match the tiles")
+                    writer.write(ch, normals)
+                writer.close()
+            if resume is not None:
+                _remove_work(work, keep_folder=True)
+            info.update(n_points=n, n_valid=n - n_bad, n_invalid=n_bad, tile_size=float(plan.size * plan.scale),
+                        tiled=True, streamed=src.streamed, method=method, seconds=time.perf_counter() - t_start)
+            if method == "sne":
+                info["mode"] = options.get("mode", "cover")
+            return info
+        finally:
+            if work_made:
+                shutil.rmtree(work, ignore_errors=True)
+    finally:
+        src.close()
+
+
+def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start) -> dict:
+    """A cloud that fits the budget: read whole, estimate, write (as `sne estimate` always did)."""
+    from . import io as sio
+    from .api import estimate_normals
+
+    cloud = sio.read_cloud(input_path, allow_invalid=drop_invalid)
+    opts = dict(options)
+    if method == "sne":
+        opts.pop("weights", None)
+        opts["model"] = model
+    normals, info = estimate_normals(cloud.points, method=method, k=k, drop_invalid=drop_invalid,
+                                     return_info=True, **opts)
+    if info.get("n_invalid") and sio.ext_of(output_path) in (".las", ".laz"):
+        raise ValueError(f"{output_path}: LAS cannot store the {info['n_invalid']} point(s) with NaN/inf coordinates "
+                         "that drop_invalid keeps in place; write .ply, .pcd, .xyz, .npy or .normals")
+    sio.write_cloud(output_path, cloud.points, normals, like=cloud)
+    info = {key: v for key, v in info.items() if key != "status"}
+    info.update(tiled=False, streamed=False, n_tiles=1, seconds=time.perf_counter() - t_start)
+    return info
+
+
+def _make_plan(work, frame, layout, size, cells, counts, n_valid, method, k, options, model) -> TilePlan:
+    radius = None
+    if method == "sne":
+        from .predict import MIN_POINTS
+
+        reach_k = int(model.config.patch_size)
+        need = MIN_POINTS
+    else:
+        from .classical import DEFAULT_K
+
+        r = options.get("radius")
+        kk = k if k is not None else (DEFAULT_K if r is None else None)
+        if kk is not None:
+            kk = check_int(kk, "k", lo=3)
+        if r is not None:
+            r = float(r)
+            if not (math.isfinite(r) and r > 0):
+                raise ValueError(f"radius must be a finite number > 0, got {r}")
+            radius = r / frame.scale
+        reach_k, need = min(kk or 0, n_valid), 3
+    opts = {key: v for key, v in options.items() if key != "model"}
+    return TilePlan(str(work), np.asarray(frame.center, dtype=np.float64), float(frame.scale),
+                    np.asarray(layout[0], dtype=np.float64), float(size), int(layout[1]), int(layout[2]),
+                    cells, counts, int(n_valid), method, k, reach_k, radius, need, opts)
+
+
+def _save_plan(work, manifest, plan: TilePlan, n, n_bad, lo, hi) -> None:
+    import json
+    import os
+
+    np.savez(f"{work}/plan.npz", cells=plan.cells, counts=plan.counts, center=plan.center, lo=plan.lo)
+    meta = dict(manifest, n=int(n), n_invalid=int(n_bad), lo=[float(v) for v in lo], hi=[float(v) for v in hi],
+                scale=plan.scale, size=plan.size, nx=plan.nx, ny=plan.ny, n_valid=plan.n_valid,
+                reach_k=plan.reach_k, radius=plan.radius, need=plan.need)
+    with open(f"{work}/{_MANIFEST}.tmp", "w") as fh:
+        json.dump(meta, fh)
+    os.replace(f"{work}/{_MANIFEST}.tmp", f"{work}/{_MANIFEST}")  # last: the buckets are complete
+
+
+def _plan_meta(work) -> dict:
+    import json
+
+    with open(f"{work}/{_MANIFEST}") as fh:
+        return json.load(fh)
+
+
+def _load_plan(work, manifest) -> TilePlan | None:
+    """The plan saved in `work` (a --resume folder) when it is for the same input and options."""
+    import os
+
+    if not os.path.exists(f"{work}/{_MANIFEST}"):
+        return None
+    meta = _plan_meta(work)
+    if any(meta.get(key) != v for key, v in manifest.items()):
+        raise ValueError(f"{work}: holds a run for another input or other options; remove it or pick another folder")
+    z = np.load(f"{work}/plan.npz")
+    opts = dict(meta["options"])
+    return TilePlan(str(work), z["center"], float(meta["scale"]), z["lo"], float(meta["size"]), int(meta["nx"]),
+                    int(meta["ny"]), z["cells"], z["counts"], int(meta["n_valid"]), meta["method"], meta["k"],
+                    int(meta["reach_k"]), meta["radius"], int(meta["need"]), opts)
+
+
+def _remove_work(work, keep_folder: bool) -> None:
+    import os
+    import shutil
+
+    for sub in ("cells", "parts"):
+        shutil.rmtree(os.path.join(work, sub), ignore_errors=True)
+    for name in (_MANIFEST, "plan.npz"):
+        try:
+            os.unlink(os.path.join(work, name))
+        except FileNotFoundError:
+            pass
+    if not keep_folder:
+        os.rmdir(work)
+    else:
+        try:
+            os.rmdir(work)
+        except OSError:
+            pass
+
+
+def _run_tiles(plan: TilePlan, client, model, threads, progress) -> dict:
+    """Every tile without a part file yet, here or on `client`; saves each as it comes."""
+    import os
+
+    n_tiles = len(plan.cells)
+    todo = [t for t in range(n_tiles) if not os.path.exists(plan.part_file(t))]
+    done_pts = int(plan.counts.sum() - plan.counts[todo].sum()) if todo else int(plan.counts.sum())
+    stats = {"halo_max": 0.0, "halo_points": 0, "n_patches": 0, "n_tiles": n_tiles, "tiles_resumed": n_tiles - len(todo)}
+    number = stats["tiles_resumed"]
+
+    def take(res: TileResult):
+        nonlocal number, done_pts
+        _save_part(plan, res)
+        number += 1
+        done_pts += int(res.rows.size)
+        stats["halo_max"] = max(stats["halo_max"], res.halo)
+        stats["halo_points"] += res.n_halo
+        stats["n_patches"] += res.n_patches
+        if progress is not None:
+            cell = int(plan.cells[res.t])
+            progress(TileReport(number, n_tiles, (cell // plan.ny, cell % plan.ny), int(res.rows.size), res.n_halo,
+                                res.halo, done_pts, plan.n_valid, res.seconds))
+
+    if client is not None:
+        from .distributed import run_tiles
+
+        run_tiles(client, plan, todo, take)
+    else:
+        for t in todo:
+            try:
+                res = run_tile(plan, t, threads, model)
+            except (KeyboardInterrupt, MemoryError):
+                raise
+            except Exception as exc:  # noqa: BLE001 -- named by tile, one line
+                raise TileError(f"tile {t + 1}/{n_tiles} {_cell_name(plan, t)}: {exc}") from exc
+            take(res)
+    return stats
+
+
+def _cell_name(plan: TilePlan, t: int) -> str:
+    cell = int(plan.cells[t])
+    return f"(column {cell // plan.ny}, row {cell % plan.ny})"

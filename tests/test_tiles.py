@@ -88,13 +88,18 @@ def test_halo_is_needed(cloud):
     assert np.mean(ang > 0.5) > 0.03
 
 
-def test_whole_cloud_frame_is_needed(cloud, monkeypatch):
-    """Without the cloud's extreme points a tile is re-centred differently in the C++ fit
-    and the float32 coordinates, hence some normals' last bits, change."""
-    ref = sne.estimate_normals(cloud, method="pca", k=30)
-    monkeypatch.setattr(tiles, "_extreme_rows", lambda pts: np.zeros(0, dtype=np.int64))
-    got = estimate_normals_tiled(cloud, 10.0, "pca", 30)
-    assert np.allclose(got, ref, atol=1e-4) and not np.array_equal(got, ref)
+def test_core_fit_does_not_recentre(cloud):
+    """The C++ fit uses the internal coordinates as given: points far away that widen the
+    bounding box (but are nobody's neighbours) change no bit of the others' normals. (It
+    used to re-centre on its input's box, and tiles had to carry the cloud's extremes.)"""
+    from sne import _core
+    from sne._validate import as_cloud
+
+    pts = as_cloud(cloud).points
+    ref, _, _ = _core.classical_normals(pts, 0, 30, 0.0, 2, 1)
+    far = np.concatenate([pts, np.array([[0.9, 0.9, 0.9], [-0.95, 0.8, -0.9]] * 20, dtype=np.float32)])
+    got, _, _ = _core.classical_normals(far, 0, 30, 0.0, 2, 1)
+    assert np.array_equal(got[:len(pts)], ref)
 
 
 def test_every_point_in_exactly_one_tile(cloud):
