@@ -15,7 +15,7 @@ import os
 
 __version__ = "0.1.0"
 
-__all__ = ["KDTree", "__version__", "build_info", "estimate_normals", "orient_normals"]
+__all__ = ["KDTree", "__version__", "build_info", "estimate_normals", "estimate_normals_file", "orient_normals"]
 
 
 def _preload_torch_openmp() -> str | None:
@@ -67,6 +67,8 @@ def __getattr__(name: str):
     elif name == "estimate_normals":
         _load_core()
         from .api import estimate_normals as value
+    elif name == "estimate_normals_file":
+        from .api import estimate_normals_file as value
     elif name == "orient_normals":
         from .orient import orient_normals as value
     elif name == "build_info":

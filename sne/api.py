@@ -88,3 +88,50 @@ def estimate_normals(
 
         o3d_cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     return result
+
+
+def estimate_normals_file(
+    input_path,
+    output_path,
+    method: str = "sne",
+    k: int | None = None,
+    *,
+    tile_size: float | None = None,
+    memory_limit=None,
+    drop_invalid: bool = False,
+    client=None,
+    resume=None,
+    progress=None,
+    log=None,
+    **options,
+) -> dict:
+    """Estimate normals for a point cloud file and write them, with memory bounded by a
+    budget: what `sne estimate` runs.
+
+    input_path: any format `sne.io.read_cloud` reads (.npy, binary PLY and LAS/LAZ are
+        read in chunks, .xyz and ASCII PLY parsed in blocks; PCD is read whole).
+    output_path: any format `sne.io.write_cloud` writes; one row per input row, in input
+        order, every input property kept; written atomically (a failure leaves nothing).
+    method, k, drop_invalid, options: as for `estimate_normals` ("sne": weights, mode,
+        batch_size, threads, device, cover_fraction, seed, ...; "pca"/"jet": radius, order,
+        threads). `model=` is accepted without `client`.
+    tile_size: None: the cloud is estimated whole when the estimate fits `memory_limit`,
+        else in x-y tiles sized to fit it; a size (cloud units) forces those tiles.
+    memory_limit: the budget, bytes or "800M" / "2G" (default: half the available memory).
+    client: a `distributed.Client` (optional extra `sne[dask]`): one task per tile on its
+        workers, which read the tiles from a work folder next to `output_path` (storage
+        every worker must see). Results are identical to the one-process tiled run.
+    resume: a folder that keeps the bucketed input and the finished tiles; rerunning with
+        the same folder, input and options does only the missing tiles. Emptied on success.
+    progress: called with a `sne.tiles.TileReport` after each tile; log: called with a
+        line of text at each stage.
+    Tiled "pca"/"jet" normals are identical to the whole-cloud run (`sne.tiles`); the
+    model's differ by its cover's seed-to-seed variation. Temporary files (a hidden
+    folder next to `output_path`) are removed on success, failure and Ctrl-C.
+    Returns a dict: n_points, n_valid, n_invalid, tiled, streamed, n_tiles, tile_size,
+    halo_max, halo_points, seconds (and n_patches for "sne").
+    """
+    from .tiles import estimate_normals_file as run
+
+    return run(input_path, output_path, method, k, tile_size=tile_size, memory_limit=memory_limit,
+               drop_invalid=drop_invalid, client=client, resume=resume, progress=progress, log=log, **options)

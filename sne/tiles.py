@@ -967,7 +967,7 @@ def _save_plan(work, manifest, plan: TilePlan, n, n_bad, lo, hi) -> None:
 
     np.savez(f"{work}/plan.npz", cells=plan.cells, counts=plan.counts, center=plan.center, lo=plan.lo)
     meta = dict(manifest, n=int(n), n_invalid=int(n_bad), lo=[float(v) for v in lo], hi=[float(v) for v in hi],
-                scale=plan.scale, size=plan.size, nx=plan.nx, ny=plan.ny, n_valid=plan.n_valid,
+                scale=plan.scale, grid_size=plan.size, nx=plan.nx, ny=plan.ny, n_valid=plan.n_valid,
                 reach_k=plan.reach_k, radius=plan.radius, need=plan.need)
     with open(f"{work}/{_MANIFEST}.tmp", "w") as fh:
         json.dump(meta, fh)
@@ -988,11 +988,13 @@ def _load_plan(work, manifest) -> TilePlan | None:
     if not os.path.exists(f"{work}/{_MANIFEST}"):
         return None
     meta = _plan_meta(work)
-    if any(meta.get(key) != v for key, v in manifest.items()):
-        raise ValueError(f"{work}: holds a run for another input or other options; remove it or pick another folder")
+    differ = [key for key, v in manifest.items() if meta.get(key) != v]
+    if differ:
+        raise ValueError(f"{work}: holds a run for another input or other options ({', '.join(differ)} differ); "
+                         "remove it or pick another folder")
     z = np.load(f"{work}/plan.npz")
     opts = dict(meta["options"])
-    return TilePlan(str(work), z["center"], float(meta["scale"]), z["lo"], float(meta["size"]), int(meta["nx"]),
+    return TilePlan(str(work), z["center"], float(meta["scale"]), z["lo"], float(meta["grid_size"]), int(meta["nx"]),
                     int(meta["ny"]), z["cells"], z["counts"], int(meta["n_valid"]), meta["method"], meta["k"],
                     int(meta["reach_k"]), meta["radius"], int(meta["need"]), opts)
 

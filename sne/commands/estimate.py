@@ -44,6 +44,9 @@ examples:
   sne estimate scan.xyz -o scan.normals --method pca --k 20
   sne estimate big.las -o big_normals.las --threads 2 --batch-size 32
   sne estimate big.las -o big_normals.las --method pca --tile-size 50   (50 x 50 tiles, one at a time)
+  sne estimate city.laz -o city_normals.laz --memory-limit 4G    (tiles sized to stay under 4 GiB)
+  sne estimate city.laz -o city_normals.laz --dask local:8       (8 worker processes, one tile each at a time)
+  sne estimate city.laz -o city_normals.laz --dask tcp://scheduler:8786 --resume runs/city
   sne estimate cloud.ply -o cloud.ply --force      (overwrite the input in place)
   sne estimate part.ply -o part_oriented.ply --orient          (consistent, outward normals)
   sne estimate scan.las -o scan.ply --orient --viewpoint 0 0 1.8   (towards the scanner)
@@ -112,6 +115,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="estimate one x-y tile of S x S (cloud units) at a time, each with a halo "
                              "derived from the data (sne.tiles): pca/jet results are identical to the "
                              "whole-cloud run; a progress line per tile unless --quiet")
+    parser.add_argument("--memory-limit", default=None, metavar="BYTES",
+                        help="memory budget, e.g. 800M or 4G (default: half the available memory); a cloud "
+                             "whose in-memory estimate would exceed it is streamed from the file in x-y tiles "
+                             "sized to fit (sne.tiles.estimate_normals_file): same normals for pca/jet")
+    parser.add_argument("--dask", default=None, metavar="ADDRESS",
+                        help="estimate the tiles on a Dask cluster: tcp://host:8786 (a running scheduler; the "
+                             "input and output folders must be on storage every worker sees) or local:N "
+                             "(N worker processes here). Needs pip install 'sne[dask]'")
+    parser.add_argument("--resume", default=None, metavar="DIR",
+                        help="keep the bucketed input and every finished tile in DIR, so that rerunning the "
+                             "same command after an interruption does only the missing tiles (DIR is emptied "
+                             "on success)")
     parser.add_argument("--force", action="store_true",
                         help="allow OUTPUT to be the INPUT file (overwritten in place)")
     parser.add_argument("-q", "--quiet", action="store_true",
@@ -214,6 +229,18 @@ def _check_options(args: argparse.Namespace) -> None:
         raise _error(f"--viewpoint must be finite, got {args.viewpoint}")
     if args.tile_size is not None and not (np.isfinite(args.tile_size) and args.tile_size > 0):
         raise _error(f"--tile-size must be a finite number > 0 (the cloud's units), got {args.tile_size:g}")
+    if args.memory_limit is not None:
+        from ..tiles import parse_memory
+
+        try:
+            parse_memory(args.memory_limit)
+        except ValueError:
+            raise _error(f"--memory-limit: expected bytes or a size such as 800M or 4G, got {args.memory_limit!r}") \
+                from None
+    if args.dask is not None:
+        from ._common import check_package
+
+        check_package("distributed", "--dask", "'sne[dask]' (or pip install 'dask[distributed]')")
 
 
 def _viewpoint(args: argparse.Namespace, cloud):
@@ -246,6 +273,9 @@ def main(args: argparse.Namespace) -> int:
         from ..nn.checkpoint import load_model
 
         model, _ = load_model(args.weights)   # a bad weights file fails here, before the cloud is read
+
+    if _tiled_from_file(args, inp):
+        return _main_tiled(args, inp, out, threads, model)
 
     cloud = _read(inp, args.drop_invalid)
     points = np.asarray(cloud.points)
@@ -333,4 +363,96 @@ def main(args: argparse.Namespace) -> int:
             f"method {args.method}{extra}{oriented}{dropped} -> {out}",
             file=sys.stderr,
         )
+    return 0
+
+
+def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
+    """Tiles streamed from the file: asked for (--tile-size, --dask, --resume), or the
+    in-memory estimate would not fit --memory-limit (judged from the header or size)."""
+    from ..tiles import default_memory_limit, parse_memory, whole_cloud_bytes
+
+    if args.tile_size is not None or args.dask is not None or args.resume is not None:
+        return True
+    limit = parse_memory(args.memory_limit) if args.memory_limit is not None else default_memory_limit()
+    size = inp.stat().st_size
+    if whole_cloud_bytes(0, args.method, size) > limit:
+        return True
+    if inp.suffix.lower() in (".npy", ".ply", ".las", ".laz", ".xyz"):
+        from ..io import stream
+
+        try:
+            src = stream.open_source(inp)
+        except ValueError:
+            return False  # the in-memory reader says what is wrong
+        try:
+            n = src.size_hint()
+        finally:
+            src.close()
+    else:
+        n = size // 16
+    return whole_cloud_bytes(n, args.method, size) > limit
+
+
+def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) -> int:
+    """`sne estimate` through `sne.tiles.estimate_normals_file` (see --memory-limit)."""
+    from ..tiles import TileError, estimate_normals_file
+
+    if args.orient is not None:
+        raise _error("--orient needs the whole cloud in memory; it cannot be combined with tiles streamed from "
+                     "the file (--tile-size, --dask, --resume, or a cloud over --memory-limit: raise it)")
+    options: dict = {}
+    if threads is not None:
+        options["threads"] = threads
+    if args.method == "sne":
+        options.update(mode=args.mode, batch_size=args.batch_size, device=args.device)
+        if args.weights is not None:
+            options["weights"] = str(Path(args.weights).resolve()) if args.dask else args.weights
+            if not args.dask:
+                options["model"] = model
+        if args.cover_fraction is not None:
+            options["cover_fraction"] = args.cover_fraction
+    t0 = time.perf_counter()
+
+    def log(text):
+        if not args.quiet:
+            print(f"sne estimate: {text}", file=sys.stderr, flush=True)
+
+    def tile_progress(r):
+        if args.quiet:
+            return
+        elapsed = time.perf_counter() - t0
+        eta = elapsed / max(r.points_done, 1) * (r.n_points - r.points_done) if r.number < r.n_tiles else 0.0
+        print(f"sne estimate: tile {r.number}/{r.n_tiles} {r.cell}: {r.n_interior:,} points + {r.n_halo:,} halo "
+              f"({r.halo:.4g} wide), {r.seconds:.2f} s; {r.points_done:,}/{r.n_points:,} points done, "
+              f"{elapsed:.0f} s elapsed, ETA {eta:.0f} s", file=sys.stderr, flush=True)
+
+    client, close = None, None
+    if args.dask is not None:
+        from ..distributed import connect
+
+        log(f"connecting to Dask ({args.dask})")
+        client, close = connect(args.dask)
+    try:
+        info = estimate_normals_file(inp, out, args.method, args.k, tile_size=args.tile_size,
+                                     memory_limit=args.memory_limit, drop_invalid=args.drop_invalid, client=client,
+                                     resume=args.resume, progress=tile_progress, log=log, **options)
+    except TileError as exc:
+        kept = f" (finished tiles kept in {args.resume})" if args.resume else ""
+        raise _error(f"{inp}: {exc}{kept}") from None
+    except ValueError as exc:
+        if "NaN" in str(exc) and not args.drop_invalid:
+            raise _error(f"{exc} (or pass --drop-invalid)") from None
+        raise
+    finally:
+        if close is not None:
+            close()
+    if not args.quiet:
+        n, seconds = info["n_valid"], time.perf_counter() - t0
+        extra = f", {info['mode']} mode, {info['n_patches']} patches" if args.method == "sne" else ""
+        if info.get("tiled"):
+            extra += (f", {info['n_tiles']} tiles (halo up to {info['halo_max']:.4g}, tile size {info['tile_size']:.4g})"
+                      f"{' on Dask' if client is not None else ''}")
+        dropped = f", {info['n_invalid']} invalid point(s) left out (NaN normals)" if info.get("n_invalid") else ""
+        print(f"sne estimate: {n} points in {seconds:.2f} s ({n / max(seconds, 1e-9):,.0f} points/s), "
+              f"method {args.method}{extra}{dropped} -> {out}", file=sys.stderr)
     return 0

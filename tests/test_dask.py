@@ -1,0 +1,140 @@
+"""Tiles on Dask (sne.distributed; optional extra sne[dask], skipped without it): the
+result is identical to the one-process tiled run, a tile that fails stops the job naming
+the tile and leaves no output, and a worker killed mid-run has its tiles re-run with the
+output unchanged."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+from sne import tiles  # noqa: E402
+from sne.tiles import TileError, estimate_normals_file  # noqa: E402
+
+UTM = np.array([512345.0, 4512345.0, 231.0])
+
+
+@pytest.fixture(scope="module")
+def client():
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  silence_logs=50) as cluster, distributed.Client(cluster) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def src(tmp_path_factory):
+    rng = np.random.default_rng(4)
+    xy = rng.random((4000, 2)) * 8.0
+    pts = np.c_[xy, np.sin(xy[:, 0] / 1.5) + 0.5 * np.cos(xy[:, 1] / 2.0) + rng.normal(0, 0.01, 4000)] + UTM
+    path = tmp_path_factory.mktemp("dask") / "in.npy"
+    np.save(path, pts)
+    return path
+
+
+def _slow_tiles(seconds):
+    """Run on every worker: each tile takes `seconds` longer (room to kill a worker mid-run)."""
+    import time
+
+    from sne import tiles
+
+    real = getattr(tiles, "_real_estimate_tile", tiles._estimate_tile)
+    tiles._real_estimate_tile = real
+
+    def slow(*a, **kw):
+        time.sleep(seconds)
+        return real(*a, **kw)
+
+    tiles._estimate_tile = slow if seconds else real
+
+
+def _fail_tile(cell):
+    from sne import tiles
+
+    real = getattr(tiles, "_real_estimate_tile", tiles._estimate_tile)
+    tiles._real_estimate_tile = real
+
+    def fail(pts, rows, pos, frame, *a, **kw):
+        if cell is not None and len(pos) and _cell_of(pts[rows[pos[0]]], frame) == cell:
+            raise ValueError("bad data in this tile")
+        return real(pts, rows, pos, frame, *a, **kw)
+
+    tiles._estimate_tile = fail if cell is not None else real
+
+
+def _cell_of(p, frame):
+    return tuple(np.floor((p[:2].astype(np.float64) * frame.scale + frame.center[:2] - UTM[:2]) / 2.0).astype(int))
+
+
+@pytest.mark.parametrize("method", ["pca", "sne"])
+def test_dask_equals_one_process(tmp_path, src, client, method):
+    opts = {"threads": 1} if method == "sne" else {"k": 20}
+    size = 4.0 if method == "sne" else 2.0
+    one = estimate_normals_file(src, tmp_path / "one.npy", method, tile_size=size, **opts)
+    on_dask = estimate_normals_file(src, tmp_path / "dask.npy", method, tile_size=size, client=client, **opts)
+    assert one["n_tiles"] == on_dask["n_tiles"] == (4 if method == "sne" else 16)
+    assert (tmp_path / "one.npy").read_bytes() == (tmp_path / "dask.npy").read_bytes()
+
+
+def test_failing_tile_stops_the_job_naming_it(tmp_path, src, client):
+    client.run(_fail_tile, (1, 2))
+    try:
+        with pytest.raises(TileError, match=r"\(column 1, row 2\): bad data in this tile"):
+            estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=2.0, client=client)
+    finally:
+        client.run(_fail_tile, None)
+    assert os.listdir(tmp_path) == []  # no output, no work folder
+
+
+def test_killed_worker_tiles_are_rerun(tmp_path, src, client):
+    ref = tmp_path / "ref.ply"
+    estimate_normals_file(src, ref, "pca", tile_size=2.0)
+    pids = client.run(os.getpid)
+    client.run(_slow_tiles, 0.3)
+    killed = []
+
+    def kill_one(report):
+        if not killed:  # a tile is done: the other worker is busy with one, kill both's chance
+            victim = list(pids.values())[0]
+            killed.append(victim)
+            threading.Thread(target=os.kill, args=(victim, signal.SIGKILL)).start()
+
+    try:
+        info = estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=2.0, client=client,
+                                     progress=kill_one)
+    finally:
+        client.wait_for_workers(2, timeout=60)
+        client.run(_slow_tiles, 0)
+    assert killed and info["n_tiles"] == 16
+    assert killed[0] not in client.run(os.getpid).values()  # the nanny started a new worker
+    assert (tmp_path / "out.ply").read_bytes() == ref.read_bytes()
+
+
+def test_connect_local_and_bad_specs():
+    from sne.distributed import connect
+
+    with pytest.raises(ValueError, match="positive number of workers"):
+        connect("local:zero")
+    with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
+        connect("tcp://127.0.0.1:1", timeout="2s")
+
+
+def test_cli_dask_local(tmp_path, src, capsys):
+    from sne.cli import main
+
+    out = tmp_path / "o.npy"
+    assert main(["estimate", str(src), "-o", str(out), "--method", "pca", "--tile-size", "4", "--dask", "local:2"]) == 0
+    assert "on Dask" in capsys.readouterr().err
+    one = tmp_path / "one.npy"
+    estimate_normals_file(src, one, "pca", tile_size=4.0)
+    assert out.read_bytes() == one.read_bytes()
+
+
+def test_model_object_refused_with_client(tmp_path, src, client):
+    with pytest.raises(ValueError, match="pass weights="):
+        estimate_normals_file(src, tmp_path / "o.npy", "sne", tile_size=2.0, client=client, model=object())
+    assert tiles.TilePlan._fields[0] == "work"

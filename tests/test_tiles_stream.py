@@ -1,0 +1,232 @@
+"""Tiles streamed from a file (sne.tiles.estimate_normals_file, sne.io.stream): PCA
+identical to the in-memory run for every streamed input format, input order and every
+property kept, the same bytes as the in-memory writers, the memory budget choosing the
+tiling, temporary files gone after a failure or Ctrl-C, --resume doing only missing
+tiles, and the model close to its in-memory result."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+import sne
+from sne import io as sio
+from sne import tiles
+from sne.cli import main
+from sne.io import stream
+from sne.tiles import TileError, estimate_normals_file
+
+UTM = np.array([512345.0, 4512345.0, 231.0])
+
+
+def terrain(n=6000, seed=0):
+    """A wavy terrain 60 x 40 of uneven density, in an order unrelated to space."""
+    rng = np.random.default_rng(seed)
+    xy = np.c_[60.0 * rng.random(n) ** 2, 40.0 * rng.random(n)]
+    z = np.sin(xy[:, 0] / 5.0) * 2.0 + np.cos(xy[:, 1] / 4.0) + rng.normal(0.0, 0.02, n)
+    return np.c_[xy, z] + UTM
+
+
+def write_input(path, pts):
+    """`pts` in `path`'s format with an integer and a float property (.xyz: one column)."""
+    n = len(pts)
+    ext = path.suffix
+    if ext == ".xyz":
+        np.savetxt(path, np.c_[pts, np.arange(n) % 7], fmt="%.4f")
+    elif ext == ".npy":
+        arr = np.empty(n, dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("label", "i4"), ("w", "f4")])
+        arr["x"], arr["y"], arr["z"] = pts.T
+        arr["label"], arr["w"] = np.arange(n) % 7, np.linspace(0, 1, n)
+        np.save(path, arr)
+    else:
+        props = {"label": (np.arange(n) % 7).astype(np.uint8), "w": np.linspace(0, 1, n).astype(np.float32)}
+        sio.write_cloud(path, pts, properties=props)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pts():
+    return terrain()
+
+
+@pytest.mark.parametrize("ext", [".npy", ".ply", ".las", ".xyz", ".pcd"])
+def test_file_tiles_pca_identical_order_and_properties_kept(tmp_path, pts, ext):
+    src = write_input(tmp_path / f"in{ext}", pts)
+    cloud = sio.read_cloud(src)
+    ref = sne.estimate_normals(cloud.points, method="pca", k=20)
+    out = tmp_path / "out.ply"
+    info = estimate_normals_file(src, out, "pca", 20, tile_size=12.0)
+    assert info["tiled"] and info["n_tiles"] >= 8 and info["halo_points"] > 0
+    assert info["streamed"] == (ext != ".pcd")  # PCD has no chunked reader: read whole, still tiled
+    got = sio.read_cloud(out)
+    assert np.array_equal(got.normals, ref)
+    assert np.array_equal(got.points, cloud.points)  # input order
+    assert list(got.properties) == list(cloud.properties)
+    for name, v in cloud.properties.items():
+        assert np.array_equal(got.properties[name], v), name
+    assert sorted(os.listdir(tmp_path)) == sorted([src.name, "out.ply"])  # no temporary files left
+
+
+@pytest.mark.parametrize("ext", [".ply", ".npy", ".pcd", ".xyz", ".normals"])
+def test_streamed_output_is_the_in_memory_writers_bytes(tmp_path, pts, ext, monkeypatch):
+    """Written in chunks of 1000 rows: byte for byte what write_cloud writes in one go."""
+    monkeypatch.setattr(tiles, "_FILE_CHUNK", 1000)
+    src = write_input(tmp_path / "in.ply", pts)
+    cloud = sio.read_cloud(src)
+    ref = sne.estimate_normals(cloud.points, method="pca", k=16)
+    sio.write_cloud(tmp_path / f"whole{ext}", cloud.points, ref, like=cloud)
+    estimate_normals_file(src, tmp_path / f"tiled{ext}", "pca", 16, tile_size=15.0)
+    assert (tmp_path / f"tiled{ext}").read_bytes() == (tmp_path / f"whole{ext}").read_bytes()
+
+
+def test_las_to_las_keeps_records_and_header(tmp_path, pts, monkeypatch):
+    monkeypatch.setattr(tiles, "_FILE_CHUNK", 1000)
+    src = write_input(tmp_path / "in.las", pts)
+    cloud = sio.read_cloud(src)
+    ref = sne.estimate_normals(cloud.points, method="pca", k=16)
+    estimate_normals_file(src, tmp_path / "out.las", "pca", 16, tile_size=15.0)
+    got = sio.read_cloud(tmp_path / "out.las")
+    assert np.array_equal(got.normals, ref) and np.array_equal(got.points, cloud.points)
+    assert np.array_equal(got.meta["las_record"][["X", "Y", "Z", "intensity"]],
+                          cloud.meta["las_record"][["X", "Y", "Z", "intensity"]])
+    assert np.array_equal(got.meta["las_header"].scales, cloud.meta["las_header"].scales)
+    for name in ("label", "w"):
+        assert np.array_equal(got.properties[name], cloud.properties[name])
+
+
+def test_stream_reader_chunks_equal_the_in_memory_reader(tmp_path, pts):
+    for ext in (".npy", ".ply", ".las", ".xyz"):
+        src = write_input(tmp_path / f"c{ext}", pts)
+        cloud = sio.read_cloud(src)
+        s = stream.open_source(src)
+        parts = list(s.chunks(777))
+        s.close()
+        assert [c.start for c in parts] == list(range(0, len(pts), 777))
+        assert np.array_equal(np.concatenate([c.xyz for c in parts]), cloud.points)
+        for name, v in cloud.properties.items():
+            assert np.array_equal(np.concatenate([c.props[name] for c in parts]), v), (ext, name)
+    text = tmp_path / "ascii.ply"
+    sio.write_cloud(text, pts, properties={"label": np.arange(len(pts), dtype=np.int32)},
+                    like=sio.Cloud(pts, meta={"format": ".ply", "text": True}))
+    s = stream.open_source(text)
+    assert np.array_equal(np.concatenate([c.xyz for c in s.chunks(500)]), sio.read_cloud(text).points)
+
+
+def test_memory_limit_chooses_the_tiling(tmp_path, pts, monkeypatch):
+    src = write_input(tmp_path / "in.npy", pts)
+    ref = sne.estimate_normals(sio.read_cloud(src).points, method="pca", k=20)
+    info = estimate_normals_file(src, tmp_path / "a.npy", "pca", 20, memory_limit="4G")
+    assert not info["tiled"]
+    monkeypatch.setattr(tiles, "_MIN_TILE_POINTS", 500)
+    info = estimate_normals_file(src, tmp_path / "b.npy", "pca", 20, memory_limit="1M")
+    assert info["tiled"] and info["n_tiles"] >= 4
+    for name in ("a.npy", "b.npy"):
+        assert np.array_equal(np.load(tmp_path / name)[["nx", "ny", "nz"]].tolist(), ref.tolist())
+    with pytest.raises(ValueError, match="memory_limit"):
+        estimate_normals_file(src, tmp_path / "c.npy", "pca", memory_limit="lots")
+
+
+def test_invalid_rows_keep_their_place(tmp_path, pts):
+    bad = pts.copy()
+    bad[[5, 100]] = np.nan
+    np.save(tmp_path / "in.npy", bad)
+    with pytest.raises(ValueError, match="point 5 has NaN or inf coordinates"):
+        estimate_normals_file(tmp_path / "in.npy", tmp_path / "out.npy", "pca", tile_size=12.0)
+    assert not (tmp_path / "out.npy").exists()
+    info = estimate_normals_file(tmp_path / "in.npy", tmp_path / "out.npy", "pca", tile_size=12.0, drop_invalid=True)
+    ref = sne.estimate_normals(bad, method="pca", drop_invalid=True)
+    got = np.load(tmp_path / "out.npy")
+    assert info["n_invalid"] == 2 and np.array_equal(got[:, 3:], ref, equal_nan=True)
+    assert np.array_equal(got[:, :3], bad, equal_nan=True)
+
+
+@pytest.mark.parametrize("error", [RuntimeError, KeyboardInterrupt])
+def test_temporary_files_removed_on_failure_and_ctrl_c(tmp_path, pts, monkeypatch, error):
+    src = write_input(tmp_path / "in.npy", pts)
+    calls = []
+    real = tiles._estimate_tile
+
+    def fail_third(*a, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise error("bad tile")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(tiles, "_estimate_tile", fail_third)
+    with pytest.raises(TileError if error is RuntimeError else KeyboardInterrupt) as exc:
+        estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=12.0)
+    if error is RuntimeError:
+        assert "tile 3/" in str(exc.value) and "bad tile" in str(exc.value)
+    assert os.listdir(tmp_path) == ["in.npy"]
+
+
+def test_resume_does_only_the_missing_tiles(tmp_path, pts, monkeypatch):
+    src = write_input(tmp_path / "in.las", pts)
+    ref_out = tmp_path / "ref.ply"
+    estimate_normals_file(src, ref_out, "pca", tile_size=12.0)
+    resume = tmp_path / "resume"
+    calls = []
+    real = tiles._estimate_tile
+
+    def counting(*a, **kw):
+        calls.append(1)
+        if fail and len(calls) == 4:
+            raise RuntimeError("interrupted")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(tiles, "_estimate_tile", counting)
+    fail = True
+    with pytest.raises(TileError):
+        estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=12.0, resume=resume)
+    assert len(os.listdir(resume / "parts")) == 3 and not (tmp_path / "out.ply").exists()
+    fail, calls[:] = False, []
+    info = estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=12.0, resume=resume)
+    assert info["tiles_resumed"] == 3 and len(calls) == info["n_tiles"] - 3
+    assert (tmp_path / "out.ply").read_bytes() == ref_out.read_bytes()
+    assert not resume.exists()  # emptied (and removed) on success
+    fail, calls[:] = True, []
+    with pytest.raises(TileError):
+        estimate_normals_file(src, tmp_path / "o2.ply", "pca", tile_size=12.0, resume=resume)
+    with pytest.raises(ValueError, match="another input or other options"):
+        estimate_normals_file(src, tmp_path / "o2.ply", "pca", tile_size=10.0, resume=resume)
+
+
+def test_model_file_tiles_close_to_in_memory(tmp_path):
+    rng = np.random.default_rng(2)
+    xy = rng.random((4000, 2)) * 8.0
+    pts = np.c_[xy, np.sin(xy[:, 0] / 1.5) + 0.5 * np.cos(xy[:, 1] / 2.0)] + UTM
+    np.save(tmp_path / "in.npy", pts)
+    ref = sne.estimate_normals(pts, threads=2)
+    info = estimate_normals_file(tmp_path / "in.npy", tmp_path / "out.npy", tile_size=4.0, threads=2)
+    got = np.load(tmp_path / "out.npy")[:, 3:]
+    assert info["n_tiles"] == 4 and info["n_patches"] > 0
+    ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(ref.astype(np.float64) * got, axis=1)), 0.0, 1.0)))
+    assert np.sqrt(np.mean(ang**2)) < 2.0 and np.mean(ang < 3.0) > 0.97
+
+
+def test_cli_memory_limit_and_errors(tmp_path, pts, capsys, monkeypatch):
+    src = write_input(tmp_path / "in.las", pts)
+    monkeypatch.setattr(tiles, "_MIN_TILE_POINTS", 1000)
+    assert main(["estimate", str(src), "-o", str(tmp_path / "a.las"), "--method", "pca", "--memory-limit", "1M"]) == 0
+    err = capsys.readouterr().err
+    assert "sne estimate: tile 1/" in err and "ETA" in err and "tiles (halo up to" in err
+    assert main(["estimate", str(src), "-o", str(tmp_path / "b.las"), "--method", "pca", "-q"]) == 0
+    assert capsys.readouterr().err == ""
+    a, b = sio.read_cloud(tmp_path / "a.las"), sio.read_cloud(tmp_path / "b.las")
+    assert np.array_equal(a.normals, b.normals) and np.array_equal(a.points, b.points)
+    assert main(["estimate", str(src), "-o", str(tmp_path / "c.las"), "--memory-limit", "much"]) == 2
+    assert "--memory-limit: expected bytes" in capsys.readouterr().err
+    assert main(["estimate", str(src), "-o", str(tmp_path / "c.las"), "--tile-size", "10", "--orient"]) == 2
+    assert "--orient needs the whole cloud" in capsys.readouterr().err
+    assert not (tmp_path / "c.las").exists()
+
+
+def test_cli_dask_without_distributed_says_what_to_install(tmp_path, pts, capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "distributed" else real(name, *a))
+    src = write_input(tmp_path / "in.npy", pts)
+    assert main(["estimate", str(src), "-o", str(tmp_path / "o.ply"), "--dask", "local:2"]) == 2
+    assert "pip install 'sne[dask]'" in capsys.readouterr().err
