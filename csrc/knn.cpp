@@ -9,6 +9,7 @@
 
 #include "common.h"
 #include "kdtree.h"
+#include "leaftree.h"
 #include "morton.h"
 #include "parallel.h"
 
@@ -90,9 +91,49 @@ py::tuple hybrid_query(const KDTree& tree, const farray& q, float r, size_t max_
   return py::make_tuple(dist, idx, cnt);
 }
 
+// Every point's k nearest points of the same cloud (LeafTree: parallel build,
+// leaf-batched search); rows in input order, ties by input row.
+py::tuple knn_self(const farray& pts, size_t k, int workers) {
+  require_shape(pts, "points", {-1, 3});
+  const size_t n = static_cast<size_t>(pts.shape(0));
+  require_coordinates(pts.data(), n, "points");
+  if (k < 1 || k > n) throw std::invalid_argument("k must be in [1, n_points], got " + std::to_string(k));
+  const int nw = resolve_workers(workers);
+  py::array_t<float> dist({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k)});
+  py::array_t<int64_t> idx({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k)});
+  float* dp = dist.mutable_data();
+  int64_t* ip = idx.mutable_data();
+  const float* p = pts.data();
+  {
+    py::gil_scoped_release release;
+    LeafTree tree(p, n, nw);
+    const uint32_t* id = tree.ids();
+    parallel_for(tree.leaves(), nw, 16, [&](size_t lb, size_t le) {
+      LeafTree::Batch b;
+      for (size_t j = lb; j < le; ++j) {
+        tree.search_leaf(j, k, b);
+        const uint32_t q0 = tree.leaf_begin(j);
+        for (size_t l = 0; l < b.m; ++l) {
+          const size_t row = id[q0 + l];
+          const float* d = b.dist(l);
+          const uint32_t* ps = b.pos(l);
+          for (size_t t = 0; t < k; ++t) {
+            dp[row * k + t] = d[t];
+            ip[row * k + t] = static_cast<int64_t>(id[ps[t]]);
+          }
+        }
+      }
+    });
+  }
+  return py::make_tuple(dist, idx);
+}
+
 }  // namespace
 
 void register_knn(py::module_& m) {
+  m.def("knn_self", &knn_self, py::arg("points"), py::arg("k"), py::arg("workers"),
+        "(N,3) f32 -> (sqdist (N,k) f32, idx (N,k) int64): each point's k nearest points of the same "
+        "cloud (itself included), ascending by (squared distance, row); exact, independent of workers");
   m.def(
       "morton_order",
       [](const farray& pts) {

@@ -15,6 +15,7 @@
 #include "common.h"
 #include "eigen3.h"
 #include "kdtree.h"
+#include "leaftree.h"
 #include "morton.h"
 #include "parallel.h"
 
@@ -55,8 +56,6 @@ inline bool normalize(double n[3]) {
 struct Scratch {
   std::vector<HeapKNNResult::Entry> heap;
   std::vector<std::pair<uint32_t, float>> rad;
-  std::vector<int64_t> idx;
-  std::vector<float> d2;
   std::vector<double> local;  // (cnt, 3) neighbour offsets from the query point
   std::vector<double> frame;  // (cnt, 3) scaled coordinates in the local PCA frame
   std::vector<double> A, b;   // jet design matrix (column-major) and heights
@@ -246,6 +245,7 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
   if (k < 0 || static_cast<size_t>(k) > n) throw std::invalid_argument("k must be in 0..N");
   if (k == 0 && !(radius > 0)) throw std::invalid_argument("need k >= 1 or radius > 0");
   const int nthreads = resolve_workers(workers);
+  require_coordinates(points.data(), n, "points");
 
   py::array_t<float> normals({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(3)});
   py::array_t<uint8_t> status(static_cast<py::ssize_t>(n));
@@ -259,63 +259,81 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
     // No re-centring: sne._validate already puts the cloud in a centred frame with
     // coordinates in [-1, 1], and keeping those exact float32 values is what makes a
     // tile (sne.tiles) see bit for bit the coordinates of the whole-cloud run.
-    // Spatially coherent order (Morton code of a 2^21 grid): the tree's points
-    // and the query sequence then share cache lines, which matters for large
-    // clouds stored in scan or random order. Results go back to input order.
-    std::vector<uint32_t> order_idx = morton_order(src, n);
-    std::vector<float> pts(3 * n);
     double mag = 1.0;  // the internal frame's bound; larger raw coordinates raise it
-    for (size_t i = 0; i < n; ++i) {
-      const size_t j = order_idx[i];
-      for (int d = 0; d < 3; ++d) {
-        pts[3 * i + d] = src[3 * j + d];
-        mag = std::max(mag, std::fabs(static_cast<double>(src[3 * j + d])));
-      }
-    }
+    for (size_t i = 0; i < 3 * n; ++i) mag = std::max(mag, std::fabs(static_cast<double>(src[i])));
     // Float32 resolution of the coordinates: the same for a tile and its whole cloud.
     const double res = 4.0 * 1.1920929e-7 * mag;
     const double scale2 = res * res;
-
-    KDTree tree(std::move(pts), 10);
-    const float* P = tree.data();
     const float r2 = radius > 0 ? static_cast<float>(radius * radius) : 0.0f;
-    parallel_for(n, nthreads, 512, [&](size_t b, size_t e) {
-      Scratch s;
-      if (k > 0) {
-        s.idx.resize(static_cast<size_t>(k));
-        s.d2.resize(static_cast<size_t>(k));
-      }
-      for (size_t i = b; i < e; ++i) {
-        const float* q = P + 3 * i;
-        size_t cnt = 0;
-        if (k > 0) {
-          tree.knn(q, static_cast<size_t>(k), s.idx.data(), s.d2.data(), s.heap);
-          cnt = static_cast<size_t>(k);
-          if (radius > 0)
-            while (cnt > 0 && s.d2[cnt - 1] > r2) --cnt;
-          s.local.resize(3 * cnt);
-          for (size_t j = 0; j < cnt; ++j) {
-            const float* p = P + 3 * s.idx[j];
-            for (int d = 0; d < 3; ++d)
-              s.local[3 * j + d] = static_cast<double>(p[d]) - static_cast<double>(q[d]);
+    if (k > 0) {
+      // kNN (and hybrid): the fused path. LeafTree builds in parallel and
+      // searches one leaf's points at a time (its leaf order is spatially
+      // coherent, so no Morton sort); each neighbourhood is fitted as soon as
+      // it is found, so no (N, k) index array exists. Neighbours come sorted by
+      // (squared distance, input row), ties for the k-th place included.
+      LeafTree tree(src, n, nthreads);
+      const float *X = tree.xs(), *Y = tree.ys(), *Z = tree.zs();
+      const uint32_t* id = tree.ids();
+      const size_t kk = static_cast<size_t>(k);
+      parallel_for(tree.leaves(), nthreads, 16, [&](size_t lb, size_t le) {
+        Scratch s;
+        LeafTree::Batch batch;
+        for (size_t j = lb; j < le; ++j) {
+          tree.search_leaf(j, kk, batch);
+          const uint32_t q0 = tree.leaf_begin(j);
+          for (size_t l = 0; l < batch.m; ++l) {
+            const uint32_t qi = q0 + static_cast<uint32_t>(l);
+            const float* d2 = batch.dist(l);
+            const uint32_t* nb = batch.pos(l);
+            size_t cnt = kk;
+            if (radius > 0)
+              while (cnt > 0 && d2[cnt - 1] > r2) --cnt;
+            s.local.resize(3 * cnt);
+            const double qx = X[qi], qy = Y[qi], qz = Z[qi];
+            for (size_t t = 0; t < cnt; ++t) {
+              s.local[3 * t] = static_cast<double>(X[nb[t]]) - qx;
+              s.local[3 * t + 1] = static_cast<double>(Y[nb[t]]) - qy;
+              s.local[3 * t + 2] = static_cast<double>(Z[nb[t]]) - qz;
+            }
+            double nrm[3];
+            const size_t o = id[qi];
+            st[o] = estimate_one(cnt, method, order, scale2, nrm, s);
+            cn[o] = static_cast<int32_t>(cnt);
+            for (int d = 0; d < 3; ++d) out[3 * o + d] = static_cast<float>(nrm[d]);
           }
-        } else {
+        }
+      });
+    } else {
+      // Radius only: the nanoflann tree over the points in Morton order (a
+      // spatially coherent query sequence); results go back to input order.
+      std::vector<uint32_t> order_idx = morton_order(src, n);
+      std::vector<float> pts(3 * n);
+      for (size_t i = 0; i < n; ++i) {
+        const size_t j = order_idx[i];
+        for (int d = 0; d < 3; ++d) pts[3 * i + d] = src[3 * j + d];
+      }
+      KDTree tree(std::move(pts), 10);
+      const float* P = tree.data();
+      parallel_for(n, nthreads, 512, [&](size_t b, size_t e) {
+        Scratch s;
+        for (size_t i = b; i < e; ++i) {
+          const float* q = P + 3 * i;
           tree.radius(q, r2, s.rad);
-          cnt = s.rad.size();
+          const size_t cnt = s.rad.size();
           s.local.resize(3 * cnt);
           for (size_t j = 0; j < cnt; ++j) {
             const float* p = P + 3 * static_cast<size_t>(s.rad[j].first);
             for (int d = 0; d < 3; ++d)
               s.local[3 * j + d] = static_cast<double>(p[d]) - static_cast<double>(q[d]);
           }
+          double nrm[3];
+          const size_t o = order_idx[i];
+          st[o] = estimate_one(cnt, method, order, scale2, nrm, s);
+          cn[o] = static_cast<int32_t>(cnt);
+          for (int d = 0; d < 3; ++d) out[3 * o + d] = static_cast<float>(nrm[d]);
         }
-        double nrm[3];
-        const size_t o = order_idx[i];
-        st[o] = estimate_one(cnt, method, order, scale2, nrm, s);
-        cn[o] = static_cast<int32_t>(cnt);
-        for (int d = 0; d < 3; ++d) out[3 * o + d] = static_cast<float>(nrm[d]);
-      }
-    });
+      });
+    }
   }
   return py::make_tuple(normals, status, counts);
 }

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy
 import numpy.typing
 import typing
-__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'patch_graph']
+__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'patch_graph']
 class KDTree:
     """
     kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
@@ -114,6 +114,10 @@ def merge_add(acc: numpy.typing.NDArray[numpy.float64], best_w: numpy.typing.NDA
 def merge_finish(acc: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], best_w: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], best_n: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float32]:
     """
     (N,3) f32: principal eigenvector of acc per point, signed like best_n; NaN where best_w <= 0
+    """
+def knn_self(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+    """
+    (N,3) f32 -> (sqdist (N,k) f32, idx (N,k) int64): each point's k nearest points of the same cloud (itself included), ascending by (squared distance, row); exact, independent of workers
     """
 def morton_order(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]) -> numpy.typing.NDArray[numpy.int64]:
     """
