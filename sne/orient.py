@@ -34,6 +34,16 @@ Methods
         keep the mst seed's sign. Nested shells (a cavity inside a solid)
         are each made to point away from their own enclosed space.
 
+Guide (mst and auto, `guide=`)
+    A sharp estimate (the learned model's, which keeps creases crisp) is a poor field to
+    propagate signs over: across a crease ``|n_i . n_j|`` is ~0 and the tree edge's sign
+    is a coin toss, and thin noisy parts give a patchier field than a wide PCA fit. With
+    `guide` (unoriented normals of the same points, e.g. PCA k=30, which turns gradually
+    across creases) the tree and the outward check run on the guide; each normal then takes
+    the sign that agrees with its oriented guide normal, and where the two differ by more
+    than ~37 deg (``|n . g| < 0.8``, the transfer is unsure) a vote of its graph neighbours'
+    oriented normals decides (three passes). Measured in bench/RESULTS.md (Orientation).
+
 The C++ work (`sne._core.orient_mst`, `orient_outward_votes`) runs threaded, with the
 GIL released. Points cross the boundary once (`sne._validate.as_cloud`).
 """
@@ -43,10 +53,12 @@ import numpy as np
 
 from ._validate import _real_array, as_cloud, check_int, resolve_workers
 
-__all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "METHODS", "orient_normals"]
+__all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
 METHODS = ("auto", "mst", "viewpoint")
 DEFAULT_K = 10
+#: Neighbours of the PCA normals of guide="pca".
+GUIDE_K = 30
 #: Weight of the edge length (over the mean edge length) added to 1 - |n_i . n_j|.
 DEFAULT_DISTANCE_WEIGHT = 0.0
 # Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
@@ -62,6 +74,9 @@ _MIN_VOTE_FRACTION = 0.3
 _MIN_MAJORITY = 2.0
 _DILATE = 1
 _MAX_MARCH_CELLS = 8
+# Guide transfer: below this |n . g| the guide's sign is not trusted and neighbours vote.
+_GUIDE_SURE = 0.8
+_GUIDE_VOTE_PASSES = 3
 
 
 def _is_open3d(obj) -> bool:
@@ -134,6 +149,31 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     return flip, final
 
 
+def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
+                    k: int, workers: int):
+    """Signs `(M,)` for `unit` from the oriented guide, confidence `(M,)`, and the count of
+    unsure points (``|n . g| < _GUIDE_SURE``), whose signs come from a neighbour vote."""
+    dot = np.einsum("ij,ij->i", unit, guide_oriented)
+    sign = np.where(dot < 0, -1.0, 1.0)
+    conf = np.minimum(guide_conf, np.abs(dot))
+    unsure = np.abs(dot) < _GUIDE_SURE
+    n_unsure = int(np.count_nonzero(unsure))
+    if n_unsure and len(pts) > 1:
+        edges, _ = core.orient_graph(np.ascontiguousarray(pts), np.ascontiguousarray(unit, dtype=np.float32),
+                                     k, 0.0, workers)
+        a, b = edges[:, 0], edges[:, 1]
+        cross = np.einsum("ij,ij->i", unit[a], unit[b])  # > 0: same side when the signs agree
+        for _ in range(_GUIDE_VOTE_PASSES):
+            rel = cross * sign[a] * sign[b]  # agreement of each edge under the current signs
+            vote = np.bincount(a, weights=rel, minlength=len(pts)) + np.bincount(b, weights=rel, minlength=len(pts))
+            flip = unsure & (vote < 0)
+            if not flip.any():
+                break
+            sign[flip] = -sign[flip]
+        conf = np.where(unsure, np.abs(dot), conf)
+    return sign, conf, n_unsure
+
+
 def orient_normals(
     points,
     normals=None,
@@ -142,6 +182,7 @@ def orient_normals(
     viewpoint=None,
     *,
     distance_weight: float = DEFAULT_DISTANCE_WEIGHT,
+    guide=None,
     return_confidence: bool = False,
     return_info: bool = False,
     drop_invalid: bool = False,
@@ -158,6 +199,9 @@ def orient_normals(
     viewpoint: sensor position `(3,)`, or `(N, 3)` one per point, in the points'
         coordinates. Required by "viewpoint", used by "auto", refused by "mst".
     distance_weight: mst edge cost ``1 - |n_i . n_j| + distance_weight * d_ij / mean(d)``.
+    guide: `(N, 3)` unoriented normals to propagate over instead (mst/auto; see the module
+        doc), or "pca" for PCA normals (k=30) of the points, computed here: meant for the
+        model's and jet's sharp normals. Not used with a viewpoint.
     return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
     return_info: also return a dict (method used, components, graph size, votes, ...).
     drop_invalid: rows with NaN/inf coordinates or NaN/inf/zero normals raise
@@ -191,6 +235,9 @@ def orient_normals(
     n_input = cloud.n_input
     given = _check_normals(normals, n_input)
     vp = _check_viewpoint(viewpoint, n_input) if viewpoint is not None else None
+    if isinstance(guide, str) and guide != "pca":
+        raise ValueError(f"guide: expected (N, 3) normals or 'pca', got {guide!r}")
+    guide_arr = _check_normals(guide, n_input, "guide") if guide is not None and not isinstance(guide, str) else None
 
     length = np.linalg.norm(given, axis=1)
     finite_n = np.isfinite(given).all(axis=1)
@@ -200,6 +247,12 @@ def orient_normals(
         _bad_rows(~(length > 0), "of zero length", "normals", "every point needs a direction to orient")
     point_ok = cloud.valid if cloud.valid is not None else np.ones(n_input, dtype=bool)
     keep = point_ok & finite_n & (length > 0) & np.isfinite(length)
+    if guide_arr is not None:
+        g_length = np.linalg.norm(guide_arr, axis=1)
+        g_ok = np.isfinite(guide_arr).all(axis=1) & (g_length > 0) & np.isfinite(g_length)
+        if not drop_invalid:
+            _bad_rows(~g_ok & keep, "with NaN, inf or zero length", "guide", hint)
+        keep &= g_ok
     if not keep.any():
         raise ValueError("no point has both finite coordinates and a finite non-zero normal")
     # Rows kept among the cloud's valid points (as_cloud already dropped invalid points).
@@ -218,11 +271,19 @@ def orient_normals(
         from . import _core
 
         kk = min(k, m - 1) if m > 1 else 1
+        field = unit if guide_arr is None else guide_arr[keep] / g_length[keep, None]
+        if isinstance(guide, str) and m > 3:
+            from .classical import classical_normals
+
+            pca, pinfo = classical_normals(pts, "pca", k=min(GUIDE_K, m), workers=nthreads, return_info=True)
+            # a degenerate neighbourhood (duplicates, a line) has no plane: keep the normal there
+            field = np.where((pinfo["status"] == 0)[:, None], pca.astype(np.float64), unit)
+            guide_arr = field
         # Graph, tree and propagation run over the points renumbered along a Morton curve:
         # neighbours then sit near each other in memory (input order made the passes over
         # 1M points and ~6M edges cache-bound), and the results are mapped back.
         order = _core.morton_order(pts)
-        unit32 = np.ascontiguousarray(unit[order], dtype=np.float32)
+        unit32 = np.ascontiguousarray(field[order], dtype=np.float32)
         oriented_m, conf_m, labels_m, _parent, mst_info = _core.orient_mst(
             np.ascontiguousarray(pts[order]), unit32, kk, float(distance_weight), nthreads)
         oriented = np.empty_like(oriented_m)
@@ -231,13 +292,16 @@ def orient_normals(
         conf[order] = conf_m
         labels = np.empty_like(labels_m)
         labels[order] = labels_m
-        sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), unit) < 0, -1.0, 1.0)
+        sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), field) < 0, -1.0, 1.0)
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
             flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
                                          float(mst_info["median_knn_radius"]), nthreads)
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
+        if guide_arr is not None:  # signs found on the guide: transfer them to the normals
+            sign, conf, n_unsure = _transfer_signs(_core, pts, unit, field * sign[:, None], conf, kk, nthreads)
+            info.update(guided=True, n_guide_unsure=n_unsure)
         info["n_flipped"] = int(np.count_nonzero(sign < 0))
 
     out = np.full((n_input, 3), np.nan, dtype=np.float32)

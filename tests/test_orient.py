@@ -89,6 +89,30 @@ def test_estimated_normals_on_creased_shapes_are_outward(shape):
     assert _outward_fraction(out, truth) >= 0.99
 
 
+@pytest.mark.parametrize("shape", ["box", "l_block", "octahedron"])
+def test_sharp_normals_orient_over_a_pca_guide(shape):
+    # Exact face normals turn by 60-90 deg at every crease, where 1 - |n_i . n_j| ~ 1 and the
+    # tree edge's sign is a coin toss: plain mst leaves whole faces flipped (0.40-0.87 outward
+    # on these shapes, seeds 0-2). PCA normals turn gradually across a crease; propagating over
+    # them and transferring the signs orients the sharp normals.
+    p, truth = sample_analytic(shape, 4000, rng=0)
+    n = _random_signs(truth, seed=1)
+    pca = classical_normals(p, "pca", k=30)
+    for guide in ("pca", pca):
+        out, info = sne.orient_normals(p, n, guide=guide, return_info=True)
+        assert info["guided"] and info["n_guide_unsure"] > 0  # the crease points are voted on
+        assert _outward_fraction(out, truth) >= 0.995
+        np.testing.assert_array_equal(np.abs(out), np.abs(n))  # only signs change
+
+
+def test_guide_is_not_used_with_a_viewpoint():
+    p, truth = sample_analytic("sphere", 2000, rng=2)
+    n = _random_signs(truth, seed=3)
+    a = sne.orient_normals(p, n, viewpoint=[0.0, 0.0, 5.0])
+    b = sne.orient_normals(p, n, viewpoint=[0.0, 0.0, 5.0], guide="pca")
+    np.testing.assert_array_equal(a, b)
+
+
 def test_two_separate_components_each_oriented():
     ps, ns = sample_analytic("sphere", 4000, rng=4)
     pt, nt = sample_analytic("torus", 4000, rng=5)
@@ -322,6 +346,9 @@ def test_tiny_clouds():
         (np.ones((10, 3)), {"k": 2.5}, TypeError, "k: expected an int"),
         (np.ones((10, 3)), {"distance_weight": -1}, ValueError, "distance_weight"),
         (np.ones((10, 3)), {"workers": 0}, ValueError, "workers"),
+        (np.ones((10, 3)), {"guide": "jet"}, ValueError, "guide: expected"),
+        (np.ones((10, 3)), {"guide": np.ones((9, 3))}, ValueError, r"guide: expected shape \(10, 3\)"),
+        (np.ones((10, 3)), {"guide": np.zeros((10, 3))}, ValueError, "guide has 10 row"),
     ],
 )
 def test_bad_input_errors(normals, kwargs, error, match):
