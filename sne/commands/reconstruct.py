@@ -1,9 +1,11 @@
 """`sne reconstruct INPUT -o MESH`: normals, orientation and a screened Poisson mesh.
 
 Estimates normals (`sne.estimate_normals`), orients them (`sne.orient_normals`, auto:
-towards `--viewpoint` when given, else a spanning tree with an outward check) and
-meshes the cloud (`sne.reconstruct.poisson_mesh`, Open3D). The mesh is written
-atomically (a temporary file renamed into place) as .ply, .obj, .off or .stl.
+towards `--viewpoint` when given, else a spanning tree with an outward check; for
+--method sne/jet the tree runs over PCA normals as the guide, see sne/orient.py) and
+meshes the cloud (`sne.reconstruct.poisson_mesh`, Open3D, density and distance trims).
+The mesh is written atomically (a temporary file renamed into place) as .ply, .obj,
+.off or .stl.
 """
 from __future__ import annotations
 
@@ -32,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth", type=int, default=9, help="Poisson octree depth, 4..12 (default 9)")
     p.add_argument("--trim", type=float, default=0.02, metavar="Q",
                    help="remove the vertices of the lowest Q density quantile (default 0.02; 0 keeps all)")
+    p.add_argument("--trim-distance", type=float, default=3.0, metavar="C",
+                   help="remove the vertices farther than C octree cells from every input point "
+                        "(default 3; 0 keeps them)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all available)")
     p.add_argument("--force", action="store_true", help="overwrite MESH if it exists")
     p.add_argument("-q", "--quiet", action="store_true", help="no summary line")
@@ -54,26 +59,24 @@ def main(args) -> int:
         raise CLIError(f"--depth must be in 4..12, got {args.depth}")
     if not 0.0 <= args.trim < 0.5:
         raise CLIError(f"--trim must be in [0, 0.5), got {args.trim}")
+    if not (np.isfinite(args.trim_distance) and args.trim_distance >= 0):
+        raise CLIError(f"--trim-distance must be a finite number >= 0, got {args.trim_distance}")
     check_package("open3d", "sne reconstruct (screened Poisson)", "open3d")   # before any work
     check_output_file(out, what="mesh")
     threads = cap_threads(args.threads, "--threads", "reconstruct")
 
     from .. import io as sio
-    from ..api import estimate_normals
-    from ..orient import orient_normals
-    from ..reconstruct import poisson_mesh
+    from ..reconstruct import oriented_normals, poisson_mesh
 
     t0 = time.perf_counter()
     cloud = sio.read_cloud(inp)
-    opts = {"threads": threads} if threads else {}
+    opts = {"threads": threads}
     if args.weights is not None:
         opts["weights"] = args.weights
-    normals = estimate_normals(cloud.points, method=args.method, k=args.k, **opts)
     viewpoint = None if args.viewpoint is None else np.asarray(args.viewpoint, dtype=np.float64)
-    normals = orient_normals(cloud.points, normals, method=args.orient, viewpoint=viewpoint,
-                             workers=threads or -1)
+    normals = oriented_normals(cloud.points, args.method, args.k, orient=args.orient, viewpoint=viewpoint, **opts)
     vertices, faces = poisson_mesh(cloud.points, normals, depth=args.depth, trim_quantile=args.trim,
-                                   workers=threads or -1)
+                                   trim_distance=args.trim_distance, workers=threads or -1)
     _write_mesh(out, vertices, faces)
     if not args.quiet:
         print(f"sne reconstruct: {len(cloud)} points -> {len(vertices)} vertices, {len(faces)} faces in "

@@ -1,0 +1,68 @@
+"""sne.reconstruct: Poisson meshing with density and distance trims, and the normals it meshes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sne.data.shapes import implicit, sample_analytic
+from sne.reconstruct import oriented_normals, poisson_mesh
+
+pytest.importorskip("open3d")
+
+
+def _hemisphere(seed=0):
+    """The upper half of a sampled sphere: Poisson closes it with surface far from any sample."""
+    p, n = sample_analytic("sphere", 8000, rng=seed)
+    keep = p[:, 2] > 0
+    return p[keep], n[keep]
+
+
+def _nearest(points, queries):
+    d2 = ((queries[:, None, :] - points[None, :, :]) ** 2).sum(-1)
+    return np.sqrt(d2.min(axis=1))
+
+
+def test_distance_trim_removes_vertices_far_from_every_point():
+    p, n = _hemisphere()
+    depth = 6
+    cell = 1.1 * float(np.max(p.max(axis=0) - p.min(axis=0))) / 2 ** depth
+    v_all, f_all = poisson_mesh(p, n, depth=depth, trim_quantile=0.0, trim_distance=0.0)
+    v, f = poisson_mesh(p, n, depth=depth, trim_quantile=0.0, trim_distance=3.0)
+    d_all = _nearest(p.astype(np.float64), v_all)
+    assert d_all.max() > 3 * cell  # the untrimmed mesh has surface far from the samples
+    assert len(v) < len(v_all) and len(f) < len(f_all)
+    assert _nearest(p.astype(np.float64), v).max() <= 3 * cell * (1 + 1e-6)
+    # the kept vertices are exactly those within the distance (no density trim here)
+    assert len(v) == int(np.count_nonzero(d_all <= 3 * cell))
+    assert f.min() >= 0 and f.max() < len(v)
+
+
+def test_trims_keep_the_surface():
+    p, n = sample_analytic("sphere", 6000, rng=1)
+    v, f = poisson_mesh(p, n, depth=6)
+    assert len(f) > 500
+    assert np.percentile(np.abs(implicit("sphere", v)), 95) < 0.01
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"trim_distance": -1.0}, "trim_distance"),
+    ({"trim_distance": float("nan")}, "trim_distance"),
+    ({"trim_quantile": 0.5}, "trim_quantile"),
+    ({"depth": 3}, "depth"),
+])
+def test_bad_trim_options(kwargs, match):
+    p, n = sample_analytic("sphere", 500, rng=2)
+    with pytest.raises(ValueError, match=match):
+        poisson_mesh(p, n, **kwargs)
+
+
+def test_oriented_normals_of_a_creased_shape_point_outward():
+    # jet normals are sharp at the box's creases; the orientation runs over the PCA guide
+    p, truth = sample_analytic("box", 5000, rng=3)
+    for method in ("jet", "pca"):
+        out = oriented_normals(p, method)
+        assert out.shape == (5000, 3) and out.dtype == np.float32
+        assert np.mean(np.einsum("ij,ij->i", out, truth) > 0) >= 0.99, method
+    vp = np.array([0.0, 0.0, 3.0])
+    out = oriented_normals(p, "pca", viewpoint=vp)
+    assert np.all(np.einsum("ij,ij->i", out, vp - p) >= 0)
