@@ -373,3 +373,77 @@ def test_bad_points_errors():
         sne.orient_normals(p, np.ones((10, 3)))
     with pytest.raises(ValueError, match="points is empty"):
         sne.orient_normals(np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+# --------------------------------------------------------------------------- sensor positions in files
+def test_sensor_positions_found_by_common_names():
+    from sne.io import Cloud
+    from sne.io.sensor import sensor_positions
+
+    pts = np.zeros((4, 3))
+    col = np.arange(4.0)
+    for names in (("sensor_x", "sensor_y", "sensor_z"), ("ScannerX", "ScannerY", "ScannerZ"),
+                  ("vp_x", "vp_y", "vp_z"), ("origin.x", "origin.y", "origin.z")):
+        props = {"intensity": col, **{n: col + i for i, n in enumerate(names)}}
+        pos, found = sensor_positions(Cloud(pts, properties=props))
+        assert found == names
+        np.testing.assert_array_equal(pos, np.column_stack([col, col + 1, col + 2]))
+    assert sensor_positions(Cloud(pts, properties={"intensity": col, "sensor_x": col})) is None
+    props = {"col3": col, "col4": col, "col5": col}
+    assert sensor_positions(Cloud(pts, properties=props)) is None
+    assert sensor_positions(Cloud(pts, properties=props), ("col3", "col4", "col5"))[1] == ("col3", "col4", "col5")
+    with pytest.raises(ValueError, match="no property 'col6'"):
+        sensor_positions(Cloud(pts, properties=props), ("col3", "col4", "col6"))
+    with pytest.raises(ValueError, match="one number per point"):
+        sensor_positions(Cloud(pts, properties={"sensor_x": col, "sensor_y": col, "sensor_z": np.ones((4, 2))}))
+
+
+def _torus_seen_from_its_hole():
+    # Sensors at the torus's centre, in its hole: towards them is inward on the outer half,
+    # so orienting towards the sensor and orienting outward disagree there.
+    p, truth = sample_analytic("torus", 6000, rng=30)
+    sensors = np.zeros((len(p), 3))
+    sensors[p[:, 0] > 0, 2] = 0.05  # two sensor positions, one per half
+    sensors[p[:, 0] <= 0, 2] = -0.05
+    return p.astype(np.float64), truth, sensors
+
+
+@pytest.mark.parametrize("fmt", ["ply", "npy", "xyz"])
+def test_estimate_orient_uses_sensor_positions_from_the_file(tmp_path, fmt):
+    from sne import io as sio
+    from sne.cli import main
+
+    p, truth, sensors = _torus_seen_from_its_hole()
+    path = tmp_path / f"scan.{fmt}"
+    names = ("col3", "col4", "col5") if fmt == "xyz" else ("vp_x", "vp_y", "vp_z") if fmt == "ply" \
+        else ("sensor_x", "sensor_y", "sensor_z")
+    sio.write_cloud(path, p, properties={n: sensors[:, i] for i, n in enumerate(names)})  # .xyz: 3 columns
+    out = tmp_path / "o.ply"
+    extra = ["--sensor-fields", *names] if fmt == "xyz" else []
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient", "-q", *extra]) == 0
+    n = sio.read_cloud(out).normals
+    assert np.all(np.einsum("ij,ij->i", n, sensors - p) >= 0)  # every normal faces its own sensor
+    assert _outward_fraction(n, truth) < 0.9  # which is not outward: the fields were used
+    # --orient mst ignores them (and says so when asked for them)
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient", "mst", "--force",
+                 "-q"]) == 0
+    assert _outward_fraction(sio.read_cloud(out).normals, truth) > 0.99
+
+
+def test_estimate_sensor_fields_errors(tmp_path, capsys):
+    from sne import io as sio
+    from sne.cli import main
+
+    p, _, sensors = _torus_seen_from_its_hole()
+    path = tmp_path / "scan.ply"
+    sensors[7, 1] = np.nan
+    sio.write_cloud(path, p, properties={f"sensor_{a}": sensors[:, i] for i, a in enumerate("xyz")})
+    out = tmp_path / "o.ply"
+    for extra, match in ((["--orient"], "NaN/inf at 1 point(s) (first at row 7)"),
+                         (["--orient", "--sensor-fields", "a", "b", "c"], "no property 'a'"),
+                         (["--sensor-fields", "a", "b", "c"], "apply with --orient only"),
+                         (["--orient", "--viewpoint", "0", "0", "1", "--sensor-fields", "a", "b", "c"],
+                          "not both")):
+        assert main(["estimate", str(path), "-o", str(out), "--method", "pca", *extra]) == 2
+        assert match in capsys.readouterr().err
+        assert not out.exists()

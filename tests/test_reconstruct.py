@@ -66,3 +66,34 @@ def test_oriented_normals_of_a_creased_shape_point_outward():
     vp = np.array([0.0, 0.0, 3.0])
     out = oriented_normals(p, "pca", viewpoint=vp)
     assert np.all(np.einsum("ij,ij->i", out, vp - p) >= 0)
+
+
+def test_reconstruct_cli_orients_towards_sensor_fields(tmp_path, capsys, monkeypatch):
+    from sne import io as sio
+    from sne import reconstruct
+    from sne.cli import main
+
+    p, _ = sample_analytic("sphere", 4000, rng=4)
+    sensors = np.where(p[:, :1] > 0, np.float32([[2.0, 0.0, 0.0]]), np.float32([[-2.0, 0.0, 0.0]]))
+    path = tmp_path / "scan.ply"
+    sio.write_cloud(path, p.astype(np.float64), properties={f"scanner_{a}": sensors[:, i] for i, a in enumerate("xyz")})
+    seen = {}
+    real = reconstruct.oriented_normals
+
+    def spy(*a, **kw):
+        seen["viewpoint"] = kw.get("viewpoint")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(reconstruct, "oriented_normals", spy)
+    out = tmp_path / "m.ply"
+    assert main(["reconstruct", str(path), "-o", str(out), "--method", "pca", "--depth", "6", "-q"]) == 0
+    np.testing.assert_allclose(seen["viewpoint"], sensors)
+    assert out.exists()
+    bare = tmp_path / "bare.ply"
+    sio.write_cloud(bare, p.astype(np.float64))
+    assert main(["reconstruct", str(bare), "-o", str(tmp_path / "n.ply"), "--method", "pca",
+                 "--orient", "viewpoint"]) == 2
+    assert "needs --viewpoint" in capsys.readouterr().err
+    assert main(["reconstruct", str(bare), "-o", str(tmp_path / "n.ply"), "--method", "pca",
+                 "--orient", "mst", "--viewpoint", "0", "0", "1"]) == 2
+    assert "ignores --viewpoint" in capsys.readouterr().err

@@ -108,7 +108,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the normals are unoriented")
     parser.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                         help="sensor position for --orient auto/viewpoint, in the cloud's coordinates "
-                             "(a .pcd's VIEWPOINT is used when this is not given)")
+                             "(when not given: per-point sensor fields of the file, see --sensor-fields, "
+                             "else a .pcd's VIEWPOINT)")
+    parser.add_argument("--sensor-fields", nargs=3, default=None, metavar=("FX", "FY", "FZ"),
+                        help="--orient auto/viewpoint: the per-point properties holding each point's sensor "
+                             "position (default: found by name, e.g. sensor_x, scanner_x, vp_x (PCL), "
+                             "origin_x; sne.io.sensor); for .xyz give the columns, e.g. col6 col7 col8")
     parser.add_argument("--orient-k", type=int, default=None, metavar="K",
                         help="--orient mst/auto: neighbours per point in the spanning-tree graph (default 10)")
     parser.add_argument("--tile-size", type=float, default=None, metavar="S",
@@ -219,10 +224,13 @@ def _check_options(args: argparse.Namespace) -> None:
         raise _error(f"--batch-size must be a positive integer, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
         raise _error(f"--threads must be a positive integer, got {args.threads}")
-    if args.orient is None and (args.viewpoint is not None or args.orient_k is not None):
-        raise _error("--viewpoint and --orient-k apply with --orient only")
-    if args.orient == "mst" and args.viewpoint is not None:
-        raise _error("--orient mst ignores --viewpoint; use --orient viewpoint or auto")
+    if args.orient is None and (args.viewpoint is not None or args.orient_k is not None
+                                or args.sensor_fields is not None):
+        raise _error("--viewpoint, --sensor-fields and --orient-k apply with --orient only")
+    if args.orient == "mst" and (args.viewpoint is not None or args.sensor_fields is not None):
+        raise _error("--orient mst ignores --viewpoint and --sensor-fields; use --orient viewpoint or auto")
+    if args.viewpoint is not None and args.sensor_fields is not None:
+        raise _error("give either --viewpoint or --sensor-fields, not both")
     if args.orient_k is not None and args.orient_k < 1:
         raise _error(f"--orient-k must be a positive integer, got {args.orient_k}")
     if args.viewpoint is not None and not np.isfinite(args.viewpoint).all():
@@ -243,10 +251,27 @@ def _check_options(args: argparse.Namespace) -> None:
         check_package("distributed", "--dask", "'sne[dask]' (or pip install 'dask[distributed]')")
 
 
-def _viewpoint(args: argparse.Namespace, cloud):
-    """The sensor position: --viewpoint, else a .pcd's VIEWPOINT when it is not the default origin."""
+def _viewpoint(args: argparse.Namespace, cloud, valid=None):
+    """The sensor position(s): --viewpoint `(3,)`; else the file's per-point sensor fields
+    `(N, 3)` (sne.io.sensor: --sensor-fields or common names); else a .pcd's VIEWPOINT when it
+    is not the default origin; else None."""
     if args.viewpoint is not None:
         return np.asarray(args.viewpoint, dtype=np.float64)
+    from ..io.sensor import sensor_positions
+
+    try:
+        found = sensor_positions(cloud, args.sensor_fields)
+    except ValueError as exc:
+        raise _error(f"{args.input}: {exc}") from None
+    if found is not None:
+        pos, names = found
+        ok = np.isfinite(pos).all(axis=1)
+        need = ok if valid is None else ok | ~valid  # points left out need no sensor
+        if not need.all():
+            raise _error(f"{args.input}: sensor position fields {' '.join(map(str, names))} are NaN/inf at "
+                         f"{int(np.count_nonzero(~need))} point(s) (first at row {int(np.argmin(need))})")
+        pos[~ok] = 0.0
+        return pos
     vp = cloud.meta.get("viewpoint") if cloud.meta.get("format") == ".pcd" else None
     if vp:
         try:
@@ -330,11 +355,14 @@ def main(args: argparse.Namespace) -> int:
     if args.orient is not None:
         from ..orient import orient_normals
 
-        viewpoint = _viewpoint(args, cloud)
+        viewpoint = _viewpoint(args, cloud, valid) if args.orient != "mst" else None
         if args.orient == "viewpoint" and viewpoint is None:
-            raise _error("--orient viewpoint needs --viewpoint X Y Z (or a .pcd input with a VIEWPOINT)")
+            raise _error("--orient viewpoint needs --viewpoint X Y Z (or sensor position fields in the file, "
+                         "or a .pcd input with a VIEWPOINT)")
+        # The model's and jet's sharp normals orient over PCA normals (sne/orient.py, Guide).
+        guide = "pca" if viewpoint is None and args.method != "pca" else None
         normals, oinfo = orient_normals(points, normals, method=args.orient, k=args.orient_k, viewpoint=viewpoint,
-                                        drop_invalid=bool(n_dropped), workers=threads if threads else -1,
+                                        guide=guide, drop_invalid=bool(n_dropped), workers=threads if threads else -1,
                                         return_info=True)
         oriented = f", oriented ({oinfo.get('method', args.orient)})"
     seconds = time.perf_counter() - t0

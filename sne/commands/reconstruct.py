@@ -1,9 +1,9 @@
 """`sne reconstruct INPUT -o MESH`: normals, orientation and a screened Poisson mesh.
 
 Estimates normals (`sne.estimate_normals`), orients them (`sne.orient_normals`, auto:
-towards `--viewpoint` when given, else a spanning tree with an outward check; for
---method sne/jet the tree runs over PCA normals as the guide, see sne/orient.py) and
-meshes the cloud (`sne.reconstruct.poisson_mesh`, Open3D, density and distance trims).
+towards `--viewpoint` or the file's per-point sensor fields (`sne.io.sensor`) when known,
+else a spanning tree with an outward check; for --method sne/jet the tree runs over PCA
+normals as the guide, see sne/orient.py) and meshes the cloud (`sne.reconstruct.poisson_mesh`, Open3D, density and distance trims).
 The mesh is written atomically (a temporary file renamed into place) as .ply, .obj,
 .off or .stl.
 """
@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--orient", choices=("auto", "mst", "viewpoint"), default="auto",
                    help="orientation method (default auto)")
     p.add_argument("--viewpoint", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="sensor position for --orient auto/viewpoint")
+                   help="sensor position for --orient auto/viewpoint (default: per-point sensor fields of "
+                        "the file, e.g. sensor_x/y/z or vp_x/y/z, when it has them)")
     p.add_argument("--depth", type=int, default=9, help="Poisson octree depth, 4..12 (default 9)")
     p.add_argument("--trim", type=float, default=0.02, metavar="Q",
                    help="remove the vertices of the lowest Q density quantile (default 0.02; 0 keeps all)")
@@ -51,8 +52,8 @@ def main(args) -> int:
         raise CLIError(f"{inp}: no such file")
     if out.exists() and not args.force:
         raise CLIError(f"{out}: exists; pass --force to overwrite it")
-    if args.orient == "viewpoint" and args.viewpoint is None:
-        raise CLIError("--orient viewpoint needs --viewpoint X Y Z")
+    if args.orient == "mst" and args.viewpoint is not None:
+        raise CLIError("--orient mst ignores --viewpoint; use --orient viewpoint or auto")
     if args.method == "sne" and args.k is not None:
         raise CLIError("--k applies to --method pca/jet only")
     if not 4 <= args.depth <= 12:
@@ -74,6 +75,16 @@ def main(args) -> int:
     if args.weights is not None:
         opts["weights"] = args.weights
     viewpoint = None if args.viewpoint is None else np.asarray(args.viewpoint, dtype=np.float64)
+    if viewpoint is None and args.orient != "mst":
+        from ..io.sensor import sensor_positions
+
+        found = sensor_positions(cloud)  # per-point sensor fields of the file (sne.io.sensor), if any
+        if found is not None:
+            viewpoint = found[0]
+            if not np.isfinite(viewpoint).all():
+                raise CLIError(f"{inp}: sensor position fields {' '.join(found[1])} hold NaN/inf")
+    if args.orient == "viewpoint" and viewpoint is None:
+        raise CLIError("--orient viewpoint needs --viewpoint X Y Z (or sensor position fields in the file)")
     normals = oriented_normals(cloud.points, args.method, args.k, orient=args.orient, viewpoint=viewpoint, **opts)
     vertices, faces = poisson_mesh(cloud.points, normals, depth=args.depth, trim_quantile=args.trim,
                                    trim_distance=args.trim_distance, workers=threads or -1)
