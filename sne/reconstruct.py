@@ -10,11 +10,13 @@ Poisson closes every surface, also where there are no samples. Two trims remove 
 spurious part, each vertex with its faces:
 * density: the vertices whose Poisson density (how many samples support them) is in the
   lowest `trim_quantile` (Open3D's documented recipe);
-* distance: the vertices farther than `trim_distance` octree cells (at `depth`) from every
-  input point. The quantile alone misses large spurious sheets: they have few vertices
-  (big triangles), so a fixed share of the vertices does not reach them. A scan's mixed
-  pixels and outliers grew such a bubble, 70 % of one mesh's area (bench/RESULTS.md,
-  Orientation, reconstruction).
+* distance: the vertices farther than `trim_distance` sampling scales from every input
+  point; the scale is the larger of the octree cell (at `depth`) and the median distance
+  from a point to its 10th nearest neighbour (a sparse or noisy cloud's surface lies
+  farther from its samples than one cell). The quantile alone misses large spurious
+  sheets: they have few vertices (big triangles), so a fixed share of the vertices does
+  not reach them. A scan's mixed pixels and outliers grew such a bubble, 70 % of one
+  mesh's area (bench/RESULTS.md, Orientation, reconstruction).
 """
 from __future__ import annotations
 
@@ -23,6 +25,8 @@ import numpy as np
 from ._validate import as_cloud, check_int
 
 __all__ = ["oriented_normals", "poisson_mesh"]
+
+_SCALE_NEIGHBOUR = 10  # the distance trim's sampling scale: the median distance to this neighbour
 
 
 def _open3d():
@@ -40,8 +44,9 @@ def poisson_mesh(points, normals, *, depth: int = 9, trim_quantile: float = 0.02
     points: `(N, 3)` any real dtype (centred in float64 first, like every entry point).
     normals: `(N, 3)` oriented normals (finite, non-zero). depth: octree depth (6..12;
     9 is about 500^3 cells). trim_quantile: share of lowest-density vertices removed, in [0, 0.5).
-    trim_distance: vertices farther than this many octree cells (the cloud's largest extent
-    x 1.1 / 2^depth, Open3D's octree) from every input point are removed; 0 keeps them.
+    trim_distance: vertices farther than this many sampling scales from every input point
+    are removed (0 keeps them); the scale is max(octree cell = the cloud's largest extent
+    x 1.1 / 2^depth as in Open3D's octree, median 10th-neighbour distance).
     Returns `(vertices (V, 3) float64, faces (F, 3) int64)` in the points' coordinates.
     """
     cloud = as_cloud(points, "points", min_points=3)
@@ -70,9 +75,13 @@ def poisson_mesh(points, normals, *, depth: int = 9, trim_quantile: float = 0.02
         from .knn import KDTree
 
         pts = cloud.points  # the internal frame, like the mesh's vertices here
+        nw = workers if workers and workers > 0 else -1
+        tree = KDTree(pts)
         cell = 1.1 * float(np.max(pts.max(axis=0) - pts.min(axis=0))) / 2 ** depth
-        dist = KDTree(pts).query(np.asarray(mesh.vertices), 1, workers=workers if workers and workers > 0 else -1)[0]
-        remove |= dist[:, 0] > trim_distance * cell
+        kth = min(_SCALE_NEIGHBOUR + 1, len(pts))  # the point itself comes first
+        spacing = float(np.median(tree.query(pts, kth, workers=nw)[0][:, -1]))
+        dist = tree.query(np.asarray(mesh.vertices), 1, workers=nw)[0][:, 0]
+        remove |= dist > trim_distance * max(cell, spacing)
     if remove.any():
         mesh.remove_vertices_by_mask(remove)
     vertices = cloud.frame.to_user(np.asarray(mesh.vertices))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from sne.data.shapes import implicit, sample_analytic
 from sne.reconstruct import oriented_normals, poisson_mesh
@@ -18,23 +19,39 @@ def _hemisphere(seed=0):
 
 
 def _nearest(points, queries):
-    d2 = ((queries[:, None, :] - points[None, :, :]) ** 2).sum(-1)
-    return np.sqrt(d2.min(axis=1))
+    return cKDTree(points).query(queries)[0]
 
 
 def test_distance_trim_removes_vertices_far_from_every_point():
     p, n = _hemisphere()
     depth = 6
     cell = 1.1 * float(np.max(p.max(axis=0) - p.min(axis=0))) / 2 ** depth
+    spacing = float(np.median(cKDTree(p).query(p, 11)[0][:, -1]))
+    scale = max(cell, spacing)
     v_all, f_all = poisson_mesh(p, n, depth=depth, trim_quantile=0.0, trim_distance=0.0)
     v, f = poisson_mesh(p, n, depth=depth, trim_quantile=0.0, trim_distance=3.0)
     d_all = _nearest(p.astype(np.float64), v_all)
-    assert d_all.max() > 3 * cell  # the untrimmed mesh has surface far from the samples
+    assert d_all.max() > 3 * scale  # the closing cap of the untrimmed mesh is far from the samples
     assert len(v) < len(v_all) and len(f) < len(f_all)
-    assert _nearest(p.astype(np.float64), v).max() <= 3 * cell * (1 + 1e-6)
+    assert _nearest(p.astype(np.float64), v).max() <= 3 * scale * (1 + 1e-5)
     # the kept vertices are exactly those within the distance (no density trim here)
-    assert len(v) == int(np.count_nonzero(d_all <= 3 * cell))
+    assert abs(len(v) - int(np.count_nonzero(d_all <= 3 * scale))) <= 2  # float32 ties at the border
     assert f.min() >= 0 and f.max() < len(v)
+
+
+def test_distance_trim_scales_with_a_sparse_sampling():
+    # 1500 points and depth 8: the 10th-neighbour spacing is several octree cells, and the
+    # Poisson surface of the noisy samples lies farther than 3 cells from them in places. The
+    # trim measures in spacings there, so the closed sphere keeps its whole surface.
+    p, n = sample_analytic("sphere", 1500, rng=5)
+    p = p + np.random.default_rng(6).normal(0, 0.004, p.shape).astype(np.float32)
+    cell = 1.1 * float(np.max(p.max(axis=0) - p.min(axis=0))) / 2 ** 8
+    spacing = float(np.median(cKDTree(p).query(p, 11)[0][:, -1]))
+    assert spacing > 3 * cell
+    v_all, _ = poisson_mesh(p, n, depth=8, trim_quantile=0.0, trim_distance=0.0)
+    v, _ = poisson_mesh(p, n, depth=8, trim_quantile=0.0, trim_distance=3.0)
+    assert np.count_nonzero(_nearest(p.astype(np.float64), v_all) > 3 * cell) > 0
+    assert len(v) == len(v_all)
 
 
 def test_trims_keep_the_surface():
