@@ -131,7 +131,11 @@ class LeafTree {
     size_t cnt[kLeafMax];
     std::vector<float> d;      // (kLeafMax, k)
     std::vector<uint32_t> p;   // (kLeafMax, k) tree positions
-    std::vector<uint32_t> stack;
+    struct Pending {
+      uint32_t node;
+      float gap;
+    };
+    std::vector<Pending> stack;
     std::vector<std::pair<float, uint32_t>> tmp;
     // Sorted results of lane l after finish(): d[l*k .. l*k+k), p[...].
     const float* dist(size_t l) const { return d.data() + l * k; }
@@ -158,30 +162,33 @@ class LeafTree {
     float bound = std::numeric_limits<float>::infinity();  // max over the batch of worst[]
     // The query leaf first: it fills every result at once with good candidates.
     scan_leaf(leaf, b, bound);
+    // Depth first, nearer child first; the farther one waits on the stack with
+    // its box gap. Pruning compares the box-to-box distance (a lower bound, also
+    // in float rounding, of every query-point distance; the margin covers
+    // compilers that contract into FMA) with the batch's worst k-th distance.
+    // Equal distances are kept: they may win a tie.
+    const size_t first_leaf = (size_t(1) << depth_) - 1;
     b.stack.clear();
-    b.stack.push_back(0);
+    b.stack.push_back({0, 0.0f});
     while (!b.stack.empty()) {
-      const uint32_t node = b.stack.back();
+      const Batch::Pending e = b.stack.back();
       b.stack.pop_back();
-      if (node == leaf) continue;
-      // Prune on the box-to-box distance (a lower bound, also in float
-      // rounding, of every query-point distance; the margin covers compilers
-      // that contract into FMA). Equal distances are kept: they may win a tie.
-      if (box_gap2(qb, &box_[6 * node]) * 0.99999f > bound) continue;
-      if (node >= (size_t(1) << depth_) - 1) {
-        scan_leaf(node, b, bound);
-        continue;
+      if (e.gap * 0.99999f > bound) continue;
+      size_t node = e.node;
+      bool pruned = false;
+      while (node < first_leaf) {
+        const size_t l = 2 * node + 1, r = l + 1;
+        const float dl = box_gap2(qb, &box_[6 * l]), dr = box_gap2(qb, &box_[6 * r]);
+        const bool left = dl <= dr;
+        const float dn = left ? dl : dr, df = left ? dr : dl;
+        if (df * 0.99999f <= bound) b.stack.push_back({static_cast<uint32_t>(left ? r : l), df});
+        if (dn * 0.99999f > bound) {
+          pruned = true;
+          break;
+        }
+        node = left ? l : r;
       }
-      const uint32_t l = 2 * node + 1, r = l + 1;
-      const float dl = box_gap2(qb, &box_[6 * l]), dr = box_gap2(qb, &box_[6 * r]);
-      // Push the farther child first so the nearer one is searched first.
-      if (dl <= dr) {
-        b.stack.push_back(r);
-        b.stack.push_back(l);
-      } else {
-        b.stack.push_back(l);
-        b.stack.push_back(r);
-      }
+      if (!pruned && node != leaf) scan_leaf(node, b, bound);
     }
     if (k > Batch::kSmallK)
       for (size_t l = 0; l < b.m; ++l) {
