@@ -1,4 +1,6 @@
-"""Spatial tiling with halos: a cloud's normals estimated one x-y tile at a time.
+"""Spatial tiling with halos: a cloud's normals estimated one x-y tile at a time, in
+memory (`estimate_normals_tiled`) or streamed from a file larger than memory
+(`estimate_normals_file`, see "out of core" below; on Dask through `sne.distributed`).
 
 Stage: an alternative driver around `sne.api.estimate_normals`, for clouds too large to
 estimate in one piece. In: a cloud `(N, 3)` and a tile size in the cloud's units. Out:
@@ -563,6 +565,9 @@ class TilePlan(NamedTuple):
     ny: int
     cells: np.ndarray  #: (T,) int64 non-empty cell ids, ascending
     counts: np.ndarray  #: (T,) int64 points per cell
+    fine: int  #: bucket cells per tile edge (a power of two): a tile loads only the band its halo needs
+    subs: np.ndarray  #: (S,) int64 non-empty bucket cells (ids on the grid `fine` times finer)
+    boxes: np.ndarray  #: (T, 4) float64 x0 x1 y0 y1 of each tile's points (internal units)
     n_valid: int
     method: str
     k: int | None
@@ -571,8 +576,8 @@ class TilePlan(NamedTuple):
     need: int
     options: dict  #: estimate_normals options (picklable; "weights" a path or None for "sne")
 
-    def cell_file(self, cell: int) -> str:
-        return f"{self.work}/cells/{int(cell)}.bin"
+    def cell_file(self, sub: int) -> str:
+        return f"{self.work}/cells/{int(sub)}.bin"
 
     def part_file(self, t: int) -> str:
         return f"{self.work}/parts/{int(t)}.bin"
@@ -603,18 +608,32 @@ def _load_cells(plan: TilePlan, cells: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.ascontiguousarray(rec["row"]), np.ascontiguousarray(rec["xyz"])
 
 
-def _cells_near(plan: TilePlan, box: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
-    """Non-empty cells whose columns and rows `box` widened by `margin` touches (as
-    `TileGrid.within` picks them), and whether that is every cell."""
+def _subs_near(plan: TilePlan, box: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
+    """Non-empty bucket cells that hold every point within `margin` of `box` in x and y
+    (a superset), and whether that is every bucket cell."""
+    f = plan.fine
+    step = plan.size / f  # exact: f is a power of two
     ex = np.array([box[0] - margin, box[1] + margin])
     ey = np.array([box[2] - margin, box[3] + margin])
-    cx = np.clip(np.floor((ex - plan.lo[0]) / plan.size), 0, plan.nx - 1).astype(np.int64)
-    cy = np.clip(np.floor((ey - plan.lo[1]) / plan.size), 0, plan.ny - 1).astype(np.int64)
-    col = plan.cells // plan.ny
-    row = plan.cells % plan.ny
-    pick = (col >= cx[0]) & (col <= cx[1]) & (row >= cy[0]) & (row <= cy[1])
-    everything = cx[0] == 0 and cy[0] == 0 and cx[1] == plan.nx - 1 and cy[1] == plan.ny - 1
-    return plan.cells[pick], bool(everything)
+    sx = np.clip(np.floor((ex - plan.lo[0]) / step), 0, plan.nx * f - 1).astype(np.int64)
+    sy = np.clip(np.floor((ey - plan.lo[1]) / step), 0, plan.ny * f - 1).astype(np.int64)
+    col, row = plan.subs // (plan.ny * f), plan.subs % (plan.ny * f)
+    pick = (col >= sx[0]) & (col <= sx[1]) & (row >= sy[0]) & (row <= sy[1])
+    everything = sx[0] == 0 and sy[0] == 0 and sx[1] == plan.nx * f - 1 and sy[1] == plan.ny * f - 1
+    return plan.subs[pick], bool(everything)
+
+
+def _subs_of_tile(plan: TilePlan, cell: int) -> np.ndarray:
+    f = plan.fine
+    col, row = plan.subs // (plan.ny * f), plan.subs % (plan.ny * f)
+    return plan.subs[(col // f) * plan.ny + row // f == cell]
+
+
+def sub_ids(points: np.ndarray, lo: np.ndarray, size: float, nx: int, ny: int, fine: int) -> np.ndarray:
+    """`(M,)` int64 bucket cell ids on the grid `fine` times finer than the tiles'. A
+    point's tile is (id // (ny fine)) // fine, (id % (ny fine)) // fine, exactly its
+    `cell_ids` tile: `size / fine` is exact, and so is the scaling of the quotient."""
+    return cell_ids(points, lo, size / fine, nx * fine, ny * fine)
 
 
 def _tile_model(plan: TilePlan, model):
@@ -633,20 +652,17 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
     t0 = time.perf_counter()
     cell = int(plan.cells[t])
     workers = threads or -1
-    rows_i, pts_i = _load_cells(plan, np.array([cell]))
     cx, cy = cell // plan.ny, cell % plan.ny
     x0, y0 = plan.lo[0] + cx * plan.size, plan.lo[1] + cy * plan.size
-    xy = pts_i[:, :2].astype(np.float64)
-    box = np.array([min(x0, xy[:, 0].min()), max(x0 + plan.size, xy[:, 0].max()),
-                    min(y0, xy[:, 1].min()), max(y0 + plan.size, xy[:, 1].max())])
-    del rows_i, pts_i, xy
+    b = plan.boxes[t]  # the square, widened to the points' box as TileGrid.square does
+    box = np.array([min(x0, b[0]), max(x0 + plan.size, b[1]), min(y0, b[2]), max(y0 + plan.size, b[3])])
     if plan.reach_k == 0:
         start = float(plan.radius)
     else:
         start = 3.0 * plan.size * math.sqrt(plan.reach_k / (math.pi * int(plan.counts[t])))
     loaded = 1.5 * start
     for _ in range(_MAX_PASSES):
-        near, everything = _cells_near(plan, box, loaded)
+        near, everything = _subs_near(plan, box, loaded)
         g_rows, pts = _load_cells(plan, near)
         grid = TileGrid(pts, plan.size, layout=(plan.lo, plan.nx, plan.ny))
         tl = int(np.searchsorted(grid.cells, cell))
@@ -758,32 +774,57 @@ def _bounds_pass(src, drop_invalid: bool):
     return n, n_bad, lo, hi
 
 
-def _bucket_pass(src, plan_frame, layout, size: float, work: str) -> tuple[np.ndarray, np.ndarray]:
-    """Pass 2: each valid point appended to its cell's file; returns cells and counts."""
+def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
+    """Pass 2: each valid point appended to its bucket cell's file (input order within a
+    file); returns the non-empty tiles, their counts, and the non-empty bucket cells."""
     import os
 
     lo, nx, ny = layout
     os.makedirs(f"{work}/cells", exist_ok=True)
     counts: dict[int, int] = {}
+    boxes: dict[int, list] = {}
     for ch in src.chunks(_FILE_CHUNK, properties=False):
         ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
         internal = plan_frame.to_internal(ch.xyz[ok])
-        cell = cell_ids(internal, lo, size, nx, ny)
-        order = np.argsort(cell, kind="stable")
-        cell = cell[order]
+        sub = sub_ids(internal, lo, size, nx, ny, fine)
+        order = np.argsort(sub, kind="stable")
+        sub = sub[order]
         rec = np.empty(order.size, dtype=_BUCKET)
         rec["row"] = ch.start + ok[order]
         rec["xyz"] = internal[order]
-        cut = np.flatnonzero(np.diff(cell)) + 1
-        for a, b in zip(np.concatenate([[0], cut]), np.concatenate([cut, [cell.size]])):
+        cut = np.flatnonzero(np.diff(sub)) + 1
+        for a, b in zip(np.concatenate([[0], cut]), np.concatenate([cut, [sub.size]])):
             if b <= a:
                 continue
-            c = int(cell[a])
+            c = int(sub[a])
             with open(f"{work}/cells/{c}.bin", "ab") as fh:
                 fh.write(rec[a:b].tobytes())
             counts[c] = counts.get(c, 0) + int(b - a)
-    cells = np.array(sorted(counts), dtype=np.int64)
-    return cells, np.array([counts[c] for c in cells], dtype=np.int64)
+            xy = rec["xyz"][a:b, :2].astype(np.float64)
+            got = [xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()]
+            old = boxes.get(c)
+            boxes[c] = got if old is None else [min(old[0], got[0]), max(old[1], got[1]),
+                                                min(old[2], got[2]), max(old[3], got[3])]
+    subs = np.array(sorted(counts), dtype=np.int64)
+    sub_counts = np.array([counts[c] for c in subs], dtype=np.int64)
+    sub_boxes = np.array([boxes[c] for c in subs], dtype=np.float64).reshape(-1, 4)
+    tile = (subs // (ny * fine) // fine) * ny + (subs % (ny * fine)) // fine
+    cells, inverse = np.unique(tile, return_inverse=True)
+    tile_boxes = np.tile([np.inf, -np.inf, np.inf, -np.inf], (cells.size, 1))
+    for j, red in ((0, np.minimum), (1, np.maximum), (2, np.minimum), (3, np.maximum)):
+        col = tile_boxes[:, j].copy()
+        red.at(col, inverse, sub_boxes[:, j])
+        tile_boxes[:, j] = col
+    return cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs, tile_boxes
+
+
+def _fineness(points_per_tile: float) -> int:
+    """Bucket cells per tile edge: 8 for large tiles, fewer where a bucket would hold
+    fewer than ~16k points (many small files)."""
+    f = 8
+    while f > 1 and points_per_tile / (f * f) < 16384:
+        f //= 2
+    return f
 
 
 def estimate_normals_file(
@@ -829,6 +870,8 @@ def estimate_normals_file(
     model = options.pop("model", None)
     if client is not None and model is not None:
         raise ValueError("with client=, pass weights= (a path every worker can read), not model=")
+    if client is not None and isinstance(options.get("weights"), (str, os.PathLike)):
+        options["weights"] = os.path.abspath(options["weights"])  # the workers' folder may differ
     if method == "sne" and model is None:
         from .distributed import cached_model
         from .predict import _check_device
@@ -872,8 +915,11 @@ def estimate_normals_file(
                     for sub in ("cells", "parts"):
                         shutil.rmtree(os.path.join(work, sub), ignore_errors=True)
                 say(f"bucketing {n - n_bad:,} points into {size * frame.scale:.4g}-wide tiles")
-                cells, counts = _bucket_pass(src, frame, layout, size, work)
-                plan = _make_plan(work, frame, layout, size, cells, counts, n - n_bad, method, k, options, model)
+                area = float(max(hi[0] - lo[0], tile_size) * max(hi[1] - lo[1], tile_size))
+                fine = _fineness((n - n_bad) * tile_size**2 / area)
+                cells, counts, subs, boxes = _bucket_pass(src, frame, layout, size, fine, work)
+                plan = _make_plan(work, frame, layout, size, cells, counts, fine, subs, boxes, n - n_bad, method, k,
+                                  options, model)
                 _save_plan(work, manifest, plan, n, n_bad, lo, hi)
             else:
                 say(f"resuming from {work}")
@@ -935,7 +981,8 @@ def _whole_file(input_path, output_path, method, k, drop_invalid, model, options
     return info
 
 
-def _make_plan(work, frame, layout, size, cells, counts, n_valid, method, k, options, model) -> TilePlan:
+def _make_plan(work, frame, layout, size, cells, counts, fine, subs, boxes, n_valid, method, k, options,
+               model) -> TilePlan:
     radius = None
     if method == "sne":
         from .predict import MIN_POINTS
@@ -958,16 +1005,17 @@ def _make_plan(work, frame, layout, size, cells, counts, n_valid, method, k, opt
     opts = {key: v for key, v in options.items() if key != "model"}
     return TilePlan(str(work), np.asarray(frame.center, dtype=np.float64), float(frame.scale),
                     np.asarray(layout[0], dtype=np.float64), float(size), int(layout[1]), int(layout[2]),
-                    cells, counts, int(n_valid), method, k, reach_k, radius, need, opts)
+                    cells, counts, int(fine), subs, boxes, int(n_valid), method, k, reach_k, radius, need, opts)
 
 
 def _save_plan(work, manifest, plan: TilePlan, n, n_bad, lo, hi) -> None:
     import json
     import os
 
-    np.savez(f"{work}/plan.npz", cells=plan.cells, counts=plan.counts, center=plan.center, lo=plan.lo)
+    np.savez(f"{work}/plan.npz", cells=plan.cells, counts=plan.counts, subs=plan.subs, boxes=plan.boxes,
+             center=plan.center, lo=plan.lo)
     meta = dict(manifest, n=int(n), n_invalid=int(n_bad), lo=[float(v) for v in lo], hi=[float(v) for v in hi],
-                scale=plan.scale, grid_size=plan.size, nx=plan.nx, ny=plan.ny, n_valid=plan.n_valid,
+                scale=plan.scale, fine=plan.fine, grid_size=plan.size, nx=plan.nx, ny=plan.ny, n_valid=plan.n_valid,
                 reach_k=plan.reach_k, radius=plan.radius, need=plan.need)
     with open(f"{work}/{_MANIFEST}.tmp", "w") as fh:
         json.dump(meta, fh)
@@ -995,7 +1043,8 @@ def _load_plan(work, manifest) -> TilePlan | None:
     z = np.load(f"{work}/plan.npz")
     opts = dict(meta["options"])
     return TilePlan(str(work), z["center"], float(meta["scale"]), z["lo"], float(meta["grid_size"]), int(meta["nx"]),
-                    int(meta["ny"]), z["cells"], z["counts"], int(meta["n_valid"]), meta["method"], meta["k"],
+                    int(meta["ny"]), z["cells"], z["counts"], int(meta["fine"]), z["subs"], z["boxes"],
+                    int(meta["n_valid"]), meta["method"], meta["k"],
                     int(meta["reach_k"]), meta["radius"], int(meta["need"]), opts)
 
 

@@ -454,6 +454,10 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
               f"({r.halo:.4g} wide), {r.seconds:.2f} s; {r.points_done:,}/{r.n_points:,} points done, "
               f"{elapsed:.0f} s elapsed, ETA {eta:.0f} s", file=sys.stderr, flush=True)
 
+    from ._common import check_free_space
+
+    # The output, plus the work folder beside it (20 B a point bucketed, 20 B a point of parts).
+    check_free_space(out, inp.stat().st_size + 40 * (inp.stat().st_size // 24))
     client, close = None, None
     if args.dask is not None:
         from ..distributed import connect
