@@ -25,7 +25,7 @@
 #include <vector>
 
 #include "common.h"
-#include "kdtree.h"
+#include "leaftree.h"
 #include "parallel.h"
 
 namespace sne {
@@ -43,25 +43,34 @@ void check_cloud(const farray& pts, const farray& nrm) {
   if (pts.shape(0) < 1) throw std::invalid_argument("points: empty");
 }
 
-// k nearest other points of every point (self dropped), (n, k) row-major.
+// k nearest other points of every point (self dropped), (n, k) row-major. The
+// LeafTree (leaftree.h) builds in parallel and searches a leaf's points together;
+// the nanoflann tree's single-threaded build and one-query-at-a-time search made
+// this kNN the part of orient_mst that grew fastest with n (14x from 100k to 1M).
 std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
-  KDTree tree(std::vector<float>(p, p + 3 * n), 16);
   std::vector<uint32_t> nb(n * k);
   const size_t kq = k + 1;
-  parallel_for(n, nw, 512, [&](size_t lo, size_t hi) {
-    std::vector<HeapKNNResult::Entry> scratch;
-    std::vector<int64_t> idx(kq);
-    for (size_t i = lo; i < hi; ++i) {
-      tree.knn(p + 3 * i, kq, idx.data(), nullptr, scratch);
-      // Drop i itself (usually first; with duplicates, anywhere among the ties).
-      size_t t = 0;
-      bool dropped = false;
-      for (size_t j = 0; j < kq && t < k; ++j) {
-        if (!dropped && idx[j] == static_cast<int64_t>(i)) {
-          dropped = true;
-          continue;
+  LeafTree tree(p, n, nw);
+  const uint32_t* id = tree.ids();
+  parallel_for(tree.leaves(), nw, 16, [&](size_t lb, size_t le) {
+    LeafTree::Batch b;
+    for (size_t j = lb; j < le; ++j) {
+      tree.search_leaf(j, kq, b);
+      const uint32_t q0 = tree.leaf_begin(j);
+      for (size_t l = 0; l < b.m; ++l) {
+        const size_t i = id[q0 + l];
+        const uint32_t* pos = b.pos(l);
+        // Drop i itself (usually first; with duplicates, anywhere among the ties).
+        size_t t = 0;
+        bool dropped = false;
+        for (size_t r = 0; r < kq && t < k; ++r) {
+          const uint32_t q = id[pos[r]];
+          if (!dropped && q == i) {
+            dropped = true;
+            continue;
+          }
+          nb[i * k + t++] = q;
         }
-        nb[i * k + t++] = static_cast<uint32_t>(idx[j]);
       }
     }
   });

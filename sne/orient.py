@@ -256,9 +256,13 @@ def orient_normals(
     if not keep.any():
         raise ValueError("no point has both finite coordinates and a finite non-zero normal")
     # Rows kept among the cloud's valid points (as_cloud already dropped invalid points).
-    sub = keep[point_ok]
-    pts = np.ascontiguousarray(cloud.points[sub])
-    unit = given[keep] / length[keep, None]
+    if keep.all():  # the common case: no masked copies of 1M-row arrays
+        pts = np.ascontiguousarray(cloud.points)
+        unit = given / length[:, None]
+    else:
+        sub = keep[point_ok]
+        pts = np.ascontiguousarray(cloud.points[sub])
+        unit = given[keep] / length[keep, None]
     m = pts.shape[0]
     info: dict = {"n_points": n_input, "n_oriented": m}
 
@@ -282,16 +286,16 @@ def orient_normals(
         # Graph, tree and propagation run over the points renumbered along a Morton curve:
         # neighbours then sit near each other in memory (input order made the passes over
         # 1M points and ~6M edges cache-bound), and the results are mapped back.
+        # np.take, not fancy indexing: 3-4x faster on (1M, 3) rows in random order.
         order = _core.morton_order(pts)
-        unit32 = np.ascontiguousarray(field[order], dtype=np.float32)
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(m, dtype=order.dtype)
+        unit32 = np.take(field.astype(np.float32), order, axis=0)
         oriented_m, conf_m, labels_m, _parent, mst_info = _core.orient_mst(
-            np.ascontiguousarray(pts[order]), unit32, kk, float(distance_weight), nthreads)
-        oriented = np.empty_like(oriented_m)
-        oriented[order] = oriented_m
-        conf = np.empty_like(conf_m)
-        conf[order] = conf_m
-        labels = np.empty_like(labels_m)
-        labels[order] = labels_m
+            np.take(pts, order, axis=0), unit32, kk, float(distance_weight), nthreads)
+        oriented = np.take(oriented_m, inverse, axis=0)
+        conf = np.take(conf_m, inverse)
+        labels = np.take(labels_m, inverse)
         sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), field) < 0, -1.0, 1.0)
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
@@ -304,11 +308,15 @@ def orient_normals(
             info.update(guided=True, n_guide_unsure=n_unsure)
         info["n_flipped"] = int(np.count_nonzero(sign < 0))
 
-    out = np.full((n_input, 3), np.nan, dtype=np.float32)
-    out[keep] = (given[keep] * sign[:, None]).astype(np.float32)
-    confidence = np.zeros(n_input, dtype=np.float32)
-    confidence[keep] = np.clip(conf, 0.0, 1.0)
-    if "components" in info:
+    if m == n_input:
+        out = (given * sign[:, None]).astype(np.float32)
+        confidence = np.clip(conf, 0.0, 1.0).astype(np.float32)
+    else:
+        out = np.full((n_input, 3), np.nan, dtype=np.float32)
+        out[keep] = (given[keep] * sign[:, None]).astype(np.float32)
+        confidence = np.zeros(n_input, dtype=np.float32)
+        confidence[keep] = np.clip(conf, 0.0, 1.0)
+    if "components" in info and m < n_input:
         comp = np.full(n_input, -1, dtype=np.int64)
         comp[keep] = info["components"]
         info["components"] = comp
