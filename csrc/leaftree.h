@@ -48,65 +48,35 @@ class LeafTree {
     hi_.resize(nodes);
     box_.resize(6 * nodes);
     std::vector<Item> items(n_);
-    parallel_for(n_, workers, 1 << 16, [&](size_t b, size_t e) {
+    parallel_for(n_, workers, 1 << 18, [&](size_t b, size_t e) {
       for (size_t i = b; i < e; ++i) items[i] = {pts[3 * i], pts[3 * i + 1], pts[3 * i + 2], static_cast<uint32_t>(i)};
     });
+    x_.resize(n_);
+    y_.resize(n_);
+    z_.resize(n_);
+    id_.resize(n_);
     lo_[0] = 0;
     hi_[0] = static_cast<uint32_t>(n_);
-    // Level by level while there are fewer nodes than a few per worker (each
-    // node's split on all the workers' share), then whole subtrees per block.
+    // Level by level while there are fewer nodes than a few per worker, then
+    // one block per subtree: its splits, its leaves (SoA copy, boxes) and its
+    // inner boxes, so the whole build is a handful of parallel regions (each
+    // ends at a barrier, and under load a barrier waits for a descheduled thread).
     int d = 0;
-    const size_t want = static_cast<size_t>(std::max(workers, 1)) * 8;
+    const size_t want = static_cast<size_t>(std::max(workers, 1)) * 4;
     for (; d < depth_ && (size_t(1) << d) < want; ++d) {
       const size_t first = (size_t(1) << d) - 1, count = size_t(1) << d;
       parallel_for(count, workers, 1, [&](size_t b, size_t e) {
         for (size_t j = b; j < e; ++j) split(items, first + j);
       });
     }
-    if (d < depth_) {
-      const size_t first = (size_t(1) << d) - 1, count = size_t(1) << d;
-      parallel_for(count, workers, 1, [&](size_t b, size_t e) {
-        for (size_t j = b; j < e; ++j) build_subtree(items, first + j, d);
-      });
-    }
-    // Points in leaf order (SoA) and leaf boxes, then the inner boxes bottom-up.
-    x_.resize(n_);
-    y_.resize(n_);
-    z_.resize(n_);
-    id_.resize(n_);
-    const size_t first_leaf = (size_t(1) << depth_) - 1, leaves = size_t(1) << depth_;
-    parallel_for(leaves, workers, 256, [&](size_t b, size_t e) {
+    const size_t first = (size_t(1) << d) - 1, count = size_t(1) << d;
+    parallel_for(count, workers, 1, [&](size_t b, size_t e) {
       for (size_t j = b; j < e; ++j) {
-        const size_t node = first_leaf + j;
-        float* bx = &box_[6 * node];
-        bx[0] = bx[1] = bx[2] = std::numeric_limits<float>::infinity();
-        bx[3] = bx[4] = bx[5] = -std::numeric_limits<float>::infinity();
-        for (uint32_t i = lo_[node]; i < hi_[node]; ++i) {
-          const Item& it = items[i];
-          x_[i] = it.p[0];
-          y_[i] = it.p[1];
-          z_[i] = it.p[2];
-          id_[i] = it.id;
-          for (int a = 0; a < 3; ++a) {
-            bx[a] = std::min(bx[a], it.p[a]);
-            bx[3 + a] = std::max(bx[3 + a], it.p[a]);
-          }
-        }
+        build_subtree(items, first + j, d);
+        finish_subtree(items, j, d);
       }
     });
-    for (int lv = depth_ - 1; lv >= 0; --lv) {
-      const size_t first = (size_t(1) << lv) - 1, count = size_t(1) << lv;
-      for (size_t j = 0; j < count; ++j) {
-        const size_t node = first + j;
-        const float* l = &box_[6 * (2 * node + 1)];
-        const float* r = &box_[6 * (2 * node + 2)];
-        float* bx = &box_[6 * node];
-        for (int a = 0; a < 3; ++a) {
-          bx[a] = std::min(l[a], r[a]);
-          bx[3 + a] = std::max(l[3 + a], r[3 + a]);
-        }
-      }
-    }
+    for (int lv = d - 1; lv >= 0; --lv) inner_boxes(lv, 0, size_t(1) << lv);
   }
 
   size_t size() const { return n_; }
@@ -274,6 +244,46 @@ class LeafTree {
     split(items, node);
     build_subtree(items, 2 * node + 1, d + 1);
     build_subtree(items, 2 * node + 2, d + 1);
+  }
+
+  // The j-th subtree at depth d: leaf-ordered SoA copy and boxes of its
+  // leaves, then the boxes of its inner nodes, bottom-up.
+  void finish_subtree(const std::vector<Item>& items, size_t j, int d) {
+    const int below = depth_ - d;
+    const size_t first_leaf = (size_t(1) << depth_) - 1;
+    for (size_t t = j << below, te = (j + 1) << below; t < te; ++t) {
+      const size_t node = first_leaf + t;
+      float* bx = &box_[6 * node];
+      bx[0] = bx[1] = bx[2] = std::numeric_limits<float>::infinity();
+      bx[3] = bx[4] = bx[5] = -std::numeric_limits<float>::infinity();
+      for (uint32_t i = lo_[node]; i < hi_[node]; ++i) {
+        const Item& it = items[i];
+        x_[i] = it.p[0];
+        y_[i] = it.p[1];
+        z_[i] = it.p[2];
+        id_[i] = it.id;
+        for (int a = 0; a < 3; ++a) {
+          bx[a] = std::min(bx[a], it.p[a]);
+          bx[3 + a] = std::max(bx[3 + a], it.p[a]);
+        }
+      }
+    }
+    for (int lv = depth_ - 1; lv >= d; --lv) inner_boxes(lv, j << (lv - d), (j + 1) << (lv - d));
+  }
+
+  // Boxes of the nodes [b, e) of level lv from their children's.
+  void inner_boxes(int lv, size_t b, size_t e) {
+    const size_t first = (size_t(1) << lv) - 1;
+    for (size_t t = b; t < e; ++t) {
+      const size_t node = first + t;
+      const float* l = &box_[6 * (2 * node + 1)];
+      const float* r = &box_[6 * (2 * node + 2)];
+      float* bx = &box_[6 * node];
+      for (int a = 0; a < 3; ++a) {
+        bx[a] = std::min(l[a], r[a]);
+        bx[3 + a] = std::max(l[3 + a], r[3 + a]);
+      }
+    }
   }
 
   // (distance, tree position) a before b in (distance, input row) order.
