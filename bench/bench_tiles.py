@@ -8,6 +8,7 @@ tiling costs PCA in time and peak memory.
     python bench/bench_tiles.py cut --src data/scene20m.las --n 2000000 [--tile-size S]  # fits: whole vs tiled
     python bench/bench_tiles.py model-stream --n 3000000 --tiles 3   # the model from a file, >= 8 tiles
     python bench/bench_tiles.py dask --src data/cut.las --tile-size S   # 2 workers x 1 thread vs 1 x 2
+    python bench/bench_tiles.py passes --src data/cut.las   # CPU of the bounds, bucketing and output passes
 
 `model`: analytic shapes (bounding-box diagonal 1) cut into a tiles x tiles grid; reports
 the angle between tiled and whole-cloud normals (RMSE, max, share within 0.5 deg), the
@@ -36,8 +37,12 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+# The checkout's sne, not an installed copy (the children run `python -m sne` from the checkout root).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 UTM = np.array([512345.0, 4512345.0, 231.0])
 
@@ -293,6 +298,38 @@ def model_stream(args):
             print(f"{kind} vs truth: RMSE {np.sqrt(np.mean(e**2)):.3f} deg")
 
 
+def passes(args):
+    """Each serial pass of a streamed run alone, in this process (CPU and wall seconds)."""
+    import os
+    import tempfile
+
+    from sne import tiles
+    from sne._atomic import atomic_write
+    from sne._validate import Frame
+    from sne.io import stream as st
+
+    src = st.open_source(args.src)
+    c0, w0 = time.process_time(), time.perf_counter()
+    n, _, lo, hi = tiles._bounds_pass(src, False)
+    c1, w1 = time.process_time(), time.perf_counter()
+    frame = Frame.fit(np.stack([lo, hi]))
+    size = args.tile_size / frame.scale
+    layout = tiles.grid_layout(frame.to_internal(lo[None])[0, :2], frame.to_internal(hi[None])[0, :2], size)
+    out = os.path.join(args.tmp, "passes_out" + os.path.splitext(args.src)[1])
+    with tempfile.TemporaryDirectory(dir=args.tmp) as work:
+        tiles._bucket_pass(src, frame, layout, size, 4, work)
+        c2, w2 = time.process_time(), time.perf_counter()
+        with atomic_write(out) as fh:
+            w = st.open_writer(out, fh, src, n, lo, hi)
+            for ch in src.chunks(tiles._FILE_CHUNK):
+                w.write(ch, np.zeros((len(ch), 3), np.float32))
+            w.close()
+        c3, w3 = time.process_time(), time.perf_counter()
+    os.unlink(out)
+    for name, c, w in (("bounds", c1 - c0, w1 - w0), ("bucketing", c2 - c1, w2 - w1), ("output", c3 - c2, w3 - w2)):
+        print(f"{name}: cpu {c:.2f} s ({1e6 * c / n:.2f} us/point), wall {w:.2f} s, {n:,} points")
+
+
 def _noop(x):
     return x
 
@@ -332,7 +369,7 @@ def main():
         kind, src, tile_size, out = sys.argv[2:6]
         return child(kind, src, float(tile_size), out)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("model", "speed", "scene", "stream", "cut", "model-stream", "dask"))
+    ap.add_argument("what", choices=("model", "speed", "scene", "stream", "cut", "model-stream", "dask", "passes"))
     ap.add_argument("--out", default="data/scene20m.las")
     ap.add_argument("--src", default="data/scene20m.las")
     ap.add_argument("--memory-limit", default="1G")
@@ -358,6 +395,8 @@ def main():
         return model_stream(args)
     if args.what == "dask":
         return dask_bench(args)
+    if args.what == "passes":
+        return passes(args)
     if args.what == "model":
         args.n = args.n or 50_000
         model(args)

@@ -119,6 +119,16 @@ def cell_ids(points: np.ndarray, lo: np.ndarray, size: float, nx: int, ny: int) 
     return cell
 
 
+def _stable_argsort(ids: np.ndarray) -> np.ndarray:
+    """`np.argsort(ids, kind="stable")`, as a radix sort when the ids span < 2^16 (NumPy sorts
+    16-bit keys by radix): the same permutation, several times faster on a tile's cells."""
+    if ids.size:
+        lo = int(ids.min())
+        if int(ids.max()) - lo < 1 << 16:
+            return np.argsort((ids - lo).astype(np.uint16), kind="stable")
+    return np.argsort(ids, kind="stable")
+
+
 class TileGrid:
     """The x-y grid of square tiles over `(M, 3)` internal points, and the lookup of the
     points in a tile's square widened by a halo.
@@ -138,7 +148,7 @@ class TileGrid:
             self.lo, self.nx, self.ny = np.asarray(layout[0], dtype=np.float64), int(layout[1]), int(layout[2])
         cell = cell_ids(points, self.lo, self.size, self.nx, self.ny)
         # Stable: each tile's rows stay ascending, i.e. in input order.
-        self.order = np.argsort(cell, kind="stable")
+        self.order = _stable_argsort(cell)
         sorted_cell = cell[self.order]
         del cell
         # Per non-empty tile only: its cell id and its run in `order`.
@@ -485,6 +495,9 @@ _FILE_CHUNK = 1 << 19  # rows per chunk of the bounds, bucketing and output pass
 BYTES_PER_POINT = {"sne": 450, "pca": 140, "jet": 160}
 _BASE_BYTES = {"sne": 400 << 20, "pca": 150 << 20, "jet": 150 << 20}
 _MIN_TILE_POINTS = 20_000
+# A tile's first halo guess, in units of the k-th neighbour distance on an even surface of
+# its x-y density: generous, since a second pass costs a whole halo derivation.
+_GUESS = 5.0
 _MANIFEST = "sne-tiles.json"
 
 
@@ -659,7 +672,7 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
     if plan.reach_k == 0:
         start = float(plan.radius)
     else:
-        start = 3.0 * plan.size * math.sqrt(plan.reach_k / (math.pi * int(plan.counts[t])))
+        start = _GUESS * plan.size * math.sqrt(plan.reach_k / (math.pi * int(plan.counts[t])))
     loaded = 1.5 * start
     for _ in range(_MAX_PASSES):
         near, everything = _subs_near(plan, box, loaded)
@@ -787,7 +800,7 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
         ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
         internal = plan_frame.to_internal(ch.xyz[ok])
         sub = sub_ids(internal, lo, size, nx, ny, fine)
-        order = np.argsort(sub, kind="stable")
+        order = _stable_argsort(sub)
         sub = sub[order]
         rec = np.empty(order.size, dtype=_BUCKET)
         rec["row"] = ch.start + ok[order]
