@@ -16,6 +16,10 @@ High level, used by the CLI:
 * ``write_cloud(path, points, normals=None, properties=None, like=None)``
   picks the format from the extension (see ``WRITE_FORMATS``).
 
+Clouds larger than memory: `sne.io.stream` reads the same formats in chunks (memory
+maps, laspy's chunk iterator, text blocks) and writes them chunk by chunk, for
+`sne.tiles.estimate_normals_file`.
+
 Every reader failure is a `CloudFileError` (a ValueError) whose one-line
 message names the file and the problem (the line or field where it helps);
 missing files, directories and permission problems stay FileNotFoundError,
