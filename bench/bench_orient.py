@@ -2,11 +2,14 @@
 
     python bench/bench_orient.py --meshes ../shared/data/meshes [--points 10000]
         [--o3d-timeout 20] [--speed 100000,1000000] [--o3d-speed-timeout 300] [--k 10]
+        [--input pca|sne]
 
 Accuracy: the held-out test split (`sampling.shape_catalog(meshes, seed=0)["test"]`:
 meshes and analytic shapes) in the six PCPNet variants (`sampling.make_variant`) and
 the virtual scan (`sne.data.scanner.scan`, surface points only). Every method orients the
-same unoriented input: sne PCA normals (k=30). Reported per cloud as the fraction of
+same unoriented input: sne PCA normals (k=30), or with --input sne the default model's
+normals, which adds the column "auto+guide" (auto over `guide="pca"`, what `sne estimate
+--orient` and `sne reconstruct` do with the model's normals). Reported per cloud as the fraction of
 points whose normal has the ground truth's sign, as is ("out") and up to one global
 flip per connected component of sne's k-NN graph ("cons"). Methods: sne mst, sne auto
 (no viewpoint), for scans sne auto with the per-point scanner positions, and Open3D's
@@ -20,14 +23,18 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, not an installed sne
 
-import sne
-from sne.classical import classical_normals
-from sne.data import sampling, scanner
-from sne.data.shapes import sample_analytic
+import numpy as np  # noqa: E402
+
+import sne  # noqa: E402
+from sne.classical import classical_normals  # noqa: E402
+from sne.data import sampling, scanner  # noqa: E402
+from sne.data.shapes import sample_analytic  # noqa: E402
 
 
 def box_with_hole(n, rng):
@@ -113,10 +120,11 @@ def timed(fn, *a, **kw):
 def accuracy(args):
     cat = sampling.shape_catalog(args.meshes, seed=0)["test"]
     variants = list(sampling.VARIANTS) + ["scan"]
+    guided = args.input != "pca"
     print(f"accuracy: {len(cat)} test shapes x {len(variants)} variants, {args.points} points, "
-          f"input sne PCA k=30, orientation k={args.k}; out / cons (%)")
+          f"input {'sne PCA k=30' if not guided else 'the sne model'}, orientation k={args.k}; out / cons (%)")
     head = f"{'shape':24s} {'variant':20s} {'closed':6s} {'sne mst':>13s} {'sne auto':>13s} {'auto+vp':>13s} " \
-           f"{'open3d':>13s} {'t_auto':>7s} {'t_o3d':>7s}"
+           f"{'open3d':>13s} {'t_auto':>7s} {'t_o3d':>7s}" + (f" {'auto+guide':>13s}" if guided else "")
     print(head)
     rows = []
     for si, (name, source) in enumerate(cat):
@@ -140,7 +148,7 @@ def accuracy(args):
             else:
                 p, truth = sampling.make_variant(src, variant, args.points, rng)
                 mask = np.ones(len(p), dtype=bool)
-            n = classical_normals(p, "pca", k=30).astype(np.float32)
+            n = classical_normals(p, "pca", k=30).astype(np.float32) if not guided else sne.estimate_normals(p)
             (o_mst, info), _ = timed(sne.orient_normals, p, n, method="mst", k=args.k, return_info=True)
             labels = info["components"]
             o_auto, t_auto = timed(sne.orient_normals, p, n, method="auto", k=args.k)
@@ -152,6 +160,8 @@ def accuracy(args):
             o3, t3 = open3d_orient(p, n, args.k, args.o3d_timeout)
             r["o3d"] = scores(o3, truth, labels, mask) if o3 is not None else None
             r["t_o3d"] = t3
+            if guided:
+                r["guide"] = scores(sne.orient_normals(p, n, k=args.k, guide="pca"), truth, labels, mask)
             rows.append(r)
 
             def fmt(x):
@@ -159,7 +169,8 @@ def accuracy(args):
 
             t3s = f"{t3:7.2f}" if t3 is not None else f">{args.o3d_timeout:<6.0f}"
             print(f"{name:24s} {variant:20s} {closed!s:6s} {fmt(r['mst'])} {fmt(r['auto'])} "
-                  f"{fmt(r.get('vp'))} {fmt(r['o3d'])} {t_auto:7.3f} {t3s}", flush=True)
+                  f"{fmt(r.get('vp'))} {fmt(r['o3d'])} {t_auto:7.3f} {t3s}" + (f" {fmt(r['guide'])}" if guided else ""),
+                  flush=True)
     print("\nper variant, mean over shapes (out / cons %); o3d over the clouds it finished:")
     for variant in variants:
         sel = [r for r in rows if r["variant"] == variant]
@@ -170,10 +181,17 @@ def accuracy(args):
 
         done = sum(r["o3d"] is not None for r in sel)
         print(f"  {variant:20s} mst {mean('mst', 0)}/{mean('mst', 1)}  auto {mean('auto', 0)}/{mean('auto', 1)}"
-              f"  o3d {mean('o3d', 0)}/{mean('o3d', 1)} ({done}/{len(sel)} finished)")
+              f"  o3d {mean('o3d', 0)}/{mean('o3d', 1)} ({done}/{len(sel)} finished)"
+              + (f"  auto+guide {mean('guide', 0)}/{mean('guide', 1)}" if guided else ""))
     closed_rows = [r for r in rows if r["closed"]]
-    worse = [(r["shape"], r["variant"]) for r in rows if r["o3d"] is not None and r["auto"][1] < r["o3d"][1] - 1e-9]
-    print(f"clouds where sne auto is less consistent than Open3D: {len(worse)} {worse}")
+    for key in ("auto",) + (("guide",) if guided else ()):
+        worse = [(r["shape"], r["variant"]) for r in rows if r["o3d"] is not None and r[key][1] < r["o3d"][1] - 1e-9]
+        print(f"clouds where sne {key} is less consistent than Open3D: {len(worse)} {worse}")
+    if guided:
+        for better, name in ((True, "more"), (False, "less")):
+            sel = [(r["shape"], r["variant"]) for r in rows
+                   if (r["guide"][1] > r["auto"][1] + 1e-9 if better else r["guide"][1] < r["auto"][1] - 1e-9)]
+            print(f"clouds where auto+guide is {name} consistent than auto: {len(sel)} {sel}")
     not_out = [(r["shape"], r["variant"], round(100 * r["auto"][0], 2)) for r in closed_rows if r["auto"][0] < 0.5]
     print(f"closed clouds that sne auto left mostly inward: {not_out}")
     tpp = np.array([r["t_auto"] / r["n"] for r in rows])
@@ -212,6 +230,8 @@ def main():
     ap.add_argument("--speed", default="100000,1000000", help="comma-separated cloud sizes ('' to skip)")
     ap.add_argument("--o3d-speed-timeout", type=float, default=300.0)
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--input", choices=("pca", "sne"), default="pca",
+                    help="unoriented input normals of the accuracy part: sne PCA k=30 or the sne model")
     args = ap.parse_args()
     print(f"sne {sne.__version__}, build {sne.build_info['threads']}, cpus {sne._validate.available_cpus()}")
     if not args.skip_accuracy:

@@ -36,8 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trim", type=float, default=0.02, metavar="Q",
                    help="remove the vertices of the lowest Q density quantile (default 0.02; 0 keeps all)")
     p.add_argument("--trim-distance", type=float, default=3.0, metavar="C",
-                   help="remove the vertices farther than C octree cells from every input point "
-                        "(default 3; 0 keeps them)")
+                   help="remove the vertices farther than C sampling scales (the larger of the octree cell "
+                        "and the median 10th-neighbour distance) from every input point (default 3; 0 keeps them)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all available)")
     p.add_argument("--force", action="store_true", help="overwrite MESH if it exists")
     p.add_argument("-q", "--quiet", action="store_true", help="no summary line")
