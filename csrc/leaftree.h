@@ -130,8 +130,17 @@ class LeafTree {
     }
     const float* qb = &box_[6 * leaf];
     float bound = std::numeric_limits<float>::infinity();  // max over the batch of worst[]
-    // The query leaf first: it fills every result at once with good candidates.
-    scan_leaf(leaf, b, bound);
+    // First fill: the smallest subtree around the query leaf that holds k
+    // points (small k), ranked in one branch-free pass; else the query leaf.
+    size_t seed = leaf;
+    bool ranked = false;
+    if (k <= Batch::kSmallK) {
+      while (seed > 0 && hi_[seed] - lo_[seed] < k) seed = (seed - 1) / 2;
+      ranked = hi_[seed] - lo_[seed] >= k && hi_[seed] - lo_[seed] <= kRankMax;
+      if (ranked) rank_fill(seed, b, bound);
+      else seed = leaf;
+    }
+    if (!ranked) scan_leaf(leaf, b, bound);
     // Depth first, nearer child first; the farther one waits on the stack with
     // its box gap. Pruning compares the box-to-box distance (a lower bound, also
     // in float rounding, of every query-point distance; the margin covers
@@ -145,8 +154,8 @@ class LeafTree {
       b.stack.pop_back();
       if (e.gap * 0.99999f > bound) continue;
       size_t node = e.node;
-      bool pruned = false;
-      while (node < first_leaf) {
+      bool pruned = node == seed;
+      while (!pruned && node < first_leaf) {
         const size_t l = 2 * node + 1, r = l + 1;
         const float dl = box_gap2(qb, &box_[6 * l]), dr = box_gap2(qb, &box_[6 * r]);
         const bool left = dl <= dr;
@@ -157,6 +166,7 @@ class LeafTree {
           break;
         }
         node = left ? l : r;
+        pruned = node == seed;
       }
       if (!pruned && node != leaf) scan_leaf(node, b, bound);
     }
@@ -289,6 +299,47 @@ class LeafTree {
   // (distance, tree position) a before b in (distance, input row) order.
   inline bool before(float da, uint32_t pa, float db, uint32_t pb) const {
     return da < db || (da == db && id_[pa] < id_[pb]);
+  }
+
+  static constexpr size_t kRankMax = 96;
+
+  // Fills every lane with its k best among the points of subtree `node`
+  // (k <= that count <= kRankMax): each candidate's place is the number of
+  // candidates before it in (distance, input row) order, counted without
+  // branches; the k first are kept, sorted. Same result as offering them.
+  void rank_fill(size_t node, Batch& b, float& bound) const {
+    const size_t k = b.k;
+    const uint32_t lo = lo_[node];
+    const size_t c = hi_[node] - lo;
+    float dl[kRankMax];
+    float mx = -1.0f;
+    for (size_t l = 0; l < b.m; ++l) {
+      const float qx = b.qx[l], qy = b.qy[l], qz = b.qz[l];
+      for (size_t j = 0; j < c; ++j) {
+        const float dx = qx - x_[lo + j], dy = qy - y_[lo + j], dz = qz - z_[lo + j];
+        float s = dx * dx;
+        s += dy * dy;
+        s += dz * dz;
+        dl[j] = s;
+      }
+      float* d = b.d.data() + l * k;
+      uint32_t* p = b.p.data() + l * k;
+      const uint32_t* ids = id_.data() + lo;
+      for (size_t j = 0; j < c; ++j) {
+        const float dj = dl[j];
+        const uint32_t ij = ids[j];
+        uint32_t r = 0;
+        for (size_t i = 0; i < c; ++i) r += (dl[i] < dj) | ((dl[i] == dj) & (ids[i] < ij));
+        if (r < k) {
+          d[r] = dj;
+          p[r] = lo + static_cast<uint32_t>(j);
+        }
+      }
+      b.cnt[l] = k;
+      b.worst[l] = d[k - 1];
+      mx = std::max(mx, d[k - 1]);
+    }
+    bound = mx;
   }
 
   // Offers every point of leaf `node` to every query of the batch. The 16
