@@ -899,8 +899,11 @@ def estimate_normals_file(
         file_bytes = os.path.getsize(input_path)
         tiled = tile_size is not None or client is not None or resume is not None
         if not tiled and whole_cloud_bytes(src.size_hint(), method, file_bytes) <= limit:
+            cloud = getattr(src, "cloud", None)  # read whole already (formats without a chunked reader)
+            if cloud is not None and not drop_invalid and not np.isfinite(cloud.points).all():
+                cloud = None  # read again, so that the reader's own error names the first bad point
             src.close()
-            return _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start)
+            return _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud)
 
         work_made, work = False, None
         if resume is not None:
@@ -973,12 +976,13 @@ def estimate_normals_file(
         src.close()
 
 
-def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start) -> dict:
+def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud=None) -> dict:
     """A cloud that fits the budget: read whole, estimate, write (as `sne estimate` always did)."""
     from . import io as sio
     from .api import estimate_normals
 
-    cloud = sio.read_cloud(input_path, allow_invalid=drop_invalid)
+    if cloud is None:
+        cloud = sio.read_cloud(input_path, allow_invalid=drop_invalid)
     opts = dict(options)
     if method == "sne":
         opts.pop("weights", None)

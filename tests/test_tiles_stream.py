@@ -106,6 +106,8 @@ def test_stream_reader_chunks_equal_the_in_memory_reader(tmp_path, pts):
         assert np.array_equal(np.concatenate([c.xyz for c in parts]), cloud.points)
         for name, v in cloud.properties.items():
             assert np.array_equal(np.concatenate([c.props[name] for c in parts]), v), (ext, name)
+        assert stream.count_hint(src) == (len(pts) if ext != ".xyz" else stream.count_hint(src))
+    assert stream.count_hint(tmp_path / "c.las") == len(pts) and stream.count_hint(tmp_path / "nothing.las") is None
     text = tmp_path / "ascii.ply"
     sio.write_cloud(text, pts, properties={"label": np.arange(len(pts), dtype=np.int32)},
                     like=sio.Cloud(pts, meta={"format": ".ply", "text": True}))
@@ -123,6 +125,9 @@ def test_memory_limit_chooses_the_tiling(tmp_path, pts, monkeypatch):
     assert info["tiled"] and info["n_tiles"] >= 4
     for name in ("a.npy", "b.npy"):
         assert np.array_equal(np.load(tmp_path / name)[["nx", "ny", "nz"]].tolist(), ref.tolist())
+    pcd = write_input(tmp_path / "in.pcd", sio.read_cloud(src).points)  # read whole, once, then estimated whole
+    info = estimate_normals_file(pcd, tmp_path / "p.npy", "pca", 20, memory_limit="4G")
+    assert not info["tiled"] and np.array_equal(np.load(tmp_path / "p.npy")[["nx", "ny", "nz"]].tolist(), ref.tolist())
     with pytest.raises(ValueError, match="memory_limit"):
         estimate_normals_file(src, tmp_path / "c.npy", "pca", memory_limit="lots")
 

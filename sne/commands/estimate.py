@@ -405,19 +405,11 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     size = inp.stat().st_size
     if whole_cloud_bytes(0, args.method, size) > limit:
         return True
-    if inp.suffix.lower() in (".npy", ".ply", ".las", ".laz", ".xyz"):
-        from ..io import stream
+    from ..io import stream
 
-        try:
-            src = stream.open_source(inp)
-        except ValueError:
-            return False  # the in-memory reader says what is wrong
-        try:
-            n = src.size_hint()
-        finally:
-            src.close()
-    else:
-        n = size // 16
+    n = stream.count_hint(inp)
+    if n is None:
+        n = size // 16  # PCD, or a file the in-memory reader will describe
     return whole_cloud_bytes(n, args.method, size) > limit
 
 

@@ -40,7 +40,7 @@ import numpy as np
 
 from ._common import NORMAL_NAMES, PCD_NORMAL_NAMES, CloudFileError, ext_of, open_check, reader_errors
 
-__all__ = ["CHUNK_ROWS", "Chunk", "Source", "open_source", "open_writer", "STREAM_READ", "STREAM_WRITE"]
+__all__ = ["CHUNK_ROWS", "Chunk", "Source", "count_hint", "open_source", "open_writer", "STREAM_READ", "STREAM_WRITE"]
 
 CHUNK_ROWS = 1 << 20
 _TEXT_BLOCK = 32 << 20  # bytes of text parsed at a time
@@ -96,6 +96,36 @@ def open_source(path) -> Source:
         if ext == ".xyz":
             return _TextSource(path)
     return _WholeSource(path)
+
+
+def count_hint(path) -> int | None:
+    """The point count from the header alone (text: estimated from the first MB; None for a
+    format whose count needs more, or a file that does not parse): never reads the points."""
+    ext = ext_of(path)
+    try:
+        with reader_errors(path, ext):
+            if ext == ".npy":
+                from .npy import _header
+
+                with open_check(path, ".npy") as fh:
+                    shape = _header(path, fh)[0]
+                return int(shape[0]) if shape else None
+            if ext == ".ply":
+                from . import ply
+
+                elements = ply._parse_header(path, _read_head(path, ".ply"))[1]
+                vertex = next((e for e in elements if e.name == "vertex"), None)
+                return None if vertex is None else int(vertex.count)
+            if ext in (".las", ".laz"):
+                from . import las
+
+                with las._laspy().open(str(path)) as reader:
+                    return int(reader.header.point_count)
+            if ext == ".xyz":
+                return _TextSource(path).size_hint()
+    except (ValueError, OSError):
+        return None
+    return None
 
 
 # --------------------------------------------------------------------------- sources
