@@ -378,7 +378,7 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
     import torch
     from tqdm import tqdm
 
-    from .nn.checkpoint import read_checkpoint, save_checkpoint
+    from .nn.checkpoint import load_model, read_checkpoint, save_checkpoint
     from .nn.model import SNETransformer, sin_loss
 
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -473,11 +473,29 @@ def train(mcfg: ModelConfig, tcfg: TrainConfig, out_dir: str | os.PathLike, *, m
         state["elapsed"] += now - t_mark
         t_mark = now
 
-    if _average_over(state.get("val_variants", val_variants)) != _average_over(val_variants):
-        # the average is over other categories: the best so far is no longer comparable
-        print(f"validation average now over {_average_over(val_variants)}: best_val restarts", file=sys.stderr)
-        state["best_val"] = math.inf
+    protocol = {"average_over": _average_over(val_variants), "val_queries": tcfg.val_queries,
+                "val_points": tcfg.val_points}
+    if ckpt is not None:
+        old_train = (ckpt.get("metadata") or {}).get("train_config") or {}
+        old_protocol = state.get("val_protocol") or {
+            "average_over": _average_over(state.get("val_variants", val_variants)),
+            "val_queries": old_train.get("val_queries", tcfg.val_queries),
+            "val_points": old_train.get("val_points", tcfg.val_points)}
+        if old_protocol != protocol:
+            # Validation averages under another protocol do not compare: score the best model
+            # so far under the new one, so that best.pt is only replaced by a better model.
+            changed = ", ".join(f"{k} {old_protocol.get(k)!r} -> {v!r}" for k, v in protocol.items()
+                                if old_protocol.get(k) != v)
+            state["best_val"] = math.inf
+            if (out / "best.pt").exists() and val_clouds:
+                best_model, _ = load_model(out / "best.pt", device)
+                state["best_val"] = validate(best_model, val_clouds, val_q, device)["average"]
+                del best_model
+            if not quiet:
+                print(f"validation protocol changed ({changed}): best so far re-scored as "
+                      f"{state['best_val']:.3f}", file=sys.stderr)
     state["val_variants"] = val_variants
+    state["val_protocol"] = protocol
     if init_weights and val_clouds:
         # the starting point's own validation: the campaign's best.pt must beat it
         val = validate(model, val_clouds, val_q, device)

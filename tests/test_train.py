@@ -224,3 +224,33 @@ def test_sigterm_stops_with_a_resumable_checkpoint(tmp_path):
     assert "stopped by SIGTERM" in err and "epoch 1: loss" in err
     state = json.loads(read_checkpoint(out / "last.pt")["train_state"])
     assert state["step"] >= 6 and state["epoch"] < 1000
+
+
+def test_changed_validation_protocol_rescores_the_best_so_far(tmp_path, capsys):
+    """More validation queries on resume: the old best is re-scored under the new protocol, so a
+    later epoch replaces best.pt only if it is better under that protocol."""
+    cfg = tmp_path / "resume.toml"
+    cfg.write_text(RESUME_TOML.replace("epochs = 4", "epochs = 1"))
+    out = tmp_path / "run"
+    assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
+    best_before = (out / "best.pt").read_bytes()
+    cfg.write_text(RESUME_TOML.replace("epochs = 4", "epochs = 2").replace("val_queries = 10", "val_queries = 25"))
+    capsys.readouterr()
+    assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "validation protocol changed (val_queries 10 -> 25)" in err
+    rescored = float(err.split("re-scored as ")[1].split()[0])
+    # the re-score is best.pt's validation under 25 queries, computed independently here
+    from sne.train import build_clouds, discover_shapes, load_config, validate, validation_queries
+
+    _, tcfg = load_config(cfg)
+    clouds = build_clouds(discover_shapes(None, True, tcfg.split_seed)["val"], list(tcfg.val_variants or tcfg.variants),
+                          tcfg.val_points, 12345, 0)
+    if (out / "best.pt").read_bytes() == best_before:
+        model, _ = load_model(out / "best.pt")
+        assert validate(model, clouds, validation_queries(clouds, 25, seed=1), "cpu")["average"] == pytest.approx(
+            rescored, abs=1e-6)
+    # a resume with the same protocol does not re-score
+    cfg.write_text(RESUME_TOML.replace("epochs = 4", "epochs = 3").replace("val_queries = 10", "val_queries = 25"))
+    assert cli.main(["train", "--config", str(cfg), "--out", str(out), "--resume"]) == 0
+    assert "validation protocol changed" not in capsys.readouterr().err
