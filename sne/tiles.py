@@ -37,10 +37,10 @@ so is its float32-resolution threshold (fixed by the frame's [-1, 1] bound, not 
 tile's extent). Neighbours come back sorted by distance with ties ordered
 by input row, and a tile keeps the input's row order, so the fit sums in the same
 order. Interior normals are then identical to `estimate_normals` on the whole cloud.
-One exception: distinct points at exactly the same float32 distance competing for the
-k-th place (lattice data; copies of one point are harmless) are chosen by kd-tree
-position, which differs between a tile and the whole cloud (on a 60 x 60 lattice 9 % of
-the normals differ, by at most 0.03 deg).
+Distinct points at exactly the same float32 distance competing for the k-th place
+(lattice data) go to the lower input row (`csrc/leaftree.h`), which does not depend on
+the tree, so lattices are identical too (a radius-only neighbourhood takes every point
+within the radius, so it has no such tie).
 
 The model (method "sne") sees complete patches around every interior centre (the reach
 is the P-th neighbour distance), but its cover (which centres, hence which patches reach

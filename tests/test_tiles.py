@@ -42,10 +42,10 @@ def test_identical_to_whole_cloud_uneven_density(cloud, method, k):
     assert np.array_equal(got, ref)
 
 
-def test_duplicates_identical_lattice_ties_close():
-    """Exact duplicates are harmless (a tie between copies picks the same coordinates); on
-    an exact lattice, equal distances competing for the k-th place are settled by kd-tree
-    position (the documented exception), so there the normals are only close."""
+def test_duplicates_and_lattice_ties_identical():
+    """Exact duplicates are harmless (a tie between copies picks the same coordinates), and on
+    an exact lattice equal distances competing for the k-th place go to the lower input row
+    (csrc/leaftree.h), which a tile keeps in input order: identical there too."""
     rng = np.random.default_rng(4)
     xy = rng.random((5000, 2)) * 20.0
     p = np.c_[xy, np.sin(xy[:, 0])]
@@ -53,9 +53,9 @@ def test_duplicates_identical_lattice_ties_close():
     assert np.array_equal(estimate_normals_tiled(dup, 4.0, "pca", 30), sne.estimate_normals(dup, method="pca", k=30))
     g = np.stack(np.meshgrid(np.arange(60.0), np.arange(60.0)), -1).reshape(-1, 2)
     lattice = np.c_[g, 0.1 * np.sin(g[:, 0] / 5.0)]
-    a = estimate_normals_tiled(lattice, 10.0, "pca", 30)
-    b = sne.estimate_normals(lattice, method="pca", k=30)
-    assert np.min(np.abs(np.sum(a.astype(np.float64) * b, axis=1))) > np.cos(np.radians(0.1))
+    for method, k in (("pca", 16), ("pca", 30), ("jet", 30)):
+        a = estimate_normals_tiled(lattice, 10.0, method, k)
+        assert np.array_equal(a, sne.estimate_normals(lattice, method=method, k=k)), (method, k)
 
 
 def test_identical_georeferenced_float64(cloud):
