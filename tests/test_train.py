@@ -192,8 +192,10 @@ def test_train_device_script_dry_run_on_cpu(tmp_path):
 
     env = {**os.environ, "CONFIG": str(TINY), "DEVICE": "cpu", "MESHES": "", "INIT": "", "OUT": str(tmp_path),
            "MINUTES": "5", "PYTHON": sys.executable, "PYTHONPATH": str(ROOT)}
+    # The timeout only guards against a hang: the run takes ~20 s alone, but over 120 s was
+    # seen beside a 2-thread evaluation on 2 cores.
     r = subprocess.run(["bash", str(ROOT / "scripts" / "train-device.sh"), "--epochs", "1"], env=env,
-                       capture_output=True, text=True, timeout=120, check=False)
+                       capture_output=True, text=True, timeout=900, check=False)
     assert r.returncode == 0, r.stderr
     run = tmp_path / "device-run"
     assert json.loads(r.stdout.strip().splitlines()[-1])["epochs"] == 1
