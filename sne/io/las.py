@@ -219,6 +219,38 @@ def _fits(points, scales, offsets) -> bool:
     return bool(np.all(np.maximum(np.abs(lo - offsets), np.abs(hi - offsets)) / scales <= 2**31 - 2))
 
 
+
+def set_scales(header, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Scales and offsets for a new file whose points span [lo, hi]: a power-of-ten scale that
+    keeps the int32 coordinates in range (at most 1 mm for objects under 2000 km)."""
+    extent = float(np.max(hi - lo))
+    scale = 10.0 ** np.ceil(np.log10(max(extent, 1e-9) / 2e9))
+    scale = min(max(scale, 1e-9), 1e-3) if extent < 2e6 else scale
+    header.scales, header.offsets = np.full(3, scale), np.floor(lo)
+
+
+def add_extra_dims(laspy, header, extra: list, path, props: dict, with_normals: bool) -> None:
+    """Add to `header` the extra-bytes dimensions `extra` (kept from the input) plus one per
+    user property LAS has no standard field for, and nx, ny, nz when `with_normals` (shared
+    by the whole-file and the chunked writer). ValueError naming `path` for a list property."""
+    standard = set(header.point_format.dimension_names)
+    known = {e.name for e in extra}
+    for k, v in props.items():
+        if k in ("X", "Y", "Z", "x", "y", "z") or k in standard or k in known:
+            continue
+        if with_normals and k in NORMAL_NAMES:
+            continue
+        if v.dtype == object:
+            raise ValueError(f"{path}: property {k!r} has rows of different lengths (a PLY list property); "
+                             "LAS cannot hold it")
+        dt = np.dtype(np.uint8) if v.dtype == np.bool_ else v.dtype
+        extra.append(laspy.ExtraBytesParams(name=k, type=np.dtype((dt, v.shape[1])) if v.ndim == 2 else dt))
+        known.add(k)
+    if with_normals:
+        extra += [laspy.ExtraBytesParams(name=nn, type=np.float32) for nn in NORMAL_NAMES if nn not in known]
+    if extra:
+        header.add_extra_dims(extra)
+
 def write_cloud_las(path, points, normals, props, meta, ext) -> None:
     laspy = _laspy()
     points = np.asarray(points, dtype=np.float64)
@@ -228,28 +260,8 @@ def write_cloud_las(path, points, normals, props, meta, ext) -> None:
     else:
         header, extra = laspy.LasHeader(point_format=3, version="1.2"), []
     if like is None or not _fits(points, np.asarray(header.scales), np.asarray(header.offsets)):
-        lo, hi = points.min(axis=0), points.max(axis=0)
-        extent = float(np.max(hi - lo)) if len(points) else 1.0
-        scale = 10.0 ** np.ceil(np.log10(max(extent, 1e-9) / 2e9))
-        scale = min(max(scale, 1e-9), 1e-3) if extent < 2e6 else scale
-        header.scales, header.offsets = np.full(3, scale), np.floor(lo)
-    standard = set(header.point_format.dimension_names)
-    known = {e.name for e in extra}
-    for k, v in props.items():
-        if k in ("X", "Y", "Z", "x", "y", "z") or k in standard or k in known:
-            continue
-        if normals is not None and k in NORMAL_NAMES:
-            continue
-        if v.dtype == object:
-            raise ValueError(f"{path}: property {k!r} has rows of different lengths (a PLY list property); "
-                             "LAS cannot hold it")
-        dt = np.dtype(np.uint8) if v.dtype == np.bool_ else v.dtype
-        extra.append(laspy.ExtraBytesParams(name=k, type=np.dtype((dt, v.shape[1])) if v.ndim == 2 else dt))
-        known.add(k)
-    if normals is not None:
-        extra += [laspy.ExtraBytesParams(name=nn, type=np.float32) for nn in NORMAL_NAMES if nn not in known]
-    if extra:
-        header.add_extra_dims(extra)
+        set_scales(header, points.min(axis=0), points.max(axis=0))
+    add_extra_dims(laspy, header, extra, path, props, normals is not None)
     las = laspy.LasData(header)
     record = meta.get("las_record")
     same_rows = record is not None and len(record) == len(points)

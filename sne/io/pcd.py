@@ -142,11 +142,12 @@ def _read_pcd(path, raw: bytes) -> Cloud:
     return from_structured(path, data, meta, PCD_NORMAL_NAMES)
 
 
-def write_cloud_pcd(path, points, normals, props, meta) -> None:
-    data = structured(path, points, normals, props, point_dtype(points, meta), PCD_NORMAL_NAMES)
+def header_fields(path, dtype: np.dtype) -> tuple[list[str], list[str], list[str], list[str]]:
+    """The FIELDS, SIZE, TYPE and COUNT entries of a structured point dtype (shared by the
+    whole-file and the chunked writer); ValueError naming `path` for a field PCD cannot hold."""
     names, sizes, types, counts = [], [], [], []
-    for name in data.dtype.names:
-        dt, shape = data.dtype[name].base, data.dtype[name].shape
+    for name in dtype.names:
+        dt, shape = dtype[name].base, dtype[name].shape
         if dt.kind not in "iuf":
             raise ValueError(f"{path}: PCD field {name!r}: unsupported dtype {dt}")
         if " " in name or not name:
@@ -155,6 +156,12 @@ def write_cloud_pcd(path, points, normals, props, meta) -> None:
         sizes.append(str(dt.itemsize))
         types.append({"f": "F", "i": "I", "u": "U"}[dt.kind])
         counts.append(str(shape[0] if shape else 1))
+    return names, sizes, types, counts
+
+
+def write_cloud_pcd(path, points, normals, props, meta) -> None:
+    data = structured(path, points, normals, props, point_dtype(points, meta), PCD_NORMAL_NAMES)
+    names, sizes, types, counts = header_fields(path, data.dtype)
     n = points.shape[0]
     ascii_ = meta.get("data") == "ascii"
     vp = meta.get("viewpoint") or ["0", "0", "0", "1", "0", "0", "0"]

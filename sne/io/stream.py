@@ -561,6 +561,7 @@ class _PcdWriter(ChunkWriter):
 
     def _write(self, chunk, normals):
         from ._common import float_fmt, point_dtype, structured
+        from .pcd import header_fields
         from .text import format_rows
 
         meta = self.meta if self.meta.get("format") == ".pcd" else {}
@@ -568,17 +569,7 @@ class _PcdWriter(ChunkWriter):
         ascii_ = meta.get("data") == "ascii"
         if self.dtype is None:
             self.dtype = data.dtype
-            names, sizes, types, counts = [], [], [], []
-            for name in data.dtype.names:
-                dt, shape = data.dtype[name].base, data.dtype[name].shape
-                if dt.kind not in "iuf":
-                    raise ValueError(f"{self.path}: PCD field {name!r}: unsupported dtype {dt}")
-                if " " in name or not name:
-                    raise ValueError(f"{self.path}: PCD field name {name!r} must be non-empty without spaces")
-                names.append(name)
-                sizes.append(str(dt.itemsize))
-                types.append({"f": "F", "i": "I", "u": "U"}[dt.kind])
-                counts.append(str(shape[0] if shape else 1))
+            names, sizes, types, counts = header_fields(self.path, data.dtype)
             vp = meta.get("viewpoint") or ["0", "0", "0", "1", "0", "0", "0"]
             self.fh.write((
                 "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
@@ -619,26 +610,10 @@ class _LasWriter(ChunkWriter):
             header, extra = laspy.LasHeader(point_format=3, version="1.2"), []
         box = np.stack([self.lo, self.hi])
         if like is None or not las._fits(box, np.asarray(header.scales), np.asarray(header.offsets)):
-            extent = float(np.max(self.hi - self.lo))
-            scale = 10.0 ** np.ceil(np.log10(max(extent, 1e-9) / 2e9))
-            scale = min(max(scale, 1e-9), 1e-3) if extent < 2e6 else scale
-            header.scales, header.offsets = np.full(3, scale), np.floor(self.lo)
+            las.set_scales(header, self.lo, self.hi)
         self.same_xyz = like is not None and np.array_equal(header.scales, like.scales) \
             and np.array_equal(header.offsets, like.offsets)
-        standard = set(header.point_format.dimension_names)
-        known = {e.name for e in extra}
-        for k, v in chunk.props.items():
-            if k in ("X", "Y", "Z", "x", "y", "z") or k in standard or k in known or k in NORMAL_NAMES:
-                continue
-            if v.dtype == object:
-                raise ValueError(f"{self.path}: property {k!r} has rows of different lengths (a PLY list property); "
-                                 "LAS cannot hold it")
-            dt = np.dtype(np.uint8) if v.dtype == np.bool_ else v.dtype
-            extra.append(laspy.ExtraBytesParams(name=k, type=np.dtype((dt, v.shape[1])) if v.ndim == 2 else dt))
-            known.add(k)
-        extra += [laspy.ExtraBytesParams(name=nn, type=np.float32) for nn in NORMAL_NAMES if nn not in known]
-        if extra:
-            header.add_extra_dims(extra)
+        las.add_extra_dims(laspy, header, extra, self.path, chunk.props, with_normals=True)
         self.header = header
         self.writer = laspy.open(self.fh, mode="w", header=header, do_compress=(ext == ".laz"), closefd=False)
 
