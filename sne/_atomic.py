@@ -13,6 +13,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from ._signals import raise_if_interrupted
+
 
 def output_folder(path: str | os.PathLike, what: str = "output") -> Path:
     """The folder an output file `path` goes in, after checking that `path` is not a folder
@@ -42,6 +44,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[str]:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         yield tmp
+        raise_if_interrupted()  # a Ctrl-C that something swallowed still stops the commit
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -92,10 +92,13 @@ def _run(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Run `sne` with `argv` (default sys.argv[1:]); returns the exit code."""
+    from . import _signals
+
     argv = sys.argv[1:] if argv is None else list(argv)
     previous = None
     with contextlib.suppress(ValueError):  # not the main thread: leave SIGTERM alone
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    previous_sigint = _signals.install_cli_handler()
     try:
         return _run(argv)
     except KeyboardInterrupt:
@@ -107,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if previous_sigint is not None:
+            signal.signal(signal.SIGINT, previous_sigint)
+        # Else `python -m sne` could die of SIGINT at exit, not return 130 (see sne._signals).
+        _signals.clear_unhandled_interrupt()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -40,15 +40,17 @@ from collections.abc import Callable, Iterator
 from typing import NamedTuple
 
 import numpy as np
-import torch
 
 from . import _core
 from . import patches as _patches
+from ._signals import import_torch
 from ._validate import as_cloud, check_int, resolve_workers
 from .cover import IDENTITY, MIN_COVER_FRACTION, check_cover_fraction, cover, select_centers
 from .dedupe import dedupe
 from .knn import KDTree
 from .merge import Merger, merge_normals, patch_weights
+
+torch = import_torch()  # Ctrl-C held back during torch's import: see sne._signals
 
 MODES = ("cover", "per-point")
 MIN_POINTS = 3

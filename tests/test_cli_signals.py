@@ -102,3 +102,21 @@ def test_signal_while_computing(tmp_path, sig, code):
     assert rc == code, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert _leftovers(tmp_path, out) == []
+
+
+@pytest.mark.parametrize("delay", [0.6, 0.75, 0.9, 1.05, 1.2, 1.35, 1.5, 1.7])
+def test_sigint_at_any_moment_of_start_up(tmp_path, delay):
+    """Ctrl-C during start-up lands in torch's import, a dataclass's string exec or the
+    model run, depending on the moment: each once gave an abort (rc -6) or a death by
+    SIGINT at exit (rc -2) instead of 130 (see sne._signals)."""
+    inp, out = tmp_path / "in.npy", tmp_path / "out.ply"
+    _cloud(inp, 30_000)
+    proc = _start(tmp_path, inp, "-o", out, "-q", "--threads", "1")
+    time.sleep(delay)
+    if proc.poll() is not None:
+        pytest.fail(f"sne estimate finished before the signal: {proc.returncode}")
+    proc.send_signal(signal.SIGINT)
+    rc, err = _finish(proc)
+    assert rc == 130, err
+    assert err.strip().splitlines() == ["sne: interrupted"]
+    assert _leftovers(tmp_path, out) == []

@@ -7,3 +7,7 @@ config inside). In: patch-local coordinates `(B, P, 3)` and in-patch graphs `(B,
 out: per-point unoriented normals `(B, P, 3)` in the patch frame. No file or cloud I/O
 beyond the checkpoint files.
 """
+from .._signals import import_torch
+
+# First, before the submodules' own `import torch`: torch's import with Ctrl-C held back.
+import_torch()
