@@ -46,9 +46,11 @@ def install_cli_handler():
     the previous handler for `signal.signal` to restore, or None off the main thread or
     where SIGINT is ignored (a background job: Ctrl-C is not meant for it)."""
     global _cli_interrupted
-    _cli_interrupted = False
     if not _on_main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         return None
+    if signal.getsignal(signal.SIGINT) is _cli_handler:
+        return _cli_handler  # installed by `python -m sne` before the imports: same run, keep its record
+    _cli_interrupted = False
     return signal.signal(signal.SIGINT, _cli_handler)
 
 

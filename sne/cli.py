@@ -79,11 +79,16 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 def _run(argv: list[str]) -> int:
     import importlib
 
+    from ._signals import held_interrupts
     from .commands._common import CLIError, describe_error
 
-    args = build_parser(argv).parse_args(argv)
+    # The command's imports (numpy's C init turns a KeyboardInterrupt into an ImportError)
+    # run with Ctrl-C held back; it is delivered when they are done.
+    with held_interrupts():
+        args = build_parser(argv).parse_args(argv)
     try:
-        module = importlib.import_module(args._module)
+        with held_interrupts():
+            module = importlib.import_module(args._module)
         return int(module.main(args) or 0)
     except (CLIError, ValueError, OSError, ImportError) as exc:
         print(f"sne {args.command}: error: {describe_error(exc)}", file=sys.stderr)
@@ -100,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
     previous_sigint = _signals.install_cli_handler()
     try:
+        _signals.raise_if_interrupted()  # one swallowed while `python -m sne` imported this
         return _run(argv)
     except KeyboardInterrupt:
         print("sne: interrupted", file=sys.stderr)

@@ -72,7 +72,8 @@ def test_held_interrupts_off_the_main_thread_holds_nothing(restore_sigint):
 
 def test_swallowed_cli_interrupt_stops_the_commit(tmp_path, restore_sigint):
     """A Ctrl-C that some callback swallowed must not let the output be renamed into place."""
-    assert _signals.install_cli_handler() is not None
+    previous = _signals.install_cli_handler()
+    assert previous is not None
     try:
         signal.raise_signal(signal.SIGINT)
     except KeyboardInterrupt:
@@ -81,7 +82,8 @@ def test_swallowed_cli_interrupt_stops_the_commit(tmp_path, restore_sigint):
     with pytest.raises(KeyboardInterrupt), _atomic.atomic_write(target, "w") as fh:
         fh.write("data")
     assert list(tmp_path.iterdir()) == []
-    # A new CLI run starts clean.
+    # A new CLI run (the last one restored the handler it found) starts clean.
+    signal.signal(signal.SIGINT, previous)
     _signals.install_cli_handler()
     with _atomic.atomic_write(target, "w") as fh:
         fh.write("data")
