@@ -35,6 +35,20 @@ def check_cover_fraction(cover_fraction) -> float:
     return float(cover_fraction)
 
 
+def visit_order(candidates: np.ndarray, keys: np.ndarray, seed: int) -> np.ndarray:
+    """The candidates `(M,)` int64 in the cover's visiting order: sorted by a hash
+    (splitmix64) of their `keys` `(N,)` int64 and the seed, ties by index. A pseudo-random
+    order that depends on nothing but each point's own key, so a sub-cloud whose keys are
+    its rows in a larger cloud visits its points in the larger cloud's relative order."""
+    mask = np.uint64(0xFFFFFFFFFFFFFFFF)
+    with np.errstate(over="ignore"):
+        z = keys[candidates].astype(np.uint64) + np.uint64((int(seed) * 0x9E3779B97F4A7C15 + 1) & 0xFFFFFFFFFFFFFFFF)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9) & mask
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB) & mask
+        z = z ^ (z >> np.uint64(31))
+    return candidates[np.argsort(z, kind="stable")]
+
+
 def _inside(pt, reach2: float) -> np.ndarray:
     """(B, P) bool: patch points within in-plane distance sqrt(reach2) of the centre."""
     local = np.asarray(pt.local)
@@ -98,6 +112,7 @@ def select_centers(
     tree=None,
     candidates: np.ndarray | None = None,
     seed: int = 0,
+    keys: np.ndarray | None = None,
     workers: int = -1,
     relax_iterations: int = RELAX_ITERATIONS,
     block_size: int = COVER_BLOCK,
@@ -115,22 +130,27 @@ def select_centers(
     the noisy validation clouds for the same in-plane spacing.
 
     Construction (all steps seeded by `seed`, deterministic):
-    1. greedy seeds at a wider spacing (cover_fraction x 1.3): candidates in random
-       order, an uncovered one becomes a centre;
+    1. greedy seeds at a wider spacing (cover_fraction x 1.3): candidates in a
+       pseudo-random order (`visit_order`: a hash of each point's key), an uncovered
+       one becomes a centre;
     2. `relax_iterations` Lloyd steps over the candidates even out the spacing
        (random greedy centres cluster; this saved ~11 % of the patches on clean clouds);
     3. greedy gap filling with the true rule, so the cover is complete.
     relax_iterations=0 is the plain random greedy.
 
     candidates: `(M,)` int64 point indices that must be covered (default all); centres
-    are drawn from them. block_size: candidates whose patches are extracted at once
+    are drawn from them. keys: `(N,)` int64 distinct ids that set the visiting order
+    (default the row numbers), increasing with the row. Every step is local (a centre
+    depends only on points within a few patch radii), so a sub-cloud whose keys are its
+    rows in a larger cloud gets, away from its edges, the larger cloud's centres: how
+    tiles reproduce the whole-cloud run (sne.tiles). block_size: candidates whose patches are extracted at once
     (does not change the result). Returns `(C,)` int64 centre indices.
     """
-    return cover(points, patch_size, cover_fraction, tree=tree, candidates=candidates, seed=seed,
+    return cover(points, patch_size, cover_fraction, tree=tree, candidates=candidates, seed=seed, keys=keys,
                   workers=workers, relax_iterations=relax_iterations, block_size=block_size)[0]
 
 
-def cover(points, patch_size, cover_fraction, *, tree=None, candidates=None, seed=0, workers=-1,
+def cover(points, patch_size, cover_fraction, *, tree=None, candidates=None, seed=0, keys=None, workers=-1,
            relax_iterations=RELAX_ITERATIONS, block_size=COVER_BLOCK, min_radius: bool = False):
     """`select_centers`, plus (with `min_radius`) the narrowest radius of any cover patch
     holding each point, `(N,)` float64, taken from the patches the cover extracts anyway
@@ -152,8 +172,13 @@ def cover(points, patch_size, cover_fraction, *, tree=None, candidates=None, see
         cand = np.arange(n, dtype=np.int64)
     else:
         cand = np.unique(np.asarray(candidates, dtype=np.int64))
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(cand)
+    if keys is None:
+        keys = np.arange(n, dtype=np.int64)
+    else:
+        keys = np.asarray(keys)
+        if keys.shape != (n,) or keys.dtype.kind not in "iu":
+            raise ValueError(f"keys: expected a ({n},) integer array, got shape {keys.shape} dtype {keys.dtype}")
+    order = visit_order(cand, keys, seed)
     reach2 = float(cover_fraction)  # squared in-plane radius
     covered = np.zeros(n, dtype=bool)
     r_min = np.full(n, np.inf, dtype=np.float64) if min_radius else None

@@ -216,6 +216,30 @@ def _centre_predictions(batches: Iterator[PatchBatch], progress, total: int) -> 
     return out
 
 
+def _point_ids(point_ids, n_total: int, valid) -> np.ndarray:
+    """`(n_valid,)` int64 cover keys: the given ids (checked) or the input rows."""
+    if point_ids is None:
+        return np.arange(n_total, dtype=np.int64) if valid is None else np.flatnonzero(valid).astype(np.int64)
+    ids = np.asarray(point_ids)
+    if ids.shape != (n_total,) or ids.dtype.kind not in "iu":
+        raise ValueError(f"point_ids: expected a ({n_total},) integer array, got shape {ids.shape} dtype {ids.dtype}")
+    ids = ids.astype(np.int64, copy=False)
+    if n_total > 1 and not np.all(ids[1:] > ids[:-1]):
+        raise ValueError("point_ids: expected distinct ids increasing with the row")
+    return ids if valid is None else ids[valid]
+
+
+def _holding(tree: KDTree, centres: np.ndarray, q_local: np.ndarray, P: int, workers: int) -> np.ndarray:
+    """The centres `(C,)` whose P-point patches hold at least one of the points `q_local`."""
+    wanted = np.zeros(tree.n, dtype=bool)
+    wanted[q_local] = True
+    keep = np.zeros(centres.size, dtype=bool)
+    for c0 in range(0, centres.size, 4096):
+        pt = _patches.extract_at(None, centres[c0 : c0 + 4096], P, tree=tree, workers=workers, allow_smaller=True)
+        keep[c0 : c0 + 4096] = wanted[np.asarray(pt.indices)].any(axis=1)
+    return centres[keep]
+
+
 def _query_rows(query_indices, valid, n_total):
     """Query indices refer to the caller's rows; map them onto the valid subset.
     Returns (q (M,) int64 or None, q_valid (M,) bool or None, q_local (M',) int64 or None)."""
@@ -241,6 +265,8 @@ def predict_normals(
     weights=None,
     mode: str = "cover",
     query_indices=None,
+    cover_scope: str = "query",
+    point_ids=None,
     batch_size: int = 16,
     threads: int | None = None,
     parallel: str = "batches",
@@ -265,6 +291,13 @@ def predict_normals(
     query_indices: `(M,)` int64 indices into `points`; only those points' normals are
         returned, `(M, 3)`. In cover mode only the query points need covering, so
         fewer patches run (they still see their full neighbourhood). Default: all points.
+    cover_scope: with query_indices in cover mode, "query" (default) covers only the
+        query points; "cloud" computes the whole cloud's cover and runs only its
+        patches that hold a query point, so the query points get the normals of the
+        whole-cloud run (up to float rounding), at the cost of the patches near them.
+    point_ids: `(N,)` integer ids, distinct and increasing with the row, that seed the
+        cover's visiting order (default the row numbers). A tile given its rows in the
+        whole cloud then gets, away from its edges, the whole cloud's cover (sne.tiles).
     batch_size: patches per model call. chunk_size: patches extracted and merged at a
         time (bounds memory; default `max(64 * batch_size, 1024)`); it does not change
         the result.
@@ -328,6 +361,8 @@ def predict_normals(
         raise ValueError(f"outlier_ratio must be a positive number or None, got {outlier_ratio!r}")
     if progress is not None and not callable(progress):
         raise TypeError("progress must be a callable progress(done, total)")
+    if cover_scope not in ("query", "cloud"):
+        raise ValueError(f"cover_scope must be 'query' or 'cloud', got {cover_scope!r}")
     dev = _check_device(device)
 
     # Stage 1: the boundary.
@@ -335,6 +370,7 @@ def predict_normals(
     pts_all, valid = cloud.points, cloud.valid
     n_total, n = cloud.n_input, cloud.points.shape[0]
     q, q_valid, q_local = _query_rows(query_indices, valid, n_total)
+    ids = _point_ids(point_ids, n_total, valid)
 
     # Stage 2: exact duplicates are predicted once; `expand` maps results back.
     dup = dedupe(pts_all)
@@ -342,6 +378,7 @@ def predict_normals(
     if dup is not None:
         keep, expand = dup
         pts_all = np.ascontiguousarray(pts_all[keep])
+        ids = ids[keep]
         if q_local is not None:
             q_local = expand[q_local]
     n_unique = pts_all.shape[0]
@@ -372,8 +409,11 @@ def predict_normals(
         r_min = None
         if mode == "cover":
             # r_min: narrowest cover patch holding each point, for the merge's outlier guard.
-            centres, r_min = cover(pts_all, P, cover_fraction, tree=tree, candidates=q_local, seed=seed,
-                                   workers=workers, min_radius=outlier_ratio is not None)
+            whole = q_local is not None and cover_scope == "cloud"
+            centres, r_min = cover(pts_all, P, cover_fraction, tree=tree, candidates=None if whole else q_local,
+                                   seed=seed, keys=ids, workers=workers, min_radius=outlier_ratio is not None)
+            if whole:
+                centres = _holding(tree, centres, q_local, P, workers)
             # Spatially coherent order: each chunk of centres then shares tree nodes and
             # cache lines (the chunks are small in parallel="batches").
             centres = centres[_core.morton_order(np.ascontiguousarray(pts_all[centres]))]

@@ -42,12 +42,16 @@ Distinct points at exactly the same float32 distance competing for the k-th plac
 the tree, so lattices are identical too (a radius-only neighbourhood takes every point
 within the radius, so it has no such tie).
 
-The model (method "sne") sees complete patches around every interior centre (the reach
-is the P-th neighbour distance), but its cover (which centres, hence which patches reach
-a point) is chosen per tile by the cover's seeded random visiting order, so tiled and
-whole-cloud normals differ everywhere, by as much as two whole-cloud runs with different
-cover seeds differ (`bench/RESULTS.md`, "Tiling"); the accuracy is the same. Only interior
-points are covered (`query_indices`), so the halo costs kNN work, not patches.
+The model (method "sne"): its cover (which centres, hence which patches reach a point) is
+local. The visiting order is a hash of each point's input row (`sne.cover.visit_order`),
+and the greedy, Lloyd and gap-filling steps each look only a patch radius or so around a
+point, so a tile estimated on its interior plus a wide enough halo, keyed by input rows
+(`point_ids`), gets the whole cloud's centres near its interior, hence the whole cloud's
+patches and merge there (`cover_scope="cloud"`: only the patches holding an interior point
+run). The halo is MODEL_HALO times the one that holds every interior point's P nearest
+neighbours; then interior normals equal the whole-cloud run's up to float rounding in
+practice (`bench/RESULTS.md`, "Tiling"), not provably: the greedy's chains of decisions
+can in principle reach farther.
 """
 from __future__ import annotations
 
@@ -70,6 +74,10 @@ _ABS_SLACK = 64 * float(np.finfo(np.float32).eps)
 _QUERY_CHUNK = 16384  # interior points per reach query (bounds the (chunk, k) buffers)
 _MAX_PASSES = 64
 _ANCHOR_RUN = 16  # interior points per anchor of the cheap reach bound
+# The model's halo, in multiples of the one that holds every interior point's P nearest
+# neighbours (about one patch radius): the cover is local but reaches a few patch radii
+# (bench/RESULTS.md, "Tiling: the model").
+MODEL_HALO = 5.0
 _COARSE = 8  # the anchors' reach is bounded on every 8th point of the tile plus halo
 
 
@@ -299,11 +307,23 @@ class _NeedWider(Exception):
 
 def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, need: int,
           start: float, workers: int, n_total: int | None = None,
-          complete: float = math.inf) -> tuple[np.ndarray, float]:
+          complete: float = math.inf, widen: float = 1.0) -> tuple[np.ndarray, float]:
     """The rows (ascending) of tile `t` plus a provably sufficient halo, and its width
     (internal units); see the module doc. `need`: fewest points the estimate takes.
     When `grid` holds only part of a cloud of `n_total` points, `complete` is the margin
-    up to which it holds every point; a wider one raises `_NeedWider`."""
+    up to which it holds every point; a wider one raises `_NeedWider`. `widen`: the halo
+    returned is this multiple of the sufficient one (the model's, MODEL_HALO)."""
+    rows, h = _sufficient_halo(grid, t, interior, k, radius, need, start, workers, n_total, complete)
+    if widen == 1.0 or rows.size == (grid.points.shape[0] if n_total is None else int(n_total)):
+        return rows, h
+    h *= widen
+    if h > complete:
+        raise _NeedWider(h)
+    return grid.within(grid.square(t, interior), h), h
+
+
+def _sufficient_halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, need: int,
+                     start: float, workers: int, n_total: int | None, complete: float) -> tuple[np.ndarray, float]:
     box = grid.square(t, interior)
     border = _border_distance(grid.points[interior, :2].astype(np.float64), box)
     n_all = grid.points.shape[0] if n_total is None else int(n_total)
@@ -329,15 +349,19 @@ def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | 
 
 
 def _estimate_tile(pts: np.ndarray, rows: np.ndarray, pos: np.ndarray, frame, method: str, k, options: dict,
-                   want_status: bool = False):
+                   want_status: bool = False, ids: np.ndarray | None = None):
     """One tile: the estimate on `pts[rows]` (the tile plus its halo, internal frame),
-    kept at the interior positions `pos`. Returns (`(m, 3)` float32 normals, or with
+    kept at the interior positions `pos`; `ids` `(len(rows),)` are those points' input
+    rows (the model's cover keys). Returns (`(m, 3)` float32 normals, or with
     `want_status` (normals, `(m,)` status), and the number of model patches)."""
     from .api import estimate_normals
 
     sub = InternalCloud(np.ascontiguousarray(pts[rows]), frame, None, int(rows.size))
     if method == "sne":
-        res = estimate_normals(sub, method="sne", query_indices=pos, return_info=True, **options)
+        # The whole cloud's cover, keyed by the points' ids (input rows): the interior's
+        # patches are then the whole-cloud run's, away from the halo's outer edge.
+        res = estimate_normals(sub, method="sne", query_indices=pos, cover_scope="cloud", point_ids=ids,
+                               return_info=True, **options)
         return res[0], int(res[1].get("n_patches", 0))
     res = estimate_normals(sub, method=method, k=k, return_info=want_status, **options)
     if want_status:
@@ -415,6 +439,8 @@ def estimate_normals_tiled(
         reach_k, need = (kk or 0), 3
     pts = cloud.points
     n_valid = pts.shape[0]
+    valid_rows = None if cloud.valid is None else np.flatnonzero(cloud.valid)
+    widen = MODEL_HALO if method == "sne" else 1.0
     grid = TileGrid(pts, tile_size / cloud.frame.scale)
     n_tiles = len(grid)
 
@@ -432,12 +458,13 @@ def estimate_normals_tiled(
     for t in range(n_tiles):
         t0 = time.perf_counter()
         interior = grid.interior(t)
-        rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers)
+        rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers, widen=widen)
         t_halo += time.perf_counter() - t0
-        halo_start = 1.25 * h  # the next tile's first guess: likely enough, so one pass
+        halo_start = 1.25 * h / widen  # the next tile's first guess: likely enough, so one pass
         halo_max = max(halo_max, h)
         pos = np.searchsorted(rows, interior)
-        res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options, status is not None)
+        res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options, status is not None,
+                                  ids=rows if valid_rows is None else valid_rows[rows])
         n_patches += n_p
         if status is not None:
             est[interior], status[interior] = res
@@ -682,7 +709,8 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
         interior = grid.interior(tl)
         try:
             rows, h = _halo(grid, tl, interior, plan.reach_k, plan.radius, plan.need, start, workers,
-                            n_total=plan.n_valid, complete=math.inf if everything else loaded)
+                            n_total=plan.n_valid, complete=math.inf if everything else loaded,
+                            widen=MODEL_HALO if plan.method == "sne" else 1.0)
             break
         except _NeedWider as wider:
             loaded = 1.5 * wider.margin
@@ -698,7 +726,8 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
     from ._validate import Frame
 
     pos = np.searchsorted(rows, interior)
-    normals, n_patches = _estimate_tile(pts, rows, pos, Frame(plan.center, plan.scale), plan.method, plan.k, options)
+    normals, n_patches = _estimate_tile(pts, rows, pos, Frame(plan.center, plan.scale), plan.method, plan.k, options,
+                                        ids=g_rows[rows])
     return TileResult(t, g_rows[interior], np.asarray(normals, dtype=np.float32), int(rows.size - interior.size),
                       h * plan.scale, n_patches, time.perf_counter() - t0)
 

@@ -360,7 +360,9 @@ def test_nan_rows_rejected_or_dropped():
     keep[[4, 100, 200, 300]] = False
     assert out.shape == (500, 3)
     assert np.isnan(out[~keep]).all()
-    np.testing.assert_allclose(out[keep], predict_normals(pts[keep], model=m), atol=1e-5)
+    # The cover is keyed by input rows (so that tiles of a file agree with the whole run).
+    np.testing.assert_allclose(out[keep], predict_normals(pts[keep], model=m, point_ids=np.flatnonzero(keep)),
+                               atol=1e-5)
     # query indices refer to the caller's rows
     q = predict_normals(bad, model=m, drop_invalid=True, mode="per-point", query_indices=np.array([4, 5]))
     assert np.isnan(q[0]).all() and unit_rows(q[1:])
@@ -436,3 +438,60 @@ def test_boundary_conversion():
     np.testing.assert_allclose(cloud.frame.to_user(cloud.points), a, atol=1e-5)
     with pytest.raises(TypeError):
         as_cloud(np.array([["a", "b", "c"]] * 3))
+
+
+def _angles(a, b):
+    return np.degrees(np.arccos(np.clip(np.abs(np.sum(np.asarray(a, np.float64) * b, axis=1)), 0.0, 1.0)))
+
+
+def test_visit_order_is_a_function_of_each_key():
+    """A sub-cloud keyed by its rows visits its points in the whole cloud's relative order."""
+    from sne.cover import visit_order
+
+    keys = np.arange(5000, dtype=np.int64)
+    whole = visit_order(keys, keys, seed=3)
+    assert np.array_equal(np.sort(whole), keys) and not np.array_equal(whole, keys)
+    rows = np.flatnonzero(np.random.default_rng(0).random(5000) < 0.3)
+    sub = visit_order(np.arange(rows.size), rows, seed=3)
+    assert np.array_equal(rows[sub], whole[np.isin(whole, rows)])
+    assert not np.array_equal(visit_order(keys, keys, seed=4), whole)
+
+
+def test_cover_scope_cloud_gives_the_whole_cloud_normals():
+    pts = cloud(3000)
+    m = tiny_model()
+    full = predict_normals(pts, model=m, threads=1)
+    q = np.flatnonzero(pts[:, 0] < np.quantile(pts[:, 0], 0.2))
+    got, info = predict_normals(pts, model=m, query_indices=q, cover_scope="cloud", return_info=True, threads=1)
+    _, info_full = predict_normals(pts, model=m, return_info=True, threads=1)
+    assert 0 < info["n_patches"] < info_full["n_patches"]  # only the patches holding a query point
+    assert _angles(full[q], got).max() < 0.05  # equal up to float rounding (other batches)
+    with pytest.raises(ValueError, match="cover_scope"):
+        predict_normals(pts, model=m, query_indices=q, cover_scope="tile")
+
+
+def test_sub_cloud_keyed_by_rows_reproduces_the_whole_cloud_interior():
+    """The cover is local: a sub-cloud given its rows in the whole cloud as point_ids gets
+    the whole cloud's normals on points far enough from its cut; with its own row numbers
+    (the default keys) it does not."""
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0.0, 6.0, (6000, 2))
+    pts = np.c_[xy, 0.3 * np.sin(xy[:, 0]) * np.cos(xy[:, 1])]
+    m = tiny_model()
+    full = predict_normals(pts, model=m, threads=1)
+    rows = np.flatnonzero(pts[:, 0] < 4.5)
+    inner = np.flatnonzero(pts[rows, 0] < 2.0)  # ~4 patch radii from the cut at x = 4.5
+    kw = dict(model=m, query_indices=inner, cover_scope="cloud", threads=1)
+    keyed = predict_normals(pts[rows], point_ids=rows, **kw)
+    assert _angles(full[rows[inner]], keyed).max() < 0.05
+    unkeyed = predict_normals(pts[rows], **kw)
+    assert _angles(full[rows[inner]], unkeyed).max() > 0.5  # the test above can fail
+
+
+def test_point_ids_are_checked():
+    pts = cloud(500)
+    m = tiny_model()
+    for bad, what in ((np.arange(499), "shape"), (np.arange(500.0), "dtype"), (np.arange(500)[::-1].copy(), "increasing"),
+                      (np.zeros(500, dtype=np.int64), "increasing")):
+        with pytest.raises(ValueError, match="point_ids"):
+            predict_normals(pts, model=m, point_ids=bad)

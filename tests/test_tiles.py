@@ -166,19 +166,27 @@ def test_small_clouds_and_method_errors():
         estimate_normals_tiled(pts, 0.1, "nope")
 
 
-def test_model_tiled_close_to_whole_cloud():
-    """The shipped model on 4 tiles of a wavy terrain: not identical (each tile has its own
-    cover), but close. Loose bounds: the measured figures are in bench/RESULTS.md."""
+def test_model_tiled_matches_whole_cloud():
+    """A model on 18 tiles of a wavy terrain (a small random one: it tells covers apart
+    better than a trained one): the cover is keyed by input rows and local, so the tiles
+    reproduce the whole-cloud run up to float rounding."""
+    import torch
+
+    from sne.nn.model import ModelConfig, SNETransformer
+
+    torch.manual_seed(0)
+    model = SNETransformer(ModelConfig(patch_size=64, k_graph=8, dim=16, layers=1, heads=2)).eval()
     rng = np.random.default_rng(2)
-    xy = rng.random((4000, 2)) * 8.0
+    xy = rng.random((18000, 2)) * [24.0, 12.0]
     pts = np.c_[xy, np.sin(xy[:, 0] / 1.5) + 0.5 * np.cos(xy[:, 1] / 2.0)] + UTM
-    ref = sne.estimate_normals(pts, threads=2)
-    got, info = estimate_normals_tiled(pts, 4.0, "sne", threads=2, return_info=True)
-    assert info["n_tiles"] == 4 and info["halo_points"] > 0
-    ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(ref.astype(np.float64) * got, axis=1)), 0.0, 1.0)))
-    assert np.sqrt(np.mean(ang**2)) < 2.0
-    assert np.mean(ang < 3.0) > 0.97 and ang.max() < 20.0
-    assert not np.array_equal(got, ref)  # the bound above is what is being tested
+    pts = np.concatenate([pts, np.full((3, 3), np.nan)])[rng.permutation(18003)]  # input rows != valid rows
+    ref = sne.estimate_normals(pts, model=model, threads=2, drop_invalid=True)
+    got, info = estimate_normals_tiled(pts, 4.0, "sne", model=model, threads=2, return_info=True, drop_invalid=True)
+    assert info["n_tiles"] == 18 and 0 < info["halo_points"] < 18 * 9000  # tiles with halo are not the cloud
+    ok = ~np.isnan(ref[:, 0])
+    assert np.array_equal(ok, ~np.isnan(got[:, 0])) and ok.sum() == 18000
+    ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(ref[ok].astype(np.float64) * got[ok], axis=1)), 0.0, 1.0)))
+    assert np.mean(ang <= 0.5) >= 0.999 and ang.max() < 5.0
 
 
 def test_cli_tile_size(tmp_path, capsys):
