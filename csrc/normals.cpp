@@ -236,7 +236,9 @@ Status estimate_one(size_t cnt, int method, int order, double scale2, double out
 
 // points: (N, 3) float32. method: 0 = PCA, 1 = jet. k: neighbour cap (0 = none,
 // radius only). radius <= 0: pure kNN. Returns (normals (N,3) f32, status (N,)
-// uint8, neighbour counts (N,) int32).
+// uint8, neighbour counts (N,) int32, reach (N,) f32: the radius of the ball the
+// neighbourhood was taken from, min(k-th neighbour distance, radius); every point
+// of the cloud within it was a candidate, which is what sne.tiles checks a halo by).
 py::tuple classical_normals(farray points, int method, int64_t k, double radius, int order, int workers) {
   require_shape(points, "points", {-1, 3});
   const size_t n = static_cast<size_t>(points.shape(0));
@@ -250,10 +252,12 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
   py::array_t<float> normals({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(3)});
   py::array_t<uint8_t> status(static_cast<py::ssize_t>(n));
   py::array_t<int32_t> counts(static_cast<py::ssize_t>(n));
+  py::array_t<float> reach(static_cast<py::ssize_t>(n));
   const float* src = points.data();
   float* out = normals.mutable_data();
   uint8_t* st = status.mutable_data();
   int32_t* cn = counts.mutable_data();
+  float* rc = reach.mutable_data();
   {
     py::gil_scoped_release release;
     // No re-centring: sne._validate already puts the cloud in a centred frame with
@@ -299,6 +303,8 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
             const size_t o = id[qi];
             st[o] = estimate_one(cnt, method, order, scale2, nrm, s);
             cn[o] = static_cast<int32_t>(cnt);
+            const float kth = std::sqrt(d2[kk - 1]);
+            rc[o] = radius > 0 ? std::min(kth, static_cast<float>(radius)) : kth;
             for (int d = 0; d < 3; ++d) out[3 * o + d] = static_cast<float>(nrm[d]);
           }
         }
@@ -330,12 +336,13 @@ py::tuple classical_normals(farray points, int method, int64_t k, double radius,
           const size_t o = order_idx[i];
           st[o] = estimate_one(cnt, method, order, scale2, nrm, s);
           cn[o] = static_cast<int32_t>(cnt);
+          rc[o] = static_cast<float>(radius);
           for (int d = 0; d < 3; ++d) out[3 * o + d] = static_cast<float>(nrm[d]);
         }
       });
     }
   }
-  return py::make_tuple(normals, status, counts);
+  return py::make_tuple(normals, status, counts, reach);
 }
 
 }  // namespace
@@ -346,7 +353,7 @@ void register_normals(py::module_& m) {
         "PCA / n-jet normals. points (N, 3) float32; method 0 = pca, 1 = jet; k neighbour cap "
         "(0 = radius only); radius <= 0 = pure kNN. Returns (normals (N, 3) float32 unit, "
         "status (N,) uint8: 0 ok, 1 jet fell back to PCA, 2 collinear, 3 identical; "
-        "neighbour counts (N,) int32).");
+        "neighbour counts (N,) int32; reach (N,) float32, min(k-th neighbour distance, radius)).");
 }
 
 }  // namespace sne

@@ -65,7 +65,7 @@ def attention_kernel(D: typing.SupportsInt | typing.SupportsIndex, portable: boo
     """
 def classical_normals(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], method: typing.SupportsInt | typing.SupportsIndex, k: typing.SupportsInt | typing.SupportsIndex, radius: typing.SupportsFloat | typing.SupportsIndex, order: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
     """
-    PCA / n-jet normals. points (N, 3) float32; method 0 = pca, 1 = jet; k neighbour cap (0 = radius only); radius <= 0 = pure kNN. Returns (normals (N, 3) float32 unit, status (N,) uint8: 0 ok, 1 jet fell back to PCA, 2 collinear, 3 identical; neighbour counts (N,) int32).
+    PCA / n-jet normals. points (N, 3) float32; method 0 = pca, 1 = jet; k neighbour cap (0 = radius only); radius <= 0 = pure kNN. Returns (normals (N, 3) float32 unit, status (N,) uint8: 0 ok, 1 jet fell back to PCA, 2 collinear, 3 identical; neighbour counts (N,) int32; reach (N,) float32, min(k-th neighbour distance, radius)).
     """
 def edge_gather_backward_f32(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], F: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> tuple:
     """

@@ -82,7 +82,10 @@ def classical_normals(
     ``method, k, radius, order, degenerate`` (count of collinear/identical
     neighbourhoods), ``collinear, identical, jet_fallback`` (counts),
     ``status`` `(N,)` uint8 per point (see `STATUS`), ``neighbours`` `(N,)`
-    int32 neighbourhood sizes.
+    int32 neighbourhood sizes, ``reach`` `(N,)` float64 the radius (in the points'
+    units) of the ball each neighbourhood was taken from: the k-th neighbour distance,
+    capped by `radius` (every point within it was a candidate; `sne.tiles` checks a
+    tile's halo by it).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -112,7 +115,7 @@ def classical_normals(
     workers = resolve_workers(workers)
     radius_internal = float(radius) / cloud.frame.scale if radius is not None else 0.0
 
-    normals, status, counts = _core.classical_normals(
+    normals, status, counts, reach = _core.classical_normals(
         pts, METHODS.index(method), int(k), radius_internal, int(order), int(workers)
     )
     if not return_info:
@@ -129,5 +132,6 @@ def classical_normals(
         "degenerate": int(bc[2] + bc[3]),
         "status": status,
         "neighbours": counts,
+        "reach": reach.astype(np.float64) * cloud.frame.scale,
     }
     return normals, info

@@ -22,9 +22,10 @@ by `radius`, or `radius` alone when only a radius is given), its P-th for the mo
 (P = the model's patch size: the patch centred at `p`). A point `q` outside the prism
 within `r(p)` of `p` lies within `r(p) - b(p)` of the prism, `b(p)` being `p`'s x-y
 distance to the tile's border. So a halo `h >= max_p (r(p) - b(p))` holds every point
-every interior point needs. `r(p)` is computed on the tile plus the current halo with
-`sne.KDTree`; on a subset the k-th distance can only be larger, so it is an upper
-bound; if `h` computed so exceeds the current halo, the halo grows to `h` and `r` is
+every interior point needs. `r(p)` is computed on the tile plus the current halo (for
+PCA/jet by the fit itself, which reports each neighbourhood's reach, so a good first
+guess costs no extra pass; for the model with `sne.KDTree`); on a subset the k-th
+distance can only be larger, so it is an upper bound; if `h` computed so exceeds the current halo, the halo grows to `h` and `r` is
 computed again, which can only shrink `h`: the second pass always satisfies the bound,
 and then the subset holds every true neighbourhood and `r(p)` is exact. The halo is
 then trimmed to `h`. (A 1e-5 relative and a float32-resolution absolute allowance cover
@@ -348,25 +349,59 @@ def _sufficient_halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radiu
     raise RuntimeError(f"tile {grid.cell(t)}: the halo did not settle in {_MAX_PASSES} passes")  # pragma: no cover
 
 
-def _estimate_tile(pts: np.ndarray, rows: np.ndarray, pos: np.ndarray, frame, method: str, k, options: dict,
-                   want_status: bool = False, ids: np.ndarray | None = None):
-    """One tile: the estimate on `pts[rows]` (the tile plus its halo, internal frame),
-    kept at the interior positions `pos`; `ids` `(len(rows),)` are those points' input
-    rows (the model's cover keys). Returns (`(m, 3)` float32 normals, or with
-    `want_status` (normals, `(m,)` status), and the number of model patches)."""
+def _classical_tile(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, start: float,
+                    frame, method: str, k_arg, options: dict, want_status: bool, n_total: int | None = None,
+                    complete: float = math.inf):
+    """PCA/jet on tile `t` plus a halo that the fit itself proves sufficient: fit on the
+    tile plus a halo of `start` (internal units); every interior point's reach (the ball
+    its neighbourhood came from, `info["reach"]`) is then known on that subset, an upper
+    bound on the whole cloud's; if no reach crosses the halo (`reach - border <= halo`)
+    every interior neighbourhood was complete and the fit is the whole-cloud one,
+    otherwise the halo grows to the largest crossing and the tile is fitted again (which
+    can only shrink the reaches, so the second fit settles; module doc). One fit when the
+    guess is good, no separate derivation pass. Returns (rows, halo needed, interior
+    normals or (normals, status))."""
     from .api import estimate_normals
 
+    box = grid.square(t, interior)
+    border = _border_distance(grid.points[interior, :2].astype(np.float64), box)
+    n_all = grid.points.shape[0] if n_total is None else int(n_total)
+    margin = max(float(start), 0.0)
+    if k == 0:  # radius only: the reach is the radius itself
+        margin = float(_slack(np.float64(radius)))
+    for _ in range(_MAX_PASSES):
+        if margin > complete:
+            raise _NeedWider(margin)
+        rows = grid.within(box, margin)
+        if rows.size < min(max(3, k), n_all):  # too few to hold a neighbourhood: widen
+            margin = max(2.0 * margin, grid.size)
+            continue
+        pos = np.searchsorted(rows, interior)
+        sub = InternalCloud(np.ascontiguousarray(grid.points[rows]), frame, None, int(rows.size))
+        normals, info = estimate_normals(sub, method=method, k=k_arg, return_info=True, **options)
+        reach = info["reach"][pos] / frame.scale  # the frame's scale is a power of two: exact
+        h = max(float(np.max(_slack(reach) - border)), 0.0) if pos.size else 0.0
+        if h <= margin or rows.size == n_all:
+            res = (normals[pos], info["status"][pos]) if want_status else normals[pos]
+            return rows, min(h, margin), res
+        margin = h
+    raise RuntimeError(f"tile {grid.cell(t)}: the halo did not settle in {_MAX_PASSES} passes")  # pragma: no cover
+
+
+def _estimate_tile(pts: np.ndarray, rows: np.ndarray, pos: np.ndarray, frame, method: str, k, options: dict,
+                   ids: np.ndarray | None = None):
+    """One model tile: the estimate on `pts[rows]` (the tile plus its halo, internal
+    frame), kept at the interior positions `pos`; `ids` `(len(rows),)` are those points'
+    input rows (the cover's keys). Returns (`(m, 3)` float32 normals, patches run)."""
+    from .api import estimate_normals
+
+    assert method == "sne", method  # PCA/jet tiles: _classical_tile
     sub = InternalCloud(np.ascontiguousarray(pts[rows]), frame, None, int(rows.size))
-    if method == "sne":
-        # The whole cloud's cover, keyed by the points' ids (input rows): the interior's
-        # patches are then the whole-cloud run's, away from the halo's outer edge.
-        res = estimate_normals(sub, method="sne", query_indices=pos, cover_scope="cloud", point_ids=ids,
-                               return_info=True, **options)
-        return res[0], int(res[1].get("n_patches", 0))
-    res = estimate_normals(sub, method=method, k=k, return_info=want_status, **options)
-    if want_status:
-        return (res[0][pos], res[1]["status"][pos]), 0
-    return res[pos], 0
+    # The whole cloud's cover, keyed by the points' ids (input rows): the interior's
+    # patches are then the whole-cloud run's, away from the halo's outer edge.
+    res = estimate_normals(sub, method="sne", query_indices=pos, cover_scope="cloud", point_ids=ids,
+                           return_info=True, **options)
+    return res[0], int(res[1].get("n_patches", 0))
 
 
 def estimate_normals_tiled(
@@ -458,13 +493,18 @@ def estimate_normals_tiled(
     for t in range(n_tiles):
         t0 = time.perf_counter()
         interior = grid.interior(t)
-        rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers, widen=widen)
-        t_halo += time.perf_counter() - t0
+        if method == "sne":
+            rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers, widen=widen)
+            t_halo += time.perf_counter() - t0
+            pos = np.searchsorted(rows, interior)
+            res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options,
+                                      ids=rows if valid_rows is None else valid_rows[rows])
+        else:
+            rows, h, res = _classical_tile(grid, t, interior, reach_k, radius, halo_start, cloud.frame, method, k,
+                                           options, status is not None)
+            n_p = 0
         halo_start = 1.25 * h / widen  # the next tile's first guess: likely enough, so one pass
         halo_max = max(halo_max, h)
-        pos = np.searchsorted(rows, interior)
-        res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options, status is not None,
-                                  ids=rows if valid_rows is None else valid_rows[rows])
         n_patches += n_p
         if status is not None:
             est[interior], status[interior] = res
@@ -700,34 +740,41 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
         start = float(plan.radius)
     else:
         start = _GUESS * plan.size * math.sqrt(plan.reach_k / (math.pi * int(plan.counts[t])))
-    loaded = 1.5 * start
-    for _ in range(_MAX_PASSES):
-        near, everything = _subs_near(plan, box, loaded)
-        g_rows, pts = _load_cells(plan, near)
-        grid = TileGrid(pts, plan.size, layout=(plan.lo, plan.nx, plan.ny))
-        tl = int(np.searchsorted(grid.cells, cell))
-        interior = grid.interior(tl)
-        try:
-            rows, h = _halo(grid, tl, interior, plan.reach_k, plan.radius, plan.need, start, workers,
-                            n_total=plan.n_valid, complete=math.inf if everything else loaded,
-                            widen=MODEL_HALO if plan.method == "sne" else 1.0)
-            break
-        except _NeedWider as wider:
-            loaded = 1.5 * wider.margin
-    else:  # pragma: no cover
-        raise RuntimeError(f"tile {cx, cy}: the halo did not settle in {_MAX_PASSES} passes")
-    del grid
+    from ._validate import Frame
+
+    frame = Frame(plan.center, plan.scale)
     options = dict(plan.options)
     options.pop("weights", None)
     if threads is not None:
         options["threads"] = threads
     if plan.method == "sne":
         options["model"] = _tile_model(plan, model)
-    from ._validate import Frame
-
-    pos = np.searchsorted(rows, interior)
-    normals, n_patches = _estimate_tile(pts, rows, pos, Frame(plan.center, plan.scale), plan.method, plan.k, options,
-                                        ids=g_rows[rows])
+    loaded = 1.5 * start
+    n_patches = 0
+    for _ in range(_MAX_PASSES):
+        near, everything = _subs_near(plan, box, loaded)
+        g_rows, pts = _load_cells(plan, near)
+        grid = TileGrid(pts, plan.size, layout=(plan.lo, plan.nx, plan.ny))
+        tl = int(np.searchsorted(grid.cells, cell))
+        interior = grid.interior(tl)
+        complete = math.inf if everything else loaded
+        try:
+            if plan.method == "sne":
+                rows, h = _halo(grid, tl, interior, plan.reach_k, plan.radius, plan.need, start, workers,
+                                n_total=plan.n_valid, complete=complete, widen=MODEL_HALO)
+            else:
+                rows, h, normals = _classical_tile(grid, tl, interior, plan.reach_k, plan.radius, start, frame,
+                                                   plan.method, plan.k, options, False, n_total=plan.n_valid,
+                                                   complete=complete)
+            break
+        except _NeedWider as wider:
+            loaded = 1.5 * wider.margin
+    else:  # pragma: no cover
+        raise RuntimeError(f"tile {cx, cy}: the halo did not settle in {_MAX_PASSES} passes")
+    del grid
+    if plan.method == "sne":
+        pos = np.searchsorted(rows, interior)
+        normals, n_patches = _estimate_tile(pts, rows, pos, frame, plan.method, plan.k, options, ids=g_rows[rows])
     return TileResult(t, g_rows[interior], np.asarray(normals, dtype=np.float32), int(rows.size - interior.size),
                       h * plan.scale, n_patches, time.perf_counter() - t0)
 

@@ -238,3 +238,17 @@ def test_validation(kwargs, exc, match):
     args.update(kwargs)
     with pytest.raises(exc, match=match):
         classical_normals(**args)
+
+
+def test_reach_is_the_neighbourhood_ball():
+    """info["reach"]: the k-th neighbour distance (scipy reference), capped by the radius;
+    georeferenced input, so the frame's scale is exercised."""
+    rng = np.random.default_rng(5)
+    pts = rng.random((3000, 3)) * [40.0, 30.0, 1.0] + [512000.0, 4500000.0, 200.0]
+    kth = cKDTree(pts).query(pts, 20)[0][:, -1]
+    _, info = classical_normals(pts, "pca", k=20, return_info=True)
+    np.testing.assert_allclose(info["reach"], kth, rtol=1e-5, atol=1e-5)
+    _, info = classical_normals(pts, "pca", k=20, radius=1.5, return_info=True)
+    np.testing.assert_allclose(info["reach"], np.minimum(kth, 1.5), rtol=1e-5, atol=1e-5)
+    _, info = classical_normals(pts, "jet", radius=2.0, return_info=True)
+    np.testing.assert_allclose(info["reach"], 2.0, rtol=1e-6)

@@ -42,28 +42,28 @@ def _slow_tiles(seconds):
 
     from sne import tiles
 
-    real = getattr(tiles, "_real_estimate_tile", tiles._estimate_tile)
-    tiles._real_estimate_tile = real
+    real = getattr(tiles, "_real_classical_tile", tiles._classical_tile)
+    tiles._real_classical_tile = real
 
     def slow(*a, **kw):
         time.sleep(seconds)
         return real(*a, **kw)
 
-    tiles._estimate_tile = slow if seconds else real
+    tiles._classical_tile = slow if seconds else real
 
 
 def _fail_tile(cell):
     from sne import tiles
 
-    real = getattr(tiles, "_real_estimate_tile", tiles._estimate_tile)
-    tiles._real_estimate_tile = real
+    real = getattr(tiles, "_real_classical_tile", tiles._classical_tile)
+    tiles._real_classical_tile = real
 
-    def fail(pts, rows, pos, frame, *a, **kw):
-        if cell is not None and len(pos) and _cell_of(pts[rows[pos[0]]], frame) == cell:
+    def fail(grid, t, interior, k, radius, start, frame, *a, **kw):
+        if cell is not None and len(interior) and _cell_of(grid.points[interior[0]], frame) == cell:
             raise ValueError("bad data in this tile")
-        return real(pts, rows, pos, frame, *a, **kw)
+        return real(grid, t, interior, k, radius, start, frame, *a, **kw)
 
-    tiles._estimate_tile = fail if cell is not None else real
+    tiles._classical_tile = fail if cell is not None else real
 
 
 def _cell_of(p, frame):

@@ -96,9 +96,9 @@ def test_core_fit_does_not_recentre(cloud):
     from sne._validate import as_cloud
 
     pts = as_cloud(cloud).points
-    ref, _, _ = _core.classical_normals(pts, 0, 30, 0.0, 2, 1)
+    ref = _core.classical_normals(pts, 0, 30, 0.0, 2, 1)[0]
     far = np.concatenate([pts, np.array([[0.9, 0.9, 0.9], [-0.95, 0.8, -0.9]] * 20, dtype=np.float32)])
-    got, _, _ = _core.classical_normals(far, 0, 30, 0.0, 2, 1)
+    got = _core.classical_normals(far, 0, 30, 0.0, 2, 1)[0]
     assert np.array_equal(got[:len(pts)], ref)
 
 

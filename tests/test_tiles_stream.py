@@ -150,7 +150,7 @@ def test_invalid_rows_keep_their_place(tmp_path, pts):
 def test_temporary_files_removed_on_failure_and_ctrl_c(tmp_path, pts, monkeypatch, error):
     src = write_input(tmp_path / "in.npy", pts)
     calls = []
-    real = tiles._estimate_tile
+    real = tiles._classical_tile
 
     def fail_third(*a, **kw):
         calls.append(1)
@@ -158,7 +158,7 @@ def test_temporary_files_removed_on_failure_and_ctrl_c(tmp_path, pts, monkeypatc
             raise error("bad tile")
         return real(*a, **kw)
 
-    monkeypatch.setattr(tiles, "_estimate_tile", fail_third)
+    monkeypatch.setattr(tiles, "_classical_tile", fail_third)
     with pytest.raises(TileError if error is RuntimeError else KeyboardInterrupt) as exc:
         estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=12.0)
     if error is RuntimeError:
@@ -172,7 +172,7 @@ def test_resume_does_only_the_missing_tiles(tmp_path, pts, monkeypatch):
     estimate_normals_file(src, ref_out, "pca", tile_size=12.0)
     resume = tmp_path / "resume"
     calls = []
-    real = tiles._estimate_tile
+    real = tiles._classical_tile
 
     def counting(*a, **kw):
         calls.append(1)
@@ -180,7 +180,7 @@ def test_resume_does_only_the_missing_tiles(tmp_path, pts, monkeypatch):
             raise RuntimeError("interrupted")
         return real(*a, **kw)
 
-    monkeypatch.setattr(tiles, "_estimate_tile", counting)
+    monkeypatch.setattr(tiles, "_classical_tile", counting)
     fail = True
     with pytest.raises(TileError):
         estimate_normals_file(src, tmp_path / "out.ply", "pca", tile_size=12.0, resume=resume)
