@@ -865,15 +865,21 @@ def _bounds_pass(src, drop_invalid: bool):
 
 def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
     """Pass 2: each valid point appended to its bucket cell's file (input order within a
-    file); returns the non-empty tiles, their counts, and the non-empty bucket cells."""
+    file); returns the non-empty tiles, their counts, the non-empty bucket cells, their
+    boxes, and the bounds `(lo, hi)` of the points it saw."""
     import os
 
     lo, nx, ny = layout
     os.makedirs(f"{work}/cells", exist_ok=True)
     counts: dict[int, int] = {}
     boxes: dict[int, list] = {}
+    seen_lo, seen_hi = np.full(3, np.inf), np.full(3, -np.inf)
     for ch in src.chunks(_FILE_CHUNK, properties=False):
         ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
+        if ok.size:
+            good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
+            np.minimum(seen_lo, good.min(axis=0), out=seen_lo)
+            np.maximum(seen_hi, good.max(axis=0), out=seen_hi)
         internal = plan_frame.to_internal(ch.xyz[ok])
         sub = sub_ids(internal, lo, size, nx, ny, fine)
         order = _stable_argsort(sub)
@@ -904,7 +910,7 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
         col = tile_boxes[:, j].copy()
         red.at(col, inverse, sub_boxes[:, j])
         tile_boxes[:, j] = col
-    return cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs, tile_boxes
+    return cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs, tile_boxes, (seen_lo, seen_hi)
 
 
 def _fineness(points_per_tile: float) -> int:
@@ -989,27 +995,41 @@ def estimate_normals_file(
             manifest = _manifest(input_path, method, k, tile_size, options)
             plan = _load_plan(work, manifest) if work else None
             if plan is None:
-                say(f"reading {input_path} (bounds)")
-                n, n_bad, lo, hi = _bounds_pass(src, drop_invalid)
-                frame = Frame.fit(np.stack([lo, hi]))
-                if tile_size is None:
-                    area = float(max(hi[0] - lo[0], 1e-300) * max(hi[1] - lo[1], 1e-300))
-                    per_tile = tile_points_for(limit, method)
-                    tile_size = max(math.sqrt(area * per_tile / max(n - n_bad, 1)), frame.scale * 2.0**-20)
-                size = tile_size / frame.scale
-                ilo, ihi = frame.to_internal(lo[None]), frame.to_internal(hi[None])
-                layout = grid_layout(ilo[0, :2], ihi[0, :2], size)
+                # LAS states its bounds (and cannot hold NaN): no bounds pass. The claim is
+                # checked by the bucketing pass, and if it was wrong the points are bucketed
+                # again in the frame of their true bounds (the in-memory run's frame).
+                claimed = src.header_bounds()
+                if claimed is None:
+                    say(f"reading {input_path} (bounds)")
+                    n, n_bad, lo, hi = _bounds_pass(src, drop_invalid)
+                else:
+                    n, n_bad, (lo, hi) = int(src.n), 0, claimed
                 if work is None:
                     parent = os.path.dirname(os.path.abspath(output_path))
                     work = tempfile.mkdtemp(prefix=f".{os.path.basename(output_path)}.sne-tiles-", dir=parent)
                     work_made = True
-                else:
+                asked_tile_size = tile_size
+                for _ in range(2):
+                    frame = Frame.fit(np.stack([lo, hi]))
+                    tile_size = asked_tile_size
+                    if tile_size is None:
+                        area = float(max(hi[0] - lo[0], 1e-300) * max(hi[1] - lo[1], 1e-300))
+                        per_tile = tile_points_for(limit, method)
+                        tile_size = max(math.sqrt(area * per_tile / max(n - n_bad, 1)), frame.scale * 2.0**-20)
+                    size = tile_size / frame.scale
+                    ilo, ihi = frame.to_internal(lo[None]), frame.to_internal(hi[None])
+                    layout = grid_layout(ilo[0, :2], ihi[0, :2], size)
                     for sub in ("cells", "parts"):
                         shutil.rmtree(os.path.join(work, sub), ignore_errors=True)
-                say(f"bucketing {n - n_bad:,} points into {size * frame.scale:.4g}-wide tiles")
-                area = float(max(hi[0] - lo[0], tile_size) * max(hi[1] - lo[1], tile_size))
-                fine = _fineness((n - n_bad) * tile_size**2 / area)
-                cells, counts, subs, boxes = _bucket_pass(src, frame, layout, size, fine, work)
+                    say(f"bucketing {n - n_bad:,} points into {size * frame.scale:.4g}-wide tiles")
+                    area = float(max(hi[0] - lo[0], tile_size) * max(hi[1] - lo[1], tile_size))
+                    fine = _fineness((n - n_bad) * tile_size**2 / area)
+                    cells, counts, subs, boxes, seen = _bucket_pass(src, frame, layout, size, fine, work)
+                    if np.array_equal(seen[0], lo) and np.array_equal(seen[1], hi):
+                        break
+                    if claimed is None:  # pragma: no cover - the bounds pass saw the same points
+                        raise RuntimeError(f"{input_path}: the input changed while it was read")
+                    lo, hi, claimed = seen[0], seen[1], None
                 plan = _make_plan(work, frame, layout, size, cells, counts, fine, subs, boxes, n - n_bad, method, k,
                                   options, model)
                 _save_plan(work, manifest, plan, n, n_bad, lo, hi)

@@ -235,3 +235,34 @@ def test_cli_dask_without_distributed_says_what_to_install(tmp_path, pts, capsys
     src = write_input(tmp_path / "in.npy", pts)
     assert main(["estimate", str(src), "-o", str(tmp_path / "o.ply"), "--dask", "local:2"]) == 2
     assert "pip install 'sne[dask]'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("lie", ["exact", "wider", "narrower"])
+def test_las_header_bounds_are_checked(tmp_path, pts, lie, monkeypatch):
+    """LAS input skips the bounds pass and uses the header's bounds; a header that states
+    the wrong bounds is caught by the bucketing pass, and the points are bucketed again:
+    the output is the in-memory run's either way."""
+    import struct
+
+    src = write_input(tmp_path / "in.las", pts)
+    ref = sio.read_cloud(src).points
+    if lie != "exact":
+        raw = bytearray(src.read_bytes())
+        # LAS 1.x header: max x, min x, max y, min y, max z, min z (float64) at byte 179.
+        vals = list(struct.unpack_from("<6d", raw, 179))
+        d = 5.0 if lie == "wider" else -0.5
+        vals = [v + d if i % 2 == 0 else v - d for i, v in enumerate(vals)]
+        struct.pack_into("<6d", raw, 179, *vals)
+        src.write_bytes(bytes(raw))
+    passes = []
+    real = tiles._bounds_pass
+    monkeypatch.setattr(tiles, "_bounds_pass", lambda *a, **kw: passes.append(1) or real(*a, **kw))
+    buckets = []
+    real_bucket = tiles._bucket_pass
+    monkeypatch.setattr(tiles, "_bucket_pass", lambda *a, **kw: buckets.append(1) or real_bucket(*a, **kw))
+    out = tmp_path / "out.npy"
+    estimate_normals_file(src, out, "pca", tile_size=12.0)
+    whole = sne.estimate_normals(ref, method="pca")
+    got = sio.read_cloud(out)
+    assert passes == [] and len(buckets) == (1 if lie == "exact" else 2)
+    assert np.array_equal(got.points, ref) and np.array_equal(got.normals, whole)

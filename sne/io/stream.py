@@ -78,6 +78,11 @@ class Source:
         """Rows, or an estimate from the file size (text before its first pass)."""
         return int(self.n)
 
+    def header_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The coordinates' bounds `(3,)` lo, hi (float64) as the file's header states
+        them, when it does (LAS), else None. A claim, to be checked against the data."""
+        return None
+
     def close(self) -> None:
         pass
 
@@ -398,6 +403,10 @@ class _LasSource(Source):
         self.names = [f for f in names if f not in self.skip]
         super().__init__(path, {"format": Path(path).suffix.lower(), "las_header": header,
                                 "point_dtype": np.dtype(np.float64)}, int(count))
+
+    def header_bounds(self):
+        header = self.meta["las_header"]
+        return np.asarray(header.mins, dtype=np.float64).copy(), np.asarray(header.maxs, dtype=np.float64).copy()
 
     def chunks(self, rows=CHUNK_ROWS, properties=True):
         start = 0
