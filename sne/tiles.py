@@ -75,10 +75,11 @@ _ABS_SLACK = 64 * float(np.finfo(np.float32).eps)
 _QUERY_CHUNK = 16384  # interior points per reach query (bounds the (chunk, k) buffers)
 _MAX_PASSES = 64
 _ANCHOR_RUN = 16  # interior points per anchor of the cheap reach bound
-# The model's halo, in multiples of the one that holds every interior point's P nearest
-# neighbours (about one patch radius): the cover is local but reaches a few patch radii
-# (bench/RESULTS.md, "Tiling: the model").
+# The model's halo: the one that holds every interior point's P nearest neighbours (about
+# one patch radius at the border) plus this many typical patch radii, because the cover is
+# local but reaches a few patch radii (bench/RESULTS.md, "Tiling").
 MODEL_HALO = 5.0
+_REACH_SAMPLE = 256  # interior points whose P-th neighbour distance gives the typical patch radius
 _COARSE = 8  # the anchors' reach is bounded on every 8th point of the tile plus halo
 
 
@@ -308,16 +309,23 @@ class _NeedWider(Exception):
 
 def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, need: int,
           start: float, workers: int, n_total: int | None = None,
-          complete: float = math.inf, widen: float = 1.0) -> tuple[np.ndarray, float]:
+          complete: float = math.inf, extra_reaches: float = 0.0) -> tuple[np.ndarray, float]:
     """The rows (ascending) of tile `t` plus a provably sufficient halo, and its width
     (internal units); see the module doc. `need`: fewest points the estimate takes.
     When `grid` holds only part of a cloud of `n_total` points, `complete` is the margin
-    up to which it holds every point; a wider one raises `_NeedWider`. `widen`: the halo
-    returned is this multiple of the sufficient one (the model's, MODEL_HALO)."""
+    up to which it holds every point; a wider one raises `_NeedWider`. `extra_reaches`:
+    the halo returned is the sufficient one plus this many typical reaches (the median
+    k-th neighbour distance over a sample of interior points: a few stray points with a
+    long reach widen the sufficient halo, not the extra); the model's MODEL_HALO."""
     rows, h = _sufficient_halo(grid, t, interior, k, radius, need, start, workers, n_total, complete)
-    if widen == 1.0 or rows.size == (grid.points.shape[0] if n_total is None else int(n_total)):
+    if extra_reaches <= 0.0 or rows.size == (grid.points.shape[0] if n_total is None else int(n_total)):
         return rows, h
-    h *= widen
+    from .knn import KDTree
+
+    sample = interior[:: max(1, interior.size // _REACH_SAMPLE)]
+    typical = float(np.median(_kth_distance(KDTree._from_internal(grid.points[rows], None),
+                                            np.ascontiguousarray(grid.points[sample]), k, workers)))
+    h += extra_reaches * typical
     if h > complete:
         raise _NeedWider(h)
     return grid.within(grid.square(t, interior), h), h
@@ -475,7 +483,8 @@ def estimate_normals_tiled(
     pts = cloud.points
     n_valid = pts.shape[0]
     valid_rows = None if cloud.valid is None else np.flatnonzero(cloud.valid)
-    widen = MODEL_HALO if method == "sne" else 1.0
+    # The next tile's first guess of its sufficient halo (the model's adds MODEL_HALO reaches).
+    guess_per_halo = 1.25 / (1.0 + MODEL_HALO) if method == "sne" else 1.25
     grid = TileGrid(pts, tile_size / cloud.frame.scale)
     n_tiles = len(grid)
 
@@ -494,7 +503,7 @@ def estimate_normals_tiled(
         t0 = time.perf_counter()
         interior = grid.interior(t)
         if method == "sne":
-            rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers, widen=widen)
+            rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers, extra_reaches=MODEL_HALO)
             t_halo += time.perf_counter() - t0
             pos = np.searchsorted(rows, interior)
             res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options,
@@ -503,7 +512,7 @@ def estimate_normals_tiled(
             rows, h, res = _classical_tile(grid, t, interior, reach_k, radius, halo_start, cloud.frame, method, k,
                                            options, status is not None)
             n_p = 0
-        halo_start = 1.25 * h / widen  # the next tile's first guess: likely enough, so one pass
+        halo_start = guess_per_halo * h  # likely enough, so one pass
         halo_max = max(halo_max, h)
         n_patches += n_p
         if status is not None:
@@ -761,7 +770,8 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
         try:
             if plan.method == "sne":
                 rows, h = _halo(grid, tl, interior, plan.reach_k, plan.radius, plan.need, start, workers,
-                                n_total=plan.n_valid, complete=complete, widen=MODEL_HALO)
+                                n_total=plan.n_valid, complete=complete,
+                                extra_reaches=MODEL_HALO)
             else:
                 rows, h, normals = _classical_tile(grid, tl, interior, plan.reach_k, plan.radius, start, frame,
                                                    plan.method, plan.k, options, False, n_total=plan.n_valid,
