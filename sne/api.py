@@ -126,7 +126,8 @@ def estimate_normals_file(
     progress: called with a `sne.tiles.TileReport` after each tile; log: called with a
         line of text at each stage.
     Tiled "pca"/"jet" normals are identical to the whole-cloud run (`sne.tiles`); the
-    model's differ by its cover's seed-to-seed variation. Temporary files (a hidden
+    model's equal it up to float rounding in practice (its cover is keyed by input row
+    and local; not proven). Temporary files (a hidden
     folder next to `output_path`) are removed on success, failure and Ctrl-C.
     Returns a dict: n_points, n_valid, n_invalid, tiled, streamed, n_tiles, tile_size,
     halo_max, halo_points, seconds (and n_patches for "sne").
