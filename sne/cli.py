@@ -83,12 +83,12 @@ def _run(argv: list[str]) -> int:
     from .commands._common import CLIError, describe_error
 
     # The command's imports (numpy's C init turns a KeyboardInterrupt into an ImportError)
-    # run with Ctrl-C held back; it is delivered when they are done.
+    # run with Ctrl-C held back; it is delivered when they are done. build_parser imports
+    # the command's module (for its arguments), so the import below only looks it up.
     with held_interrupts():
         args = build_parser(argv).parse_args(argv)
     try:
-        with held_interrupts():
-            module = importlib.import_module(args._module)
+        module = importlib.import_module(args._module)
         return int(module.main(args) or 0)
     except (CLIError, ValueError, OSError, ImportError) as exc:
         print(f"sne {args.command}: error: {describe_error(exc)}", file=sys.stderr)

@@ -25,8 +25,8 @@ distance to the tile's border. So a halo `h >= max_p (r(p) - b(p))` holds every 
 every interior point needs. `r(p)` is computed on the tile plus the current halo (for
 PCA/jet by the fit itself, which reports each neighbourhood's reach, so a good first
 guess costs no extra pass; for the model with `sne.KDTree`); on a subset the k-th
-distance can only be larger, so it is an upper bound; if `h` computed so exceeds the current halo, the halo grows to `h` and `r` is
-computed again, which can only shrink `h`: the second pass always satisfies the bound,
+distance can only be larger, so it is an upper bound; if `h` computed so exceeds the
+current halo, the halo grows to `h` and `r` is computed again, which can only shrink `h`: the second pass always satisfies the bound,
 and then the subset holds every true neighbourhood and `r(p)` is exact. The halo is
 then trimmed to `h`. (A 1e-5 relative and a float32-resolution absolute allowance cover
 the rounding of float32 distances.)
@@ -49,8 +49,8 @@ and the greedy, Lloyd and gap-filling steps each look only a patch radius or so 
 point, so a tile estimated on its interior plus a wide enough halo, keyed by input rows
 (`point_ids`), gets the whole cloud's centres near its interior, hence the whole cloud's
 patches and merge there (`cover_scope="cloud"`: only the patches holding an interior point
-run). The halo is MODEL_HALO times the one that holds every interior point's P nearest
-neighbours; then interior normals equal the whole-cloud run's up to float rounding in
+run). The halo is the one that holds every interior point's P nearest neighbours plus
+MODEL_HALO typical patch radii; then interior normals equal the whole-cloud run's up to float rounding in
 practice (`bench/RESULTS.md`, "Tiling"), not provably: the greedy's chains of decisions
 can in principle reach farther.
 """
@@ -241,11 +241,12 @@ def _kth_distance(tree, queries: np.ndarray, k: int, workers: int) -> np.ndarray
 
 
 def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray, box: np.ndarray,
-                 border: np.ndarray, k: int, radius: float | None, workers: int) -> float:
+                 border: np.ndarray, k: int, workers: int) -> float:
     """The halo the interior points need, judged on the subset `points[rows]`: the
     largest `reach - border` (>= 0; inf when the subset has fewer than k points). The
-    reach is the k-th neighbour distance in the subset (capped by `radius`; `radius`
-    alone when k == 0), an upper bound on the whole cloud's; `box` is the tile's square.
+    reach is the k-th neighbour distance in the subset, an upper bound on the whole
+    cloud's; `box` is the tile's square. (The model's: PCA/jet tiles take their reach
+    from the fit, `_classical_tile`.)
 
     Cheaply first, with upper bounds (the k-th distance within any subset is one):
     along the Morton curve every 16th interior point is an anchor, its reach bounded on
@@ -257,8 +258,6 @@ def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray,
     from . import _core
     from .knn import KDTree
 
-    if k == 0:
-        return max(float(np.max(_slack(np.full(border.shape, float(radius))) - border)), 0.0)
     if rows.size < k:
         return math.inf
     interior = rows[interior_pos]
@@ -274,8 +273,6 @@ def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray,
     bound = np.linalg.norm(queries.astype(np.float64) - queries[group * run].astype(np.float64), axis=1)
     bound += anchor_reach[group]
     bound = _slack(bound)
-    if radius is not None:
-        np.minimum(bound, _slack(radius), out=bound)
     cand = np.flatnonzero(bound > border)
     if cand.size:
         atree = KDTree._from_internal(queries[::run], None)
@@ -294,8 +291,6 @@ def _halo_needed(points: np.ndarray, rows: np.ndarray, interior_pos: np.ndarray,
                         np.minimum(xy[:, 1] - box[2], box[3] - xy[:, 1]))
     band = rows[inside <= width]
     reach = _kth_distance(KDTree._from_internal(points[band], None), queries[refine], k, workers)
-    if radius is not None:
-        np.minimum(reach, radius, out=reach)
     return max(float(np.max(_slack(reach) - border[refine])), 0.0)
 
 
@@ -307,7 +302,7 @@ class _NeedWider(Exception):
         self.margin = margin
 
 
-def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, need: int,
+def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, need: int,
           start: float, workers: int, n_total: int | None = None,
           complete: float = math.inf, extra_reaches: float = 0.0) -> tuple[np.ndarray, float]:
     """The rows (ascending) of tile `t` plus a provably sufficient halo, and its width
@@ -317,7 +312,7 @@ def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | 
     the halo returned is the sufficient one plus this many typical reaches (the median
     k-th neighbour distance over a sample of interior points: a few stray points with a
     long reach widen the sufficient halo, not the extra); the model's MODEL_HALO."""
-    rows, h = _sufficient_halo(grid, t, interior, k, radius, need, start, workers, n_total, complete)
+    rows, h = _sufficient_halo(grid, t, interior, k, need, start, workers, n_total, complete)
     if extra_reaches <= 0.0 or rows.size == (grid.points.shape[0] if n_total is None else int(n_total)):
         return rows, h
     from .knn import KDTree
@@ -331,7 +326,7 @@ def _halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | 
     return grid.within(grid.square(t, interior), h), h
 
 
-def _sufficient_halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius: float | None, need: int,
+def _sufficient_halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, need: int,
                      start: float, workers: int, n_total: int | None, complete: float) -> tuple[np.ndarray, float]:
     box = grid.square(t, interior)
     border = _border_distance(grid.points[interior, :2].astype(np.float64), box)
@@ -346,7 +341,7 @@ def _sufficient_halo(grid: TileGrid, t: int, interior: np.ndarray, k: int, radiu
         if rows.size < min(max(need, k), n_all):  # too few to hold a neighbourhood: widen
             margin = max(2.0 * margin, grid.size)
             continue
-        h = _halo_needed(grid.points, rows, np.searchsorted(rows, interior), box, border, k, radius, workers)
+        h = _halo_needed(grid.points, rows, np.searchsorted(rows, interior), box, border, k, workers)
         if h <= margin:
             xy = grid.points[rows, :2].astype(np.float64)
             keep = ((xy[:, 0] >= box[0] - h) & (xy[:, 0] <= box[1] + h)
@@ -396,14 +391,12 @@ def _classical_tile(grid: TileGrid, t: int, interior: np.ndarray, k: int, radius
     raise RuntimeError(f"tile {grid.cell(t)}: the halo did not settle in {_MAX_PASSES} passes")  # pragma: no cover
 
 
-def _estimate_tile(pts: np.ndarray, rows: np.ndarray, pos: np.ndarray, frame, method: str, k, options: dict,
-                   ids: np.ndarray | None = None):
+def _estimate_tile(pts: np.ndarray, rows: np.ndarray, pos: np.ndarray, frame, options: dict, ids: np.ndarray):
     """One model tile: the estimate on `pts[rows]` (the tile plus its halo, internal
     frame), kept at the interior positions `pos`; `ids` `(len(rows),)` are those points'
     input rows (the cover's keys). Returns (`(m, 3)` float32 normals, patches run)."""
     from .api import estimate_normals
 
-    assert method == "sne", method  # PCA/jet tiles: _classical_tile
     sub = InternalCloud(np.ascontiguousarray(pts[rows]), frame, None, int(rows.size))
     # The whole cloud's cover, keyed by the points' ids (input rows): the interior's
     # patches are then the whole-cloud run's, away from the halo's outer edge.
@@ -503,11 +496,11 @@ def estimate_normals_tiled(
         t0 = time.perf_counter()
         interior = grid.interior(t)
         if method == "sne":
-            rows, h = _halo(grid, t, interior, reach_k, radius, need, halo_start, workers, extra_reaches=MODEL_HALO)
+            rows, h = _halo(grid, t, interior, reach_k, need, halo_start, workers, extra_reaches=MODEL_HALO)
             t_halo += time.perf_counter() - t0
             pos = np.searchsorted(rows, interior)
-            res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, method, k, options,
-                                      ids=rows if valid_rows is None else valid_rows[rows])
+            res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, options,
+                                      rows if valid_rows is None else valid_rows[rows])
         else:
             rows, h, res = _classical_tile(grid, t, interior, reach_k, radius, halo_start, cloud.frame, method, k,
                                            options, status is not None)
@@ -769,7 +762,7 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
         complete = math.inf if everything else loaded
         try:
             if plan.method == "sne":
-                rows, h = _halo(grid, tl, interior, plan.reach_k, plan.radius, plan.need, start, workers,
+                rows, h = _halo(grid, tl, interior, plan.reach_k, plan.need, start, workers,
                                 n_total=plan.n_valid, complete=complete,
                                 extra_reaches=MODEL_HALO)
             else:
@@ -784,7 +777,7 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
     del grid
     if plan.method == "sne":
         pos = np.searchsorted(rows, interior)
-        normals, n_patches = _estimate_tile(pts, rows, pos, frame, plan.method, plan.k, options, ids=g_rows[rows])
+        normals, n_patches = _estimate_tile(pts, rows, pos, frame, options, g_rows[rows])
     return TileResult(t, g_rows[interior], np.asarray(normals, dtype=np.float32), int(rows.size - interior.size),
                       h * plan.scale, n_patches, time.perf_counter() - t0)
 
@@ -886,11 +879,11 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
     seen_lo, seen_hi = np.full(3, np.inf), np.full(3, -np.inf)
     for ch in src.chunks(_FILE_CHUNK, properties=False):
         ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
+        good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
         if ok.size:
-            good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
             np.minimum(seen_lo, good.min(axis=0), out=seen_lo)
             np.maximum(seen_hi, good.max(axis=0), out=seen_hi)
-        internal = plan_frame.to_internal(ch.xyz[ok])
+        internal = plan_frame.to_internal(good)
         sub = sub_ids(internal, lo, size, nx, ny, fine)
         order = _stable_argsort(sub)
         sub = sub[order]

@@ -217,7 +217,7 @@ def test_halo_holds_every_interior_neighbourhood(cloud, k):
     start = 0.0
     for t in range(len(grid)):
         interior = grid.interior(t)
-        rows, h = tiles._halo(grid, t, interior, k, None, 3, start, 1)
+        rows, h = tiles._halo(grid, t, interior, k, 3, start, 1)
         start = 1.25 * h
         assert np.isin(nbrs[interior], rows).all()
         assert np.isin(interior, rows).all() and rows.size < len(cloud)
