@@ -489,8 +489,7 @@ def estimate_normals_tiled(
     if reach_k == 0:
         halo_start = float(radius)
     else:
-        m0 = grid.interior(0).size
-        halo_start = 3.0 * grid.size * math.sqrt(reach_k / (math.pi * m0))
+        halo_start = _first_guess(grid.size, reach_k, grid.interior(0).size, grid.ends - grid.starts, factor=3.0)
     halo_max, halo_points, n_patches, done, t_halo = 0.0, 0, 0, 0, 0.0
     for t in range(n_tiles):
         t0 = time.perf_counter()
@@ -568,6 +567,15 @@ _MIN_TILE_POINTS = 20_000
 # its x-y density: generous, since a second pass costs a whole halo derivation.
 _GUESS = 5.0
 _MANIFEST = "sne-tiles.json"
+
+
+def _first_guess(size: float, k: int, count: int, counts: np.ndarray, factor: float = _GUESS) -> float:
+    """A tile's first halo guess: `factor` k-th neighbour distances on an even surface of
+    the tile's x-y density, but at least the median tile's density: a sliver of a few
+    points at the cloud's edge would otherwise guess a halo wider than the cloud, and the
+    first pass would load (and, for the model, cover) everything."""
+    dense = max(int(count), int(np.median(counts)), 1)
+    return factor * size * math.sqrt(k / (math.pi * dense))
 
 
 def parse_memory(text) -> int:
@@ -741,7 +749,7 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
     if plan.reach_k == 0:
         start = float(plan.radius)
     else:
-        start = _GUESS * plan.size * math.sqrt(plan.reach_k / (math.pi * int(plan.counts[t])))
+        start = _first_guess(plan.size, plan.reach_k, int(plan.counts[t]), plan.counts)
     from ._validate import Frame
 
     frame = Frame(plan.center, plan.scale)

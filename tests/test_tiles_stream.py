@@ -266,3 +266,21 @@ def test_las_header_bounds_are_checked(tmp_path, pts, lie, monkeypatch):
     got = sio.read_cloud(out)
     assert passes == [] and len(buckets) == (1 if lie == "exact" else 2)
     assert np.array_equal(got.points, ref) and np.array_equal(got.normals, whole)
+
+
+def test_sliver_tile_at_the_edge_loads_only_its_neighbourhood(tmp_path):
+    """A tile holding a handful of points (a wall overhanging the terrain's edge) guesses
+    its first halo from the typical tile's density, not its own: its own would be wider
+    than the cloud, and the first pass would load everything. PCA stays identical."""
+    rng = np.random.default_rng(3)
+    ground = np.c_[48.0 * rng.random((8000, 2)), 0.05 * rng.standard_normal(8000)]
+    wall = np.c_[np.full(12, 48.3), 20.0 + rng.random(12), 3.0 * rng.random(12)]
+    pts = np.concatenate([ground, wall]) + UTM
+    src = tmp_path / "in.npy"
+    np.save(src, pts)
+    reports = []
+    estimate_normals_file(src, tmp_path / "out.npy", "pca", 16, tile_size=12.0, progress=reports.append)
+    sliver = [r for r in reports if r.n_interior == 12]
+    assert len(sliver) == 1
+    assert sliver[0].n_halo < 1000  # its neighbourhood (a few metres of terrain), not the 8000-point cloud
+    assert np.array_equal(np.load(tmp_path / "out.npy")[:, 3:], sne.estimate_normals(pts, method="pca", k=16))
