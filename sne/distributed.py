@@ -5,6 +5,10 @@ Stage: an alternative to the one-process tile loop of `sne.tiles.estimate_normal
 In: a `sne.tiles.TilePlan` (the work folder, on storage every worker sees, holds the
 bucketed input) and the tiles still to do. Out: each tile's `TileResult`, handed to the
 driver as it completes, which writes it as a part file and, at the end, the output.
+Before that, for inputs that can be read from any row (.npy, binary PLY, LAS/LAZ), the
+bounds and bucketing passes run here too, one task per row range (`map_tasks` with
+`sne.tiles.bounds_range` / `bucket_range`): each worker reads its rows straight from
+the input path, which must then be on storage every worker sees as well.
 
 Dask's scheduler does the scheduling (`distributed` is the optional extra `sne[dask]`):
 one task per tile, no retries for exceptions, so a tile that fails deterministically
@@ -21,7 +25,7 @@ from __future__ import annotations
 import functools
 import uuid
 
-__all__ = ["INSTALL", "cached_model", "connect", "run_tiles"]
+__all__ = ["INSTALL", "cached_model", "connect", "map_tasks", "run_tiles"]
 
 INSTALL = 'pip install "sne[dask]" (or pip install "dask[distributed]")'
 
@@ -106,3 +110,25 @@ def run_tiles(client, plan, todo, take) -> None:
             f.release()
     finally:
         client.cancel(list(futures))
+
+
+def map_tasks(client, fn, args_list, what: str) -> list:
+    """`[fn(*args) for args in args_list]` as one Dask task each (the row ranges of the
+    bounds and bucketing passes, `sne.tiles.bucket_range`), results in order. An error a
+    task raises is raised here as it is (it names the file); a task whose worker died
+    repeatedly raises RuntimeError naming `what` and the task."""
+    distributed = _distributed()
+    token = uuid.uuid4().hex[:12]
+    futures = [client.submit(fn, *args, key=f"sne-{fn.__name__}-{token}-{i}", pure=False, retries=0)
+               for i, args in enumerate(args_list)]
+    try:
+        out = []
+        for i, f in enumerate(futures):
+            try:
+                out.append(f.result())
+            except distributed.KilledWorker:
+                raise RuntimeError(f"{what}: task {i + 1}/{len(futures)}: its worker died repeatedly") from None
+            f.release()
+        return out
+    finally:
+        client.cancel(futures)

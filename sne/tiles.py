@@ -555,6 +555,16 @@ def estimate_normals_tiled(
 # returns its interior rows and normals, which the driver saves as a part file. The
 # tasks share nothing but the work folder, so they run one after the other here or on
 # a Dask cluster (sne.distributed) with identical results.
+#
+# On Dask, a file that can be read from any row (`Source.ranged`: .npy and binary PLY
+# memory-mapped, LAS/LAZ by seeking) is not read by the driver for the first two passes:
+# each worker reads a row range straight from the input path (`bounds_range`,
+# `bucket_range`) and writes one bucket file sorted by cell, and the driver merges the
+# ranges' small summaries (`_merge_ranges`; the plan's `ranges` table says where each
+# cell's records lie). A tile then loads the same records, sorted by row, so the
+# result is identical to the one-file-per-cell run. Text has no row offsets (a row's
+# place is only known by counting lines), so the driver buckets it. The output pass
+# stays on the driver: it writes one file in input order.
 
 _BUCKET = np.dtype([("row", "<i8"), ("xyz", "<f4", (3,))])
 _FILE_CHUNK = 1 << 19  # rows per chunk of the bounds, bucketing and output passes
@@ -665,6 +675,9 @@ class TilePlan(NamedTuple):
     radius: float | None  #: internal units
     need: int
     options: dict  #: estimate_normals options (picklable; "weights" a path or None for "sne")
+    #: (E, 4) int64 (range, bucket cell, first record, count) when workers bucketed row
+    #: ranges (`bucket_range`: one file per range); None: one file per bucket cell
+    ranges: np.ndarray | None = None
 
     def cell_file(self, sub: int) -> str:
         return f"{self.work}/cells/{int(sub)}.bin"
@@ -691,11 +704,33 @@ class TileError(RuntimeError):
 
 def _load_cells(plan: TilePlan, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The points of `cells`: `(m,)` int64 input rows, ascending, and `(m, 3)` float32."""
-    parts = [np.fromfile(plan.cell_file(c), dtype=_BUCKET) for c in cells]
+    if plan.ranges is None:
+        parts = [np.fromfile(plan.cell_file(c), dtype=_BUCKET) for c in cells]
+    else:
+        parts = _range_slices(plan, cells)
     rec = np.concatenate(parts) if len(parts) > 1 else parts[0]
     order = np.argsort(rec["row"], kind="stable")
     rec = rec[order]
     return np.ascontiguousarray(rec["row"]), np.ascontiguousarray(rec["xyz"])
+
+
+def _range_slices(plan: TilePlan, cells: np.ndarray) -> list[np.ndarray]:
+    """The records of `cells` from each range file (cells adjacent in a file read at once)."""
+    table = plan.ranges
+    pick = table[np.isin(table[:, 1], cells)]
+    parts = []
+    for r in np.unique(pick[:, 0]):
+        runs: list[list[int]] = []  # adjacent slices (a band's cells mostly are) read at once
+        for first, count in pick[pick[:, 0] == r][:, 2:4].tolist():
+            if runs and runs[-1][1] == first:
+                runs[-1][1] = first + count
+            else:
+                runs.append([first, first + count])
+        with open(f"{plan.work}/cells/range{int(r)}.bin", "rb") as fh:
+            for lo, hi in runs:
+                fh.seek(lo * _BUCKET.itemsize)
+                parts.append(np.fromfile(fh, dtype=_BUCKET, count=hi - lo))
+    return parts
 
 
 def _subs_near(plan: TilePlan, box: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
@@ -845,15 +880,14 @@ def _manifest(input_path, method, k, tile_size, options) -> dict:
             "method": method, "k": k, "tile_size": tile_size, "options": keep, "version": 1}
 
 
-def _bounds_pass(src, drop_invalid: bool):
-    """Pass 1: row count, invalid rows, and the finite bounds `(3,)` lo, hi (float64)."""
-    from .io import CloudFileError
-
+def _bounds_of(chunks) -> tuple[int, int, int | None, np.ndarray, np.ndarray]:
+    """Rows, invalid rows, the first invalid row (or None) and the finite bounds `(3,)` lo,
+    hi (float64) of `chunks`."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     n = n_bad = 0
     first_bad = None
-    for ch in src.chunks(_FILE_CHUNK, properties=False):
+    for ch in chunks:
         ok = np.isfinite(ch.xyz).all(axis=1)
         bad = int(ok.size - np.count_nonzero(ok))
         if bad and first_bad is None:
@@ -864,13 +898,25 @@ def _bounds_pass(src, drop_invalid: bool):
             np.minimum(lo, good.min(axis=0), out=lo)
             np.maximum(hi, good.max(axis=0), out=hi)
         n += len(ch)
+    return n, n_bad, first_bad, lo, hi
+
+
+def _check_bounds(path, n, n_bad, first_bad, drop_invalid: bool) -> None:
+    from .io import CloudFileError
+
     if n == 0:
-        raise CloudFileError(f"{src.path}: empty point cloud (0 points)")
+        raise CloudFileError(f"{path}: empty point cloud (0 points)")
     if n_bad and not drop_invalid:
-        raise CloudFileError(f"{src.path}: point {first_bad} has NaN or inf coordinates ({n_bad} such points); "
+        raise CloudFileError(f"{path}: point {first_bad} has NaN or inf coordinates ({n_bad} such points); "
                              "remove invalid points first")
     if n_bad == n:
-        raise ValueError(f"{src.path}: every point has NaN or inf coordinates")
+        raise ValueError(f"{path}: every point has NaN or inf coordinates")
+
+
+def _bounds_pass(src, drop_invalid: bool):
+    """Pass 1: row count, invalid rows, and the finite bounds `(3,)` lo, hi (float64)."""
+    n, n_bad, first_bad, lo, hi = _bounds_of(src.chunks(_FILE_CHUNK, properties=False))
+    _check_bounds(src.path, n, n_bad, first_bad, drop_invalid)
     return n, n_bad, lo, hi
 
 
@@ -914,6 +960,12 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
     subs = np.array(sorted(counts), dtype=np.int64)
     sub_counts = np.array([counts[c] for c in subs], dtype=np.int64)
     sub_boxes = np.array([boxes[c] for c in subs], dtype=np.float64).reshape(-1, 4)
+    return (*_tiles_of_subs(subs, sub_counts, sub_boxes, ny, fine), (seen_lo, seen_hi))
+
+
+def _tiles_of_subs(subs, sub_counts, sub_boxes, ny: int, fine: int):
+    """From the non-empty bucket cells `(S,)` ascending, their counts and boxes `(S, 4)`:
+    the non-empty tiles, their counts, the bucket cells, and the tiles' boxes."""
     tile = (subs // (ny * fine) // fine) * ny + (subs % (ny * fine)) // fine
     cells, inverse = np.unique(tile, return_inverse=True)
     tile_boxes = np.tile([np.inf, -np.inf, np.inf, -np.inf], (cells.size, 1))
@@ -921,7 +973,133 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
         col = tile_boxes[:, j].copy()
         red.at(col, inverse, sub_boxes[:, j])
         tile_boxes[:, j] = col
-    return cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs, tile_boxes, (seen_lo, seen_hi)
+    return cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs, tile_boxes
+
+
+# Row ranges (Dask): each worker reads rows [a, b) straight from the input path and writes
+# one bucket file, its records sorted by bucket cell (input order within a cell), so a
+# tile reads each range file's slices of the cells it needs. At most this many rows a
+# range: the range's records are sorted in the worker's memory (20 B a point).
+_RANGE_ROWS = 1 << 22
+
+
+def row_ranges(n: int, workers: int) -> list[tuple[int, int]]:
+    """`[(a, b), ...]` covering rows 0..n: at least 2 per worker (for balance), at most
+    _RANGE_ROWS rows each."""
+    m = max(2 * max(int(workers), 1), -(-int(n) // _RANGE_ROWS), 1)
+    m = min(m, max(int(n), 1))
+    edges = np.linspace(0, n, m + 1).round().astype(np.int64)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def bounds_range(path, a: int, b: int):
+    """A task: `_bounds_of` rows [a, b) of the file at `path`."""
+    from .io import stream
+
+    src = stream.open_source(path)
+    try:
+        return _bounds_of(src.chunks(_FILE_CHUNK, properties=False, start=a, stop=b))
+    finally:
+        src.close()
+
+
+def bucket_range(path, r: int, a: int, b: int, center, scale: float, layout, size: float, fine: int, work: str):
+    """A task: rows [a, b) of the file at `path` bucketed into `work/cells/range{r}.bin`
+    (the records sorted by bucket cell, stable). Returns the range's non-empty bucket
+    cells `(S_r,)` ascending, their counts, boxes `(S_r, 4)`, and the bounds `(lo, hi)`
+    of the points it saw."""
+    import os
+
+    from ._validate import Frame
+    from .io import stream
+
+    frame = Frame(np.asarray(center, dtype=np.float64), float(scale))
+    lo, nx, ny = layout
+    seen_lo, seen_hi = np.full(3, np.inf), np.full(3, -np.inf)
+    recs, subs = [], []
+    src = stream.open_source(path)
+    try:
+        for ch in src.chunks(_FILE_CHUNK, properties=False, start=a, stop=b):
+            ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
+            good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
+            if ok.size:
+                np.minimum(seen_lo, good.min(axis=0), out=seen_lo)
+                np.maximum(seen_hi, good.max(axis=0), out=seen_hi)
+            internal = frame.to_internal(good)
+            rec = np.empty(ok.size, dtype=_BUCKET)
+            rec["row"] = ch.start + ok
+            rec["xyz"] = internal
+            recs.append(rec)
+            subs.append(sub_ids(internal, lo, size, nx, ny, fine))
+    finally:
+        src.close()
+    rec = np.concatenate(recs) if recs else np.zeros(0, dtype=_BUCKET)
+    sub = np.concatenate(subs) if subs else np.zeros(0, dtype=np.int64)
+    del recs, subs
+    order = _stable_argsort(sub)
+    rec, sub = rec[order], sub[order]
+    os.makedirs(f"{work}/cells", exist_ok=True)
+    path_r = f"{work}/cells/range{int(r)}.bin"
+    with open(path_r + ".tmp", "wb") as fh:
+        fh.write(rec.tobytes())
+    os.replace(path_r + ".tmp", path_r)
+    cut = np.flatnonzero(np.diff(sub)) + 1
+    first = np.concatenate([[0], cut]).astype(np.int64)
+    last = np.concatenate([cut, [sub.size]]).astype(np.int64)
+    if sub.size == 0:
+        first = last = np.zeros(0, dtype=np.int64)
+    xy = rec["xyz"][:, :2].astype(np.float64)
+    boxes = np.empty((first.size, 4))
+    if first.size:
+        boxes[:, 0] = np.minimum.reduceat(xy[:, 0], first)
+        boxes[:, 1] = np.maximum.reduceat(xy[:, 0], first)
+        boxes[:, 2] = np.minimum.reduceat(xy[:, 1], first)
+        boxes[:, 3] = np.maximum.reduceat(xy[:, 1], first)
+    return sub[first], last - first, boxes, (seen_lo, seen_hi)
+
+
+def _merge_ranges(results, ny: int, fine: int):
+    """The driver's side of `bucket_range`: the tiles (as `_bucket_pass` returns them),
+    the seen bounds, and the plan's `ranges` table `(E, 4)` int64 (range, bucket cell,
+    first record, count), one row per non-empty (range, cell), by range then cell."""
+    table = []
+    for r, (subs_r, counts_r, _, _) in enumerate(results):
+        starts = np.concatenate([[0], np.cumsum(counts_r)[:-1]]).astype(np.int64) if counts_r.size else counts_r
+        table.append(np.stack([np.full(subs_r.size, r, dtype=np.int64), subs_r, starts, counts_r], axis=1))
+    table = np.concatenate(table).astype(np.int64).reshape(-1, 4)
+    all_subs = table[:, 1]
+    subs, inverse = np.unique(all_subs, return_inverse=True)
+    sub_counts = np.bincount(inverse, weights=table[:, 3], minlength=subs.size).astype(np.int64)
+    boxes_all = np.concatenate([res[2] for res in results]).reshape(-1, 4)
+    sub_boxes = np.tile([np.inf, -np.inf, np.inf, -np.inf], (subs.size, 1))
+    for j, red in ((0, np.minimum), (1, np.maximum), (2, np.minimum), (3, np.maximum)):
+        col = sub_boxes[:, j].copy()
+        red.at(col, inverse, boxes_all[:, j])
+        sub_boxes[:, j] = col
+    seen_lo = np.min([res[3][0] for res in results], axis=0)
+    seen_hi = np.max([res[3][1] for res in results], axis=0)
+    return (*_tiles_of_subs(subs, sub_counts, sub_boxes, ny, fine), (seen_lo, seen_hi)), table
+
+
+def _n_workers(client) -> int:
+    try:
+        return max(len(client.scheduler_info().get("workers", {})), 1)
+    except Exception:  # noqa: BLE001 -- only sizes the ranges
+        return 1
+
+
+def _bounds_on(client, path, ranges, drop_invalid: bool):
+    """`_bounds_pass` as one task per row range."""
+    from .distributed import map_tasks
+
+    parts = map_tasks(client, bounds_range, [(path, a, b) for a, b in ranges], what=f"{path}: reading rows")
+    n = sum(p[0] for p in parts)
+    n_bad = sum(p[1] for p in parts)
+    first_bad = next((p[2] for p in parts if p[2] is not None), None)
+    lo = np.min([p[3] for p in parts], axis=0)
+    hi = np.max([p[4] for p in parts], axis=0)
+    _check_bounds(path, n, n_bad, first_bad, drop_invalid)
+    return n, n_bad, lo, hi
 
 
 def _fineness(points_per_tile: float) -> int:
@@ -1005,14 +1183,22 @@ def estimate_normals_file(
         try:
             manifest = _manifest(input_path, method, k, tile_size, options)
             plan = _load_plan(work, manifest) if work else None
+            ranges = None
             if plan is None:
                 # LAS states its bounds (and cannot hold NaN): no bounds pass. The claim is
                 # checked by the bucketing pass, and if it was wrong the points are bucketed
                 # again in the frame of their true bounds (the in-memory run's frame).
                 claimed = src.header_bounds()
+                # On Dask, a file that can be read from any row is read by the workers, a
+                # row range each; the driver only merges their summaries.
+                ranges = (row_ranges(src.n, _n_workers(client))
+                          if client is not None and src.ranged and src.n is not None else None)
                 if claimed is None:
                     say(f"reading {input_path} (bounds)")
-                    n, n_bad, lo, hi = _bounds_pass(src, drop_invalid)
+                    if ranges is None:
+                        n, n_bad, lo, hi = _bounds_pass(src, drop_invalid)
+                    else:
+                        n, n_bad, lo, hi = _bounds_on(client, input_path, ranges, drop_invalid)
                 else:
                     n, n_bad, (lo, hi) = int(src.n), 0, claimed
                 if work is None:
@@ -1035,14 +1221,23 @@ def estimate_normals_file(
                     say(f"bucketing {n - n_bad:,} points into {size * frame.scale:.4g}-wide tiles")
                     area = float(max(hi[0] - lo[0], tile_size) * max(hi[1] - lo[1], tile_size))
                     fine = _fineness((n - n_bad) * tile_size**2 / area)
-                    cells, counts, subs, boxes, seen = _bucket_pass(src, frame, layout, size, fine, work)
+                    if ranges is None:
+                        cells, counts, subs, boxes, seen = _bucket_pass(src, frame, layout, size, fine, work)
+                        table = None
+                    else:
+                        from .distributed import map_tasks
+
+                        results = map_tasks(client, bucket_range, [
+                            (input_path, r, a, b, frame.center, frame.scale, layout, size, fine, work)
+                            for r, (a, b) in enumerate(ranges)], what=f"{input_path}: bucketing rows")
+                        (cells, counts, subs, boxes, seen), table = _merge_ranges(results, layout[2], fine)
                     if np.array_equal(seen[0], lo) and np.array_equal(seen[1], hi):
                         break
                     if claimed is None:  # pragma: no cover - the bounds pass saw the same points
                         raise RuntimeError(f"{input_path}: the input changed while it was read")
                     lo, hi, claimed = seen[0], seen[1], None
                 plan = _make_plan(work, frame, layout, size, cells, counts, fine, subs, boxes, n - n_bad, method, k,
-                                  options, model)
+                                  options, model, table)
                 _save_plan(work, manifest, plan, n, n_bad, lo, hi)
             else:
                 say(f"resuming from {work}")
@@ -1072,7 +1267,8 @@ def estimate_normals_file(
             if resume is not None:
                 _remove_work(work, keep_folder=True)
             info.update(n_points=n, n_valid=n - n_bad, n_invalid=n_bad, tile_size=float(plan.size * plan.scale),
-                        tiled=True, streamed=src.streamed, method=method, seconds=time.perf_counter() - t_start)
+                        tiled=True, streamed=src.streamed, method=method, seconds=time.perf_counter() - t_start,
+                        row_ranges=0 if ranges is None else len(ranges))
             if method == "sne":
                 info["mode"] = options.get("mode", "cover")
             return info
@@ -1106,7 +1302,7 @@ def _whole_file(input_path, output_path, method, k, drop_invalid, model, options
 
 
 def _make_plan(work, frame, layout, size, cells, counts, fine, subs, boxes, n_valid, method, k, options,
-               model) -> TilePlan:
+               model, ranges=None) -> TilePlan:
     radius = None
     if method == "sne":
         from .predict import MIN_POINTS
@@ -1129,15 +1325,17 @@ def _make_plan(work, frame, layout, size, cells, counts, fine, subs, boxes, n_va
     opts = {key: v for key, v in options.items() if key != "model"}
     return TilePlan(str(work), np.asarray(frame.center, dtype=np.float64), float(frame.scale),
                     np.asarray(layout[0], dtype=np.float64), float(size), int(layout[1]), int(layout[2]),
-                    cells, counts, int(fine), subs, boxes, int(n_valid), method, k, reach_k, radius, need, opts)
+                    cells, counts, int(fine), subs, boxes, int(n_valid), method, k, reach_k, radius, need, opts,
+                    ranges)
 
 
 def _save_plan(work, manifest, plan: TilePlan, n, n_bad, lo, hi) -> None:
     import json
     import os
 
+    extra = {} if plan.ranges is None else {"ranges": plan.ranges}
     np.savez(f"{work}/plan.npz", cells=plan.cells, counts=plan.counts, subs=plan.subs, boxes=plan.boxes,
-             center=plan.center, lo=plan.lo)
+             center=plan.center, lo=plan.lo, **extra)
     meta = dict(manifest, n=int(n), n_invalid=int(n_bad), lo=[float(v) for v in lo], hi=[float(v) for v in hi],
                 scale=plan.scale, fine=plan.fine, grid_size=plan.size, nx=plan.nx, ny=plan.ny, n_valid=plan.n_valid,
                 reach_k=plan.reach_k, radius=plan.radius, need=plan.need)
@@ -1169,7 +1367,8 @@ def _load_plan(work, manifest) -> TilePlan | None:
     return TilePlan(str(work), z["center"], float(meta["scale"]), z["lo"], float(meta["grid_size"]), int(meta["nx"]),
                     int(meta["ny"]), z["cells"], z["counts"], int(meta["fine"]), z["subs"], z["boxes"],
                     int(meta["n_valid"]), meta["method"], meta["k"],
-                    int(meta["reach_k"]), meta["radius"], int(meta["need"]), opts)
+                    int(meta["reach_k"]), meta["radius"], int(meta["need"]), opts,
+                    z["ranges"] if "ranges" in z.files else None)
 
 
 def _remove_work(work, keep_folder: bool) -> None:

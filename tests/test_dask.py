@@ -77,7 +77,47 @@ def test_dask_equals_one_process(tmp_path, src, client, method):
     one = estimate_normals_file(src, tmp_path / "one.npy", method, tile_size=size, **opts)
     on_dask = estimate_normals_file(src, tmp_path / "dask.npy", method, tile_size=size, client=client, **opts)
     assert one["n_tiles"] == on_dask["n_tiles"] == (4 if method == "sne" else 16)
+    assert one["row_ranges"] == 0 and on_dask["row_ranges"] == 4  # the workers read the input, 2 ranges each
     assert (tmp_path / "one.npy").read_bytes() == (tmp_path / "dask.npy").read_bytes()
+
+
+@pytest.mark.parametrize("ext", [".las", ".laz", ".ply", ".xyz"])
+def test_dask_reads_row_ranges_of_the_input(tmp_path, client, ext, monkeypatch):
+    """Files that can be read from any row (memory-mapped binary PLY/.npy, LAS/LAZ by
+    seeking) are read by the workers, a row range each (bounds, then buckets); text is
+    read by the driver. Either way the output equals the one-process run, with the
+    input's order and properties; rows with NaN coordinates are kept in place."""
+    if ext == ".laz":
+        pytest.importorskip("lazrs")
+    from sne import io as sio
+
+    monkeypatch.setattr(tiles, "_RANGE_ROWS", 1500)  # 4000 rows: 3 ranges (2 workers: at least 4)
+    rng = np.random.default_rng(5)
+    xy = rng.random((4000, 2)) * 8.0
+    pts = np.c_[xy, np.sin(xy[:, 0] / 1.5) + rng.normal(0, 0.01, 4000)] + UTM
+    if ext in (".ply", ".xyz"):
+        pts[[7, 2500]] = np.nan  # invalid rows (LAS cannot hold them)
+    path = tmp_path / f"in{ext}"
+    props = {"label": (np.arange(4000) % 7).astype(np.uint8)}
+    if ext == ".xyz":
+        np.savetxt(path, pts, fmt="%.4f")
+    else:
+        sio.write_cloud(path, pts, properties=props)
+    out_ext = ".ply" if ext in (".ply", ".xyz") else ext
+    kw = {"k": 16, "tile_size": 2.0, "drop_invalid": True}
+    one = estimate_normals_file(path, tmp_path / f"one{out_ext}", "pca", **kw)
+    on_dask = estimate_normals_file(path, tmp_path / f"dask{out_ext}", "pca", client=client, **kw)
+    assert on_dask["row_ranges"] == (0 if ext == ".xyz" else 4) and one["row_ranges"] == 0
+    a = sio.read_cloud(tmp_path / f"one{out_ext}", allow_invalid=True)
+    b = sio.read_cloud(tmp_path / f"dask{out_ext}", allow_invalid=True)
+    assert np.array_equal(a.normals, b.normals, equal_nan=True)
+    assert np.array_equal(a.points, b.points, equal_nan=True)
+    assert list(a.properties) == list(b.properties)
+    assert sorted(os.listdir(tmp_path)) == sorted([path.name, f"one{out_ext}", f"dask{out_ext}"])
+    if ext == ".ply":  # without drop_invalid: the first bad row over all ranges is named, nothing written
+        with pytest.raises(sio.CloudFileError, match="point 7 has NaN or inf coordinates .2 such points"):
+            estimate_normals_file(path, tmp_path / "bad.ply", "pca", k=16, tile_size=2.0, client=client)
+        assert not (tmp_path / "bad.ply").exists() and len(os.listdir(tmp_path)) == 3
 
 
 def test_failing_tile_stops_the_job_naming_it(tmp_path, src, client):

@@ -64,14 +64,20 @@ class Chunk:
 class Source:
     """A point cloud file read in chunks. `n`: rows (None for text until one pass has
     counted them); `meta`: what `write_cloud(..., like=)` would reuse; `streamed`: False
-    when the file had to be read whole."""
+    when the file had to be read whole; `ranged`: `chunks` can start at any row without
+    reading the rows before it (fixed-size records: memory-mapped arrays, LAS/LAZ), so
+    separate processes can each read a row range of the file (sne.distributed)."""
 
     streamed = True
+    ranged = False
 
     def __init__(self, path, meta: dict, n: int | None):
         self.path, self.meta, self.n = Path(path), meta, n
 
-    def chunks(self, rows: int = CHUNK_ROWS, properties: bool = True) -> Iterator[Chunk]:
+    def chunks(self, rows: int = CHUNK_ROWS, properties: bool = True, start: int = 0,
+               stop: int | None = None) -> Iterator[Chunk]:
+        """Chunks of at most `rows` rows from row `start` to `stop` (default the end);
+        a `start` other than 0 only where `ranged`."""
         raise NotImplementedError
 
     def size_hint(self) -> int:
@@ -139,13 +145,16 @@ def count_hint(path) -> int | None:
 class _MapSource(Source):
     """A structured (or plain 2-D) array memory-mapped from the file."""
 
+    ranged = True
+
     def __init__(self, path, meta, arr: np.ndarray, xyz_fields, prop_fields):
         super().__init__(path, meta, int(arr.shape[0]))
         self.arr, self.xyz_fields, self.prop_fields = arr, xyz_fields, prop_fields
 
-    def chunks(self, rows=CHUNK_ROWS, properties=True):
-        for s in range(0, self.n, rows):
-            part = self.arr[s:s + rows]
+    def chunks(self, rows=CHUNK_ROWS, properties=True, start=0, stop=None):
+        stop = self.n if stop is None else min(int(stop), self.n)
+        for s in range(int(start), stop, rows):
+            part = self.arr[s:min(s + rows, stop)]
             if self.xyz_fields is None:  # plain (N, 3) / (N, 6)
                 xyz = np.array(part[:, :3], dtype=np.float64)
             else:
@@ -335,7 +344,8 @@ class _TextSource(Source):
             raise CloudFileError(f"{self.path}: {table.shape[1]} columns, expected {self.ncols}")
         return table
 
-    def chunks(self, rows=CHUNK_ROWS, properties=True):
+    def chunks(self, rows=CHUNK_ROWS, properties=True, start=0, stop=None):
+        assert start == 0 and stop is None, "not a ranged source"
         start, pending, have = 0, [], 0
         for line, text in self._blocks():
             t = self._parse(line, text)
@@ -370,6 +380,8 @@ class _TextSource(Source):
 
 class _LasSource(Source):
     """laspy's chunked reader, after `sne.io.las`'s header checks."""
+
+    ranged = True  # LasReader.seek: a record offset in LAS, the chunk table in LAZ
 
     def __init__(self, path):
         from . import las
@@ -408,13 +420,18 @@ class _LasSource(Source):
         header = self.meta["las_header"]
         return np.asarray(header.mins, dtype=np.float64).copy(), np.asarray(header.maxs, dtype=np.float64).copy()
 
-    def chunks(self, rows=CHUNK_ROWS, properties=True):
-        start = 0
+    def chunks(self, rows=CHUNK_ROWS, properties=True, start=0, stop=None):
+        whole = start == 0 and stop is None
+        stop = self.n if stop is None else min(int(stop), self.n)
+        start = int(start)
         try:
             with self._laspy.open(str(self.path)) as reader:
-                for c in reader.chunk_iterator(rows):
+                if start:
+                    reader.seek(start)
+                while start < stop:
+                    c = reader.read_points(min(rows, stop - start))
                     m = len(c)
-                    if start + m > self.n:
+                    if m == 0:
                         break
                     xyz = np.stack([np.asarray(c.x, dtype=np.float64), np.asarray(c.y, dtype=np.float64),
                                     np.asarray(c.z, dtype=np.float64)], axis=1)
@@ -423,7 +440,7 @@ class _LasSource(Source):
                     start += m
         except self._laspy.errors.LaspyException as exc:
             raise CloudFileError(f"{self.path}: cannot read LAS/LAZ: {str(exc)[:200]}") from None
-        if start != self.n:
+        if start != stop or (whole and start != self.n):
             raise CloudFileError(f"{self.path}: LAS header says {self.n} points, the file holds {start} or more "
                                  "(truncated or wrong count?)")
 
@@ -441,7 +458,8 @@ class _WholeSource(Source):
         meta["other_elements"] = []
         super().__init__(path, meta, len(self.cloud))
 
-    def chunks(self, rows=CHUNK_ROWS, properties=True):
+    def chunks(self, rows=CHUNK_ROWS, properties=True, start=0, stop=None):
+        assert start == 0 and stop is None, "not a ranged source"
         c = self.cloud
         for s in range(0, self.n, rows):
             props = {k: v[s:s + rows] for k, v in c.properties.items()} if properties else {}
