@@ -35,7 +35,12 @@ struct Graph {
   std::vector<uint32_t> a, b;  // edge endpoints, a < b not implied
   std::vector<float> cost;
   float median_knn_radius = 0;  // median distance to the k-th neighbour (a sampling scale)
+  // Bounding box of the points whose k-th neighbour lies within kInlierReach median radii:
+  // isolated outliers (scanner noise far off the surface) left out, for the outward grid.
+  float inlier_lo[3] = {0, 0, 0}, inlier_hi[3] = {0, 0, 0};
 };
+
+constexpr float kInlierReach = 10.0f;
 
 void check_cloud(const farray& pts, const farray& nrm) {
   require_shape(pts, "points", {-1, 3});
@@ -115,8 +120,20 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
       const float dx = p[3 * i] - p[3 * j], dy = p[3 * i + 1] - p[3 * j + 1], dz = p[3 * i + 2] - p[3 * j + 2];
       rk[i] = dx * dx + dy * dy + dz * dz;
     }
-    std::nth_element(rk.begin(), rk.begin() + n / 2, rk.end());
-    g.median_knn_radius = std::sqrt(rk[n / 2]);
+    std::vector<float> sorted(rk);
+    std::nth_element(sorted.begin(), sorted.begin() + n / 2, sorted.end());
+    g.median_knn_radius = std::sqrt(sorted[n / 2]);
+    const float reach2 = kInlierReach * kInlierReach * sorted[n / 2];
+    bool any = false;
+    for (size_t i = 0; i < n; ++i) {
+      if (!(rk[i] <= reach2)) continue;
+      for (int d = 0; d < 3; ++d) {
+        const float v = p[3 * i + d];
+        if (!any || v < g.inlier_lo[d]) g.inlier_lo[d] = v;
+        if (!any || v > g.inlier_hi[d]) g.inlier_hi[d] = v;
+      }
+      any = true;
+    }
   }
   g.a.resize(E);
   g.b.resize(E);
@@ -248,10 +265,15 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   uint64_t find_steps = 0, bfs_visits = 0;
   double tree_cost = 0;
   float median_knn_radius = 0;
+  float inlier_lo[3] = {P[0], P[1], P[2]}, inlier_hi[3] = {P[0], P[1], P[2]};
   {
     py::gil_scoped_release release;
     Graph g;
-    if (n > 1) g = build_graph(P, N, n, k, distance_weight, nw);
+    if (n > 1) {
+      g = build_graph(P, N, n, k, distance_weight, nw);
+      std::copy(g.inlier_lo, g.inlier_lo + 3, inlier_lo);
+      std::copy(g.inlier_hi, g.inlier_hi + 3, inlier_hi);
+    }
     n_edges = g.cost.size();
     median_knn_radius = g.median_knn_radius;
     const std::vector<uint32_t> order = sort_edges(g.cost);
@@ -388,6 +410,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   info["bfs_visits"] = bfs_visits;
   info["tree_cost"] = tree_cost;
   info["median_knn_radius"] = median_knn_radius;
+  info["inlier_box"] = py::make_tuple(py::make_tuple(inlier_lo[0], inlier_lo[1], inlier_lo[2]),
+                                      py::make_tuple(inlier_hi[0], inlier_hi[1], inlier_hi[2]));
   return py::make_tuple(out, conf, label, parent, info);
 }
 

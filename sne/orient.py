@@ -32,7 +32,10 @@ Methods
         sides); components that abstain are retried on grids twice as coarse (sparse
         regions leak at the fine scale), down to ~12 voxels across, and otherwise
         keep the mst seed's sign. Nested shells (a cavity inside a solid)
-        are each made to point away from their own enclosed space.
+        are each made to point away from their own enclosed space. The grid spans the
+        points that are not isolated (k-th neighbour within 10 median radii; the info's
+        `inlier_box`, internal units) widened by a quarter of its extent: stray returns
+        far off the surface take no part, so they cannot coarsen the grid.
 
 Guide (mst and auto, `guide=`)
     A sharp estimate (the learned model's, which keeps creases crisp) is a poor field to
@@ -73,6 +76,7 @@ _MIN_CELLS_PER_AXIS = 12
 _MIN_VOTE_FRACTION = 0.3
 _MIN_MAJORITY = 2.0
 _DILATE = 1
+_BOX_MARGIN = 0.25  # the outward grid spans the inlier box widened by this fraction of its extent
 _MAX_MARCH_CELLS = 8
 # Guide transfer: below this |n . g| the guide's sign is not trusted and neighbours vote.
 _GUIDE_SURE = 0.8
@@ -121,9 +125,18 @@ def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.
 
 
 def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
-                   radius: float, workers: int):
+                   radius: float, workers: int, inlier_box=None):
     """Per component: -1 to flip, +1 to keep (`(C,)`), and the deciding votes `(C, 2)`
-    (outward, inward; zeros where no grid decided)."""
+    (outward, inward; zeros where no grid decided). `inlier_box`: `(lo, hi)` of the points
+    that are not isolated (orient_mst's info): the grid spans it plus a margin, and points
+    beyond (stray scanner returns far off the surface) take no part. Without that, a
+    few outliers stretched a 10k-point scan's grid to 3M voxels, 8x the median time a point."""
+    if inlier_box is not None:
+        lo, hi = np.asarray(inlier_box[0], dtype=np.float64), np.asarray(inlier_box[1], dtype=np.float64)
+        margin = _BOX_MARGIN * float(np.max(hi - lo)) + 4.0 * _CELL_FACTOR * radius
+        inside = np.all((pts >= lo - margin) & (pts <= hi + margin), axis=1)
+        if not inside.all():
+            pts, oriented, labels = pts[inside], oriented[inside], labels[inside]
     extent = float(np.max(pts.max(axis=0) - pts.min(axis=0))) if len(pts) else 0.0
     cell = max(_CELL_FACTOR * radius, extent / _MAX_CELLS_PER_AXIS)
     flip = np.ones(n_comp)
@@ -300,7 +313,7 @@ def orient_normals(
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
             flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
-                                         float(mst_info["median_knn_radius"]), nthreads)
+                                         float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"))
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals

@@ -164,6 +164,31 @@ def test_auto_keeps_a_scan_with_outliers_outward():
         assert _outward_fraction(out[surface], s.normals[surface]) >= 0.99
 
 
+
+def test_stray_points_far_away_do_not_coarsen_the_outward_grid():
+    """Outliers far off a closed shape (stray scanner returns) used to stretch the outward
+    check's grid over their bounding box: the grid was capped at 160 cells an axis, so the
+    sphere spanned ~3 cells, its inside was not enclosed, and the check abstained (and it
+    took 8x the median time per point on one scan). The grid now spans the points that
+    are not isolated, plus a margin; the strays take no part."""
+    rng = np.random.default_rng(11)
+    p, truth = sample_analytic("sphere", 6000, rng=rng)
+    strays = rng.uniform(-40.0, 40.0, (12, 3))
+    pts = np.concatenate([p, strays])
+    n = np.concatenate([truth, rng.normal(size=(12, 3))])
+    out, info = sne.orient_normals(pts, _random_signs(n), return_info=True)
+    assert _outward_fraction(out[:6000], truth) == 1.0
+    lo, hi = np.asarray(info["inlier_box"])
+    assert np.all(hi - lo < 0.1)  # internal units: the sphere's box, not the strays' (~2 across)
+    # The check itself, on inward normals: it must flip them (without the box it abstained).
+    cloud = sne._validate.as_cloud(pts)
+    inward = np.ascontiguousarray(-n, dtype=np.float32)
+    labels = np.zeros(len(pts), dtype=np.int64)
+    flip, votes = _outward_flips(_core, cloud.points, inward, labels, 1, float(info["median_knn_radius"]), 1,
+                                 info["inlier_box"])
+    assert flip[0] == -1.0 and votes[0, 1] > 0.4 * 6000
+
+
 # --------------------------------------------------------------------------- viewpoint
 def test_viewpoint_flips_towards_the_sensor():
     rng = np.random.default_rng(8)
