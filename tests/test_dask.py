@@ -130,6 +130,24 @@ def test_failing_tile_stops_the_job_naming_it(tmp_path, src, client):
     assert os.listdir(tmp_path) == []  # no output, no work folder
 
 
+def test_a_dask_run_resumes_in_one_process(tmp_path, src, client):
+    """The workers' row-range buckets are part of the --resume folder: a Dask run stopped
+    by a failing tile finishes in one process, from the same buckets, with the same bytes."""
+    ref = tmp_path / "ref.npy"
+    estimate_normals_file(src, ref, "pca", tile_size=2.0)
+    resume = tmp_path / "resume"
+    client.run(_fail_tile, (1, 2))
+    try:
+        with pytest.raises(TileError):
+            estimate_normals_file(src, tmp_path / "out.npy", "pca", tile_size=2.0, client=client, resume=resume)
+    finally:
+        client.run(_fail_tile, None)
+    assert sorted(os.listdir(resume / "cells")) == [f"range{r}.bin" for r in range(4)]
+    estimate_normals_file(src, tmp_path / "out.npy", "pca", tile_size=2.0, resume=resume)
+    assert (tmp_path / "out.npy").read_bytes() == ref.read_bytes()
+    assert not resume.exists()
+
+
 def test_killed_worker_tiles_are_rerun(tmp_path, src, client):
     ref = tmp_path / "ref.ply"
     estimate_normals_file(src, ref, "pca", tile_size=2.0)
