@@ -58,7 +58,7 @@ def test_file_tiles_pca_identical_order_and_properties_kept(tmp_path, pts, ext):
     out = tmp_path / "out.ply"
     info = estimate_normals_file(src, out, "pca", 20, tile_size=12.0)
     assert info["tiled"] and info["n_tiles"] >= 8 and info["halo_points"] > 0
-    assert info["streamed"] == (ext != ".pcd")  # PCD has no chunked reader: read whole, still tiled
+    assert info["streamed"]
     got = sio.read_cloud(out)
     assert np.array_equal(got.normals, ref)
     assert np.array_equal(got.points, cloud.points)  # input order
@@ -284,3 +284,39 @@ def test_sliver_tile_at_the_edge_loads_only_its_neighbourhood(tmp_path):
     assert len(sliver) == 1
     assert sliver[0].n_halo < 1000  # its neighbourhood (a few metres of terrain), not the 8000-point cloud
     assert np.array_equal(np.load(tmp_path / "out.npy")[:, 3:], sne.estimate_normals(pts, method="pca", k=16))
+
+
+@pytest.mark.parametrize("data", ["binary", "ascii"])
+def test_pcd_binary_is_memory_mapped_ascii_read_whole(tmp_path, pts, data):
+    """Binary PCD streams (memory-mapped) with padding, a COUNT 3 field and input normals;
+    ascii PCD is read whole (still tiled). Both: PCA identical, every property kept."""
+    n = len(pts)
+    rows = [f"{x:.4f} {y:.4f} {z:.4f} 0 0 1 {i % 5} {i % 3} {i % 7} {i % 11} 0 0.5"
+            for i, (x, y, z) in enumerate(pts)]
+    head = ("VERSION 0.7\nFIELDS x y z normal_x normal_y normal_z label rgb3 _ w\n"
+            "SIZE 8 8 8 4 4 4 4 1 4 4\nTYPE F F F F F F U U F F\nCOUNT 1 1 1 1 1 1 1 3 1 1\n"
+            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n")
+    src = tmp_path / "in.pcd"
+    if data == "ascii":
+        src.write_text(head + "\n".join(rows) + "\n")
+    else:
+        dt = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+                       ("label", "<u4"), ("rgb3", "u1", (3,)), ("_", "<f4"), ("w", "<f4")])
+        rec = np.zeros(n, dtype=dt)
+        rec["x"], rec["y"], rec["z"] = pts.T
+        rec["nz"], rec["label"], rec["w"] = 1.0, np.arange(n) % 5, 0.5
+        rec["rgb3"] = np.c_[np.arange(n) % 3, np.arange(n) % 7, np.arange(n) % 11]
+        src.write_bytes(head.encode() + rec.tobytes())
+    cloud = sio.read_cloud(src)
+    ref = sne.estimate_normals(cloud.points, method="pca", k=20)
+    out = tmp_path / "out.pcd"
+    info = estimate_normals_file(src, out, "pca", 20, tile_size=12.0)
+    assert info["tiled"] and info["streamed"] == (data == "binary")
+    got = sio.read_cloud(out)
+    assert np.array_equal(got.normals, ref) and np.array_equal(got.points, cloud.points)
+    assert list(got.properties) == list(cloud.properties) == ["label", "rgb3", "w"]
+    for name, v in cloud.properties.items():
+        assert np.array_equal(got.properties[name], v), name
+    whole = tmp_path / "whole.pcd"
+    sio.write_cloud(whole, cloud.points, ref, like=cloud)
+    assert out.read_bytes() == whole.read_bytes()

@@ -63,10 +63,9 @@ def read_cloud_pcd(path) -> Cloud:
         return _read_pcd(path, raw)
 
 
-def _read_pcd(path, raw: bytes) -> Cloud:
-    if not raw.strip():
-        raise CloudFileError(f"{path}: empty .pcd file")
-    header, pos, lineno = _parse_header(path, raw)
+def _layout(path, header: dict):
+    """From the parsed header: (DATA kind, the fields as (name, code[, shape]) with padding
+    names made unique, their COUNTs, the point count, the record dtype)."""
     data_kind = header["DATA"][0].lower() if header["DATA"] else ""
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in header:
@@ -104,6 +103,14 @@ def _read_pcd(path, raw: bytes) -> Cloud:
             seen[name] = 0
         uniq.append((name,) + d[1:])
     dtype = np.dtype(uniq)
+    return data_kind, uniq, counts, npts, dtype
+
+
+def _read_pcd(path, raw: bytes) -> Cloud:
+    if not raw.strip():
+        raise CloudFileError(f"{path}: empty .pcd file")
+    header, pos, lineno = _parse_header(path, raw)
+    data_kind, uniq, counts, npts, dtype = _layout(path, header)
     have = len(raw) - pos
     meta = {"format": ".pcd", "data": data_kind, "viewpoint": header.get("VIEWPOINT")}
     if data_kind == "ascii":

@@ -9,15 +9,15 @@ file (the caller's `sne._atomic.atomic_write`), in the format of the output's ex
 
 How each format is read without loading it:
 
-* `.npy` and binary PLY (vertex as the only element, scalar properties): memory-mapped
-  (`np.memmap`) after the same header checks as the in-memory readers; a chunk is a
-  slice copied out of the map.
-* `.las` / `.laz`: laspy's chunked reader (`chunk_iterator`), after the in-memory
-  reader's header and LAZ chunk-table checks (done on a memory map, not a copy).
+* `.npy`, binary PLY (vertex as the only element, scalar properties) and binary PCD:
+  memory-mapped (`np.memmap`) after the same header checks as the in-memory readers; a
+  chunk is a slice copied out of the map.
+* `.las` / `.laz`: laspy's reader after the in-memory reader's header and LAZ
+  chunk-table checks (done on a memory map, not a copy); `seek` starts at any row.
 * `.xyz` and ASCII PLY (vertex only, scalar properties): read in blocks of bytes cut at
   a newline and parsed with NumPy's C parser; errors name the line.
-* anything else (PCD, PLY with faces or list properties): read whole with
-  `sne.io.read_cloud` and served in chunks (works, but not out of core).
+* anything else (ASCII or compressed PCD, PLY with faces or list properties): read whole
+  with `sne.io.read_cloud` and served in chunks (works, but not out of core).
 
 Memory: one chunk (`CHUNK_ROWS` rows) at a time, plus the map's resident pages, which
 the kernel may drop at will. Output formats: everything `sne.io.write_cloud` writes, with
@@ -44,7 +44,7 @@ __all__ = ["CHUNK_ROWS", "Chunk", "Source", "count_hint", "open_source", "open_w
 
 CHUNK_ROWS = 1 << 20
 _TEXT_BLOCK = 32 << 20  # bytes of text parsed at a time
-STREAM_READ = (".npy", ".ply", ".las", ".laz", ".xyz")  # out of core; the others are read whole
+STREAM_READ = (".npy", ".ply", ".las", ".laz", ".xyz", ".pcd")  # out of core (PCD: binary); the rest read whole
 STREAM_WRITE = (".xyz", ".normals", ".npy", ".ply", ".pcd", ".las", ".laz")
 
 
@@ -106,6 +106,8 @@ def open_source(path) -> Source:
             return _LasSource(path)
         if ext == ".xyz":
             return _TextSource(path)
+        if ext == ".pcd":
+            return _pcd_source(path)
     return _WholeSource(path)
 
 
@@ -270,6 +272,34 @@ def _ply_source(path) -> Source:
                              f"({vertex.count} vertex): more rows than the header says?")
     arr = np.memmap(path, dtype=dt, mode="r", offset=body, shape=(vertex.count,))
     return _MapSource(path, meta, arr, ("x", "y", "z"), prop_fields)
+
+
+def _pcd_source(path) -> Source:
+    """Binary PCD memory-mapped; ascii and binary_compressed PCD, or anything odd, go to
+    the in-memory reader (which also says what is wrong)."""
+    from . import pcd
+
+    with open_check(path, ".pcd") as fh:
+        head = fh.read(1 << 20)
+        size = fh.seek(0, 2)
+    try:
+        header, pos, _ = pcd._parse_header(path, head)
+        data_kind, _, _, npts, dtype = pcd._layout(path, header)
+    except CloudFileError:
+        return _WholeSource(path)
+    names = list(dtype.names)
+    if (data_kind != "binary" or npts == 0 or size - pos != npts * dtype.itemsize
+            or any(f not in names or dtype[f].shape for f in ("x", "y", "z"))):
+        return _WholeSource(path)
+    arr = np.memmap(path, dtype=dtype, mode="r", offset=pos, shape=(npts,))
+    used = {"x", "y", "z"}
+    for nn in (PCD_NORMAL_NAMES, NORMAL_NAMES):  # as sne.io._common.from_structured picks them
+        if all(f in names and not dtype[f].shape for f in nn):
+            used.update(nn)
+            break
+    meta = {"format": ".pcd", "data": "binary", "viewpoint": header.get("VIEWPOINT"),
+            "point_dtype": np.result_type(*(dtype[f] for f in ("x", "y", "z")))}
+    return _MapSource(path, meta, arr, ("x", "y", "z"), [f for f in names if f not in used and not f.startswith("_")])
 
 
 class _TextSource(Source):
