@@ -1090,9 +1090,13 @@ def _n_workers(client) -> int:
 
 def _bounds_on(client, path, ranges, drop_invalid: bool):
     """`_bounds_pass` as one task per row range."""
+    import os
+
     from .distributed import map_tasks
 
-    parts = map_tasks(client, bounds_range, [(path, a, b) for a, b in ranges], what=f"{path}: reading rows")
+    # Absolute: a worker's working folder need not be the driver's.
+    parts = map_tasks(client, bounds_range, [(os.path.abspath(path), a, b) for a, b in ranges],
+                      what=f"{path}: reading rows")
     n = sum(p[0] for p in parts)
     n_bad = sum(p[1] for p in parts)
     first_bad = next((p[2] for p in parts if p[2] is not None), None)
@@ -1228,8 +1232,8 @@ def estimate_normals_file(
                         from .distributed import map_tasks
 
                         results = map_tasks(client, bucket_range, [
-                            (input_path, r, a, b, frame.center, frame.scale, layout, size, fine, work)
-                            for r, (a, b) in enumerate(ranges)], what=f"{input_path}: bucketing rows")
+                            (os.path.abspath(input_path), r, a, b, frame.center, frame.scale, layout, size, fine,
+                             work) for r, (a, b) in enumerate(ranges)], what=f"{input_path}: bucketing rows")
                         (cells, counts, subs, boxes, seen), table = _merge_ranges(results, layout[2], fine)
                     if np.array_equal(seen[0], lo) and np.array_equal(seen[1], hi):
                         break

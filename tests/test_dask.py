@@ -130,6 +130,18 @@ def test_failing_tile_stops_the_job_naming_it(tmp_path, src, client):
     assert os.listdir(tmp_path) == []  # no output, no work folder
 
 
+def test_relative_input_path(tmp_path, src, client, monkeypatch):
+    """The workers read the input themselves, from their own working folder: a relative
+    path is made absolute first."""
+    import shutil
+
+    shutil.copy(src, tmp_path / "rel.npy")
+    monkeypatch.chdir(tmp_path)
+    info = estimate_normals_file("rel.npy", "out.npy", "pca", k=16, tile_size=2.0, client=client)
+    estimate_normals_file("rel.npy", "one.npy", "pca", k=16, tile_size=2.0)
+    assert info["row_ranges"] == 4 and (tmp_path / "out.npy").read_bytes() == (tmp_path / "one.npy").read_bytes()
+
+
 def test_a_dask_run_resumes_in_one_process(tmp_path, src, client):
     """The workers' row-range buckets are part of the --resume folder: a Dask run stopped
     by a failing tile finishes in one process, from the same buckets, with the same bytes."""
