@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import _real_array, as_cloud, check_int, resolve_workers
+from ._validate import _real_array, as_cloud, check_int, column_bounds, resolve_workers
 
 __all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
@@ -134,10 +134,17 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     if inlier_box is not None:
         lo, hi = np.asarray(inlier_box[0], dtype=np.float64), np.asarray(inlier_box[1], dtype=np.float64)
         margin = _BOX_MARGIN * float(np.max(hi - lo)) + 4.0 * _CELL_FACTOR * radius
-        inside = np.all((pts >= lo - margin) & (pts <= hi + margin), axis=1)
+        inside = np.ones(len(pts), dtype=bool)
+        for d in range(3):  # a column at a time: fast on (N, 3) float32
+            col = pts[:, d]
+            inside &= (col >= np.float32(lo[d] - margin)) & (col <= np.float32(hi[d] + margin))
         if not inside.all():
             pts, oriented, labels = pts[inside], oriented[inside], labels[inside]
-    extent = float(np.max(pts.max(axis=0) - pts.min(axis=0))) if len(pts) else 0.0
+    if len(pts):
+        lo_all, hi_all = column_bounds(pts)
+        extent = float(np.max(hi_all - lo_all))
+    else:
+        extent = 0.0
     cell = max(_CELL_FACTOR * radius, extent / _MAX_CELLS_PER_AXIS)
     flip = np.ones(n_comp)
     final = np.zeros((n_comp, 2), dtype=np.int64)

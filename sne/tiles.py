@@ -64,7 +64,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validate import InternalCloud, as_cloud, check_int
+from ._validate import InternalCloud, as_cloud, check_int, column_bounds
 
 __all__ = ["TileReport", "TileGrid", "check_tile_size", "estimate_normals_tiled", "tile_rows"]
 
@@ -153,7 +153,7 @@ class TileGrid:
         self.points = points
         self.size = float(size)
         if layout is None:
-            self.lo, self.nx, self.ny = grid_layout(points[:, :2].min(axis=0), points[:, :2].max(axis=0), self.size)
+            self.lo, self.nx, self.ny = grid_layout(*column_bounds(points[:, :2]), self.size)
         else:  # a part of a larger cloud, on that cloud's grid (sne.tiles.estimate_normals_file)
             self.lo, self.nx, self.ny = np.asarray(layout[0], dtype=np.float64), int(layout[1]), int(layout[2])
         cell = cell_ids(points, self.lo, self.size, self.nx, self.ny)
@@ -895,8 +895,9 @@ def _bounds_of(chunks) -> tuple[int, int, int | None, np.ndarray, np.ndarray]:
         n_bad += bad
         good = ch.xyz[ok] if bad else ch.xyz
         if good.shape[0]:
-            np.minimum(lo, good.min(axis=0), out=lo)
-            np.maximum(hi, good.max(axis=0), out=hi)
+            glo, ghi = column_bounds(good)
+            np.minimum(lo, glo, out=lo)
+            np.maximum(hi, ghi, out=hi)
         n += len(ch)
     return n, n_bad, first_bad, lo, hi
 
@@ -935,8 +936,9 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
         ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
         good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
         if ok.size:
-            np.minimum(seen_lo, good.min(axis=0), out=seen_lo)
-            np.maximum(seen_hi, good.max(axis=0), out=seen_hi)
+            glo, ghi = column_bounds(good)
+            np.minimum(seen_lo, glo, out=seen_lo)
+            np.maximum(seen_hi, ghi, out=seen_hi)
         internal = plan_frame.to_internal(good)
         sub = sub_ids(internal, lo, size, nx, ny, fine)
         order = _stable_argsort(sub)
@@ -1023,8 +1025,9 @@ def bucket_range(path, r: int, a: int, b: int, center, scale: float, layout, siz
             ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
             good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
             if ok.size:
-                np.minimum(seen_lo, good.min(axis=0), out=seen_lo)
-                np.maximum(seen_hi, good.max(axis=0), out=seen_hi)
+                glo, ghi = column_bounds(good)
+                np.minimum(seen_lo, glo, out=seen_lo)
+                np.maximum(seen_hi, ghi, out=seen_hi)
             internal = frame.to_internal(good)
             rec = np.empty(ok.size, dtype=_BUCKET)
             rec["row"] = ch.start + ok

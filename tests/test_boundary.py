@@ -327,3 +327,15 @@ def test_eval_on_a_georeferenced_pcpnet_folder(tmp_path):
     r0 = ref["categories"]["testset_no_noise"]["rmse"]
     r1 = out["categories"]["testset_no_noise"]["rmse"]
     assert r0 < 2.0 and abs(r1 - r0) < 0.02, (r0, r1)
+
+
+def test_column_bounds_equal_numpy_axis0():
+    from sne._validate import column_bounds
+
+    rng = np.random.default_rng(0)
+    for a in (rng.normal(size=(1001, 3)).astype(np.float32), rng.normal(size=(7, 3)) * 1e300,
+              rng.normal(size=(50, 5))[:, 1:3], np.array([[np.nan, 1.0, 2.0], [0.0, -1.0, 5.0]])):
+        lo, hi = column_bounds(a)
+        assert lo.dtype == hi.dtype == a.dtype
+        np.testing.assert_array_equal(lo, a.min(axis=0))
+        np.testing.assert_array_equal(hi, a.max(axis=0))

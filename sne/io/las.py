@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_write
+from .._validate import column_bounds
 from ._common import NORMAL_NAMES, Cloud, CloudFileError, finish, open_check, reader_errors
 
 # (user_id, record_id or None for all): records describing the old container, not the points.
@@ -215,7 +216,7 @@ def _header_like(laspy, like, ext: str):
 def _fits(points, scales, offsets) -> bool:
     if not len(points):
         return True
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    lo, hi = column_bounds(points)
     return bool(np.all(np.maximum(np.abs(lo - offsets), np.abs(hi - offsets)) / scales <= 2**31 - 2))
 
 
@@ -260,7 +261,7 @@ def write_cloud_las(path, points, normals, props, meta, ext) -> None:
     else:
         header, extra = laspy.LasHeader(point_format=3, version="1.2"), []
     if like is None or not _fits(points, np.asarray(header.scales), np.asarray(header.offsets)):
-        set_scales(header, points.min(axis=0), points.max(axis=0))
+        set_scales(header, *column_bounds(points))
     add_extra_dims(laspy, header, extra, path, props, normals is not None)
     las = laspy.LasData(header)
     record = meta.get("las_record")
