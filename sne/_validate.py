@@ -39,6 +39,18 @@ __all__ = [
 MAX_POINTS = 2**32 - 2
 
 
+def finite_rows(a: np.ndarray) -> np.ndarray:
+    """`(M,)` bool: the rows of a 2-D array `(M, C)` whose values are all finite, the same
+    as `np.isfinite(a).all(axis=1)`, ~4-10x faster: one pass when everything is finite
+    (the usual case), else a column at a time (NumPy reduces a length-3 inner axis slowly)."""
+    if a.size == 0 or np.isfinite(a).all():
+        return np.ones(a.shape[0], dtype=bool)
+    ok = np.isfinite(a[:, 0])
+    for j in range(1, a.shape[1]):
+        ok &= np.isfinite(a[:, j])
+    return ok
+
+
 def column_bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-column min and max `(C,)` of a 2-D array `(M, C)`, the same values as
     `a.min(axis=0)` / `a.max(axis=0)`: a column at a time, because NumPy's axis-0
@@ -151,7 +163,7 @@ def as_cloud(points, name: str = "points", *, allow_invalid: bool = False, min_p
                          "split the cloud (sne estimate tiles large files)")
     with np.errstate(over="ignore", invalid="ignore"):
         a64 = np.asarray(arr, dtype=np.float64)
-    finite = np.isfinite(a64).all(axis=1)
+    finite = finite_rows(a64)
     n_bad = n - int(np.count_nonzero(finite))
     valid = None
     if n_bad:

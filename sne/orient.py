@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import _real_array, as_cloud, check_int, column_bounds, resolve_workers
+from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
 
 __all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
@@ -260,7 +260,7 @@ def orient_normals(
     guide_arr = _check_normals(guide, n_input, "guide") if guide is not None and not isinstance(guide, str) else None
 
     length = np.linalg.norm(given, axis=1)
-    finite_n = np.isfinite(given).all(axis=1)
+    finite_n = finite_rows(given)
     hint = "remove those rows or pass drop_invalid=True (CLI: --drop-invalid)"
     if not drop_invalid:
         _bad_rows(~finite_n, "with NaN or inf", "normals", hint)
@@ -269,7 +269,7 @@ def orient_normals(
     keep = point_ok & finite_n & (length > 0) & np.isfinite(length)
     if guide_arr is not None:
         g_length = np.linalg.norm(guide_arr, axis=1)
-        g_ok = np.isfinite(guide_arr).all(axis=1) & (g_length > 0) & np.isfinite(g_length)
+        g_ok = finite_rows(guide_arr) & (g_length > 0) & np.isfinite(g_length)
         if not drop_invalid:
             _bad_rows(~g_ok & keep, "with NaN, inf or zero length", "guide", hint)
         keep &= g_ok

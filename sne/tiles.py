@@ -64,7 +64,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validate import InternalCloud, as_cloud, check_int, column_bounds
+from ._validate import InternalCloud, as_cloud, check_int, column_bounds, finite_rows
 
 __all__ = ["TileReport", "TileGrid", "check_tile_size", "estimate_normals_tiled", "tile_rows"]
 
@@ -888,7 +888,7 @@ def _bounds_of(chunks) -> tuple[int, int, int | None, np.ndarray, np.ndarray]:
     n = n_bad = 0
     first_bad = None
     for ch in chunks:
-        ok = np.isfinite(ch.xyz).all(axis=1)
+        ok = finite_rows(ch.xyz)
         bad = int(ok.size - np.count_nonzero(ok))
         if bad and first_bad is None:
             first_bad = ch.start + int(np.flatnonzero(~ok)[0])
@@ -933,7 +933,7 @@ def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
     boxes: dict[int, list] = {}
     seen_lo, seen_hi = np.full(3, np.inf), np.full(3, -np.inf)
     for ch in src.chunks(_FILE_CHUNK, properties=False):
-        ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
+        ok = np.flatnonzero(finite_rows(ch.xyz))
         good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
         if ok.size:
             glo, ghi = column_bounds(good)
@@ -1022,7 +1022,7 @@ def bucket_range(path, r: int, a: int, b: int, center, scale: float, layout, siz
     src = stream.open_source(path)
     try:
         for ch in src.chunks(_FILE_CHUNK, properties=False, start=a, stop=b):
-            ok = np.flatnonzero(np.isfinite(ch.xyz).all(axis=1))
+            ok = np.flatnonzero(finite_rows(ch.xyz))
             good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
             if ok.size:
                 glo, ghi = column_bounds(good)
@@ -1267,7 +1267,7 @@ def estimate_normals_file(
                         rows, nrm = r.take_below(end)
                         normals[rows - ch.start] = nrm
                         filled += rows.size
-                    if filled != np.count_nonzero(np.isfinite(ch.xyz).all(axis=1)):  # the input changed?
+                    if filled != np.count_nonzero(finite_rows(ch.xyz)):  # the input changed?
                         raise RuntimeError(f"{input_path}: rows {ch.start}..{end - 1} do not match the tiles")
                     writer.write(ch, normals)
                 writer.close()

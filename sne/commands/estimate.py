@@ -257,6 +257,7 @@ def _viewpoint(args: argparse.Namespace, cloud, valid=None):
     is not the default origin; else None."""
     if args.viewpoint is not None:
         return np.asarray(args.viewpoint, dtype=np.float64)
+    from .._validate import finite_rows
     from ..io.sensor import sensor_positions
 
     try:
@@ -265,7 +266,7 @@ def _viewpoint(args: argparse.Namespace, cloud, valid=None):
         raise _error(f"{args.input}: {exc}") from None
     if found is not None:
         pos, names = found
-        ok = np.isfinite(pos).all(axis=1)
+        ok = finite_rows(pos)
         need = ok if valid is None else ok | ~valid  # points left out need no sensor
         if not need.all():
             raise _error(f"{args.input}: sensor position fields {' '.join(map(str, names))} are NaN/inf at "
@@ -307,7 +308,9 @@ def main(args: argparse.Namespace) -> int:
     n_in = points.shape[0] if points.ndim == 2 else 0
     if n_in == 0:
         raise _error(f"{inp}: the cloud has no points")
-    valid = np.isfinite(points).all(axis=1)
+    from .._validate import finite_rows
+
+    valid = finite_rows(points)
     n_dropped = int(n_in - np.count_nonzero(valid))
     if n_dropped and out.suffix.lower() in (".las", ".laz"):
         raise _error(f"{out}: LAS cannot store the {n_dropped} point(s) with NaN/inf coordinates that "

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._validate import finite_rows
+
 NORMAL_NAMES = ("nx", "ny", "nz")
 
 
@@ -109,7 +111,7 @@ def finish(path, points, normals, properties, meta) -> Cloud:
     points = np.asarray(points)
     if points.shape[0] == 0:
         raise CloudFileError(f"{path}: empty point cloud (0 points)")
-    bad = ~np.isfinite(points).all(axis=1)
+    bad = ~finite_rows(points)
     if bad.any() and not ALLOW_INVALID.get():
         i = int(np.flatnonzero(bad)[0])
         raise CloudFileError(

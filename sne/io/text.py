@@ -18,6 +18,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from .._atomic import atomic_write
+from .._validate import finite_rows
 from ._common import ALLOW_INVALID, NORMAL_NAMES, CloudFileError, finish, float_fmt, read_bytes, reader_errors
 
 
@@ -85,7 +86,7 @@ def parse_table(path, text: bytes, what: str, first_line: int = 1, ncols: int | 
 
 
 def _check_finite(path, table: np.ndarray, what: str, first_line: int | None = None, text: bytes | None = None) -> None:
-    bad = ~np.isfinite(table).all(axis=1)
+    bad = ~finite_rows(table)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         where = f"data row {row + 1}"
