@@ -72,6 +72,9 @@ def test_held_interrupts_off_the_main_thread_holds_nothing(restore_sigint):
 
 def test_swallowed_cli_interrupt_stops_the_commit(tmp_path, restore_sigint):
     """A Ctrl-C that some callback swallowed must not let the output be renamed into place."""
+    # As an interactive run starts; a test run started in the background (`cmd &`) inherits
+    # SIGINT ignored, and the CLI then rightly installs nothing.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = _signals.install_cli_handler()
     assert previous is not None
     try:
