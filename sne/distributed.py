@@ -5,7 +5,7 @@ Stage: an alternative to the one-process tile loop of `sne.tiles.estimate_normal
 In: a `sne.tiles.TilePlan` (the work folder, on storage every worker sees, holds the
 bucketed input) and the tiles still to do. Out: each tile's `TileResult`, handed to the
 driver as it completes, which writes it as a part file and, at the end, the output.
-Before that, for inputs that can be read from any row (.npy, binary PLY, LAS/LAZ), the
+Before that, for inputs that can be read from any row (.npy, binary PLY/PCD, LAS/LAZ), the
 bounds and bucketing passes run here too, one task per row range (`map_tasks` with
 `sne.tiles.bounds_range` / `bucket_range`): each worker reads its rows straight from
 the input path, which must then be on storage every worker sees as well.

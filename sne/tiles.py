@@ -556,7 +556,7 @@ def estimate_normals_tiled(
 # tasks share nothing but the work folder, so they run one after the other here or on
 # a Dask cluster (sne.distributed) with identical results.
 #
-# On Dask, a file that can be read from any row (`Source.ranged`: .npy and binary PLY
+# On Dask, a file that can be read from any row (`Source.ranged`: .npy, binary PLY/PCD
 # memory-mapped, LAS/LAZ by seeking) is not read by the driver for the first two passes:
 # each worker reads a row range straight from the input path (`bounds_range`,
 # `bucket_range`) and writes one bucket file sorted by cell, and the driver merges the
