@@ -921,48 +921,75 @@ def _bounds_pass(src, drop_invalid: bool):
     return n, n_bad, lo, hi
 
 
+def _bucket_records(ch, frame, layout, size: float, fine: int, seen_lo: np.ndarray, seen_hi: np.ndarray):
+    """One chunk's valid points as bucket records `(m,)` (input row, internal float32
+    coordinates) and their bucket cells `(m,)` int64, sorted by cell (stable: input order
+    within a cell). Widens `seen_lo` / `seen_hi` to the chunk's finite bounds."""
+    lo, nx, ny = layout
+    ok = np.flatnonzero(finite_rows(ch.xyz))
+    good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
+    if ok.size:
+        glo, ghi = column_bounds(good)
+        np.minimum(seen_lo, glo, out=seen_lo)
+        np.maximum(seen_hi, ghi, out=seen_hi)
+    internal = frame.to_internal(good)
+    sub = sub_ids(internal, lo, size, nx, ny, fine)
+    order = _stable_argsort(sub)
+    rec = np.empty(order.size, dtype=_BUCKET)
+    rec["row"] = ch.start + ok[order]
+    rec["xyz"] = internal[order]
+    return rec, sub[order]
+
+
+def _cell_runs(rec: np.ndarray, sub: np.ndarray):
+    """Records sorted by cell -> per non-empty cell: its id, first record, count, and the
+    x-y box `(S, 4)` (x0 x1 y0 y1, float64) of its points."""
+    if sub.size == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, np.zeros((0, 4))
+    first = np.concatenate([[0], np.flatnonzero(np.diff(sub)) + 1]).astype(np.int64)
+    count = np.diff(np.append(first, sub.size)).astype(np.int64)
+    xy = rec["xyz"][:, :2].astype(np.float64)
+    boxes = np.stack([np.minimum.reduceat(xy[:, 0], first), np.maximum.reduceat(xy[:, 0], first),
+                      np.minimum.reduceat(xy[:, 1], first), np.maximum.reduceat(xy[:, 1], first)], axis=1)
+    return sub[first], first, count, boxes
+
+
+def _reduce_boxes(inverse: np.ndarray, n: int, boxes: np.ndarray) -> np.ndarray:
+    """`(n, 4)` union of the x-y boxes `(E, 4)` grouped by `inverse` `(E,)` (ids in [0, n))."""
+    out = np.tile([np.inf, -np.inf, np.inf, -np.inf], (n, 1))
+    for j, red in ((0, np.minimum), (1, np.maximum), (2, np.minimum), (3, np.maximum)):
+        col = out[:, j].copy()
+        red.at(col, inverse, boxes[:, j])
+        out[:, j] = col
+    return out
+
+
 def _bucket_pass(src, plan_frame, layout, size: float, fine: int, work: str):
     """Pass 2: each valid point appended to its bucket cell's file (input order within a
     file); returns the non-empty tiles, their counts, the non-empty bucket cells, their
     boxes, and the bounds `(lo, hi)` of the points it saw."""
     import os
 
-    lo, nx, ny = layout
     os.makedirs(f"{work}/cells", exist_ok=True)
-    counts: dict[int, int] = {}
-    boxes: dict[int, list] = {}
+    cells_seen, counts_seen, boxes_seen = [], [], []
     seen_lo, seen_hi = np.full(3, np.inf), np.full(3, -np.inf)
     for ch in src.chunks(_FILE_CHUNK, properties=False):
-        ok = np.flatnonzero(finite_rows(ch.xyz))
-        good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
-        if ok.size:
-            glo, ghi = column_bounds(good)
-            np.minimum(seen_lo, glo, out=seen_lo)
-            np.maximum(seen_hi, ghi, out=seen_hi)
-        internal = plan_frame.to_internal(good)
-        sub = sub_ids(internal, lo, size, nx, ny, fine)
-        order = _stable_argsort(sub)
-        sub = sub[order]
-        rec = np.empty(order.size, dtype=_BUCKET)
-        rec["row"] = ch.start + ok[order]
-        rec["xyz"] = internal[order]
-        cut = np.flatnonzero(np.diff(sub)) + 1
-        for a, b in zip(np.concatenate([[0], cut]), np.concatenate([cut, [sub.size]])):
-            if b <= a:
-                continue
-            c = int(sub[a])
+        rec, sub = _bucket_records(ch, plan_frame, layout, size, fine, seen_lo, seen_hi)
+        cells, first, count, boxes = _cell_runs(rec, sub)
+        for c, f0, m in zip(cells.tolist(), first.tolist(), count.tolist()):
             with open(f"{work}/cells/{c}.bin", "ab") as fh:
-                fh.write(rec[a:b].tobytes())
-            counts[c] = counts.get(c, 0) + int(b - a)
-            xy = rec["xyz"][a:b, :2].astype(np.float64)
-            got = [xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()]
-            old = boxes.get(c)
-            boxes[c] = got if old is None else [min(old[0], got[0]), max(old[1], got[1]),
-                                                min(old[2], got[2]), max(old[3], got[3])]
-    subs = np.array(sorted(counts), dtype=np.int64)
-    sub_counts = np.array([counts[c] for c in subs], dtype=np.int64)
-    sub_boxes = np.array([boxes[c] for c in subs], dtype=np.float64).reshape(-1, 4)
-    return (*_tiles_of_subs(subs, sub_counts, sub_boxes, ny, fine), (seen_lo, seen_hi))
+                fh.write(rec[f0:f0 + m].tobytes())
+        cells_seen.append(cells)
+        counts_seen.append(count)
+        boxes_seen.append(boxes)
+    all_cells = np.concatenate(cells_seen) if cells_seen else np.zeros(0, dtype=np.int64)
+    subs, inverse = np.unique(all_cells, return_inverse=True)
+    sub_counts = np.bincount(inverse, weights=np.concatenate(counts_seen) if counts_seen else None,
+                             minlength=subs.size).astype(np.int64)
+    sub_boxes = _reduce_boxes(inverse, subs.size, np.concatenate(boxes_seen).reshape(-1, 4) if boxes_seen
+                              else np.zeros((0, 4)))
+    return (*_tiles_of_subs(subs, sub_counts, sub_boxes, layout[2], fine), (seen_lo, seen_hi))
 
 
 def _tiles_of_subs(subs, sub_counts, sub_boxes, ny: int, fine: int):
@@ -970,12 +997,8 @@ def _tiles_of_subs(subs, sub_counts, sub_boxes, ny: int, fine: int):
     the non-empty tiles, their counts, the bucket cells, and the tiles' boxes."""
     tile = (subs // (ny * fine) // fine) * ny + (subs % (ny * fine)) // fine
     cells, inverse = np.unique(tile, return_inverse=True)
-    tile_boxes = np.tile([np.inf, -np.inf, np.inf, -np.inf], (cells.size, 1))
-    for j, red in ((0, np.minimum), (1, np.maximum), (2, np.minimum), (3, np.maximum)):
-        col = tile_boxes[:, j].copy()
-        red.at(col, inverse, sub_boxes[:, j])
-        tile_boxes[:, j] = col
-    return cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs, tile_boxes
+    return (cells, np.bincount(inverse, weights=sub_counts).astype(np.int64), subs,
+            _reduce_boxes(inverse, cells.size, sub_boxes))
 
 
 # Row ranges (Dask): each worker reads rows [a, b) straight from the input path and writes
@@ -1016,49 +1039,28 @@ def bucket_range(path, r: int, a: int, b: int, center, scale: float, layout, siz
     from .io import stream
 
     frame = Frame(np.asarray(center, dtype=np.float64), float(scale))
-    lo, nx, ny = layout
     seen_lo, seen_hi = np.full(3, np.inf), np.full(3, -np.inf)
     recs, subs = [], []
     src = stream.open_source(path)
     try:
         for ch in src.chunks(_FILE_CHUNK, properties=False, start=a, stop=b):
-            ok = np.flatnonzero(finite_rows(ch.xyz))
-            good = ch.xyz[ok] if ok.size < len(ch) else ch.xyz
-            if ok.size:
-                glo, ghi = column_bounds(good)
-                np.minimum(seen_lo, glo, out=seen_lo)
-                np.maximum(seen_hi, ghi, out=seen_hi)
-            internal = frame.to_internal(good)
-            rec = np.empty(ok.size, dtype=_BUCKET)
-            rec["row"] = ch.start + ok
-            rec["xyz"] = internal
+            rec, sub = _bucket_records(ch, frame, layout, size, fine, seen_lo, seen_hi)
             recs.append(rec)
-            subs.append(sub_ids(internal, lo, size, nx, ny, fine))
+            subs.append(sub)
     finally:
         src.close()
     rec = np.concatenate(recs) if recs else np.zeros(0, dtype=_BUCKET)
     sub = np.concatenate(subs) if subs else np.zeros(0, dtype=np.int64)
     del recs, subs
-    order = _stable_argsort(sub)
+    order = _stable_argsort(sub)  # the chunks are each sorted; stable keeps input order within a cell
     rec, sub = rec[order], sub[order]
     os.makedirs(f"{work}/cells", exist_ok=True)
     path_r = f"{work}/cells/range{int(r)}.bin"
     with open(path_r + ".tmp", "wb") as fh:
         fh.write(rec.tobytes())
     os.replace(path_r + ".tmp", path_r)
-    cut = np.flatnonzero(np.diff(sub)) + 1
-    first = np.concatenate([[0], cut]).astype(np.int64)
-    last = np.concatenate([cut, [sub.size]]).astype(np.int64)
-    if sub.size == 0:
-        first = last = np.zeros(0, dtype=np.int64)
-    xy = rec["xyz"][:, :2].astype(np.float64)
-    boxes = np.empty((first.size, 4))
-    if first.size:
-        boxes[:, 0] = np.minimum.reduceat(xy[:, 0], first)
-        boxes[:, 1] = np.maximum.reduceat(xy[:, 0], first)
-        boxes[:, 2] = np.minimum.reduceat(xy[:, 1], first)
-        boxes[:, 3] = np.maximum.reduceat(xy[:, 1], first)
-    return sub[first], last - first, boxes, (seen_lo, seen_hi)
+    cells, _, count, boxes = _cell_runs(rec, sub)
+    return cells, count, boxes, (seen_lo, seen_hi)
 
 
 def _merge_ranges(results, ny: int, fine: int):
@@ -1070,15 +1072,9 @@ def _merge_ranges(results, ny: int, fine: int):
         starts = np.concatenate([[0], np.cumsum(counts_r)[:-1]]).astype(np.int64) if counts_r.size else counts_r
         table.append(np.stack([np.full(subs_r.size, r, dtype=np.int64), subs_r, starts, counts_r], axis=1))
     table = np.concatenate(table).astype(np.int64).reshape(-1, 4)
-    all_subs = table[:, 1]
-    subs, inverse = np.unique(all_subs, return_inverse=True)
+    subs, inverse = np.unique(table[:, 1], return_inverse=True)
     sub_counts = np.bincount(inverse, weights=table[:, 3], minlength=subs.size).astype(np.int64)
-    boxes_all = np.concatenate([res[2] for res in results]).reshape(-1, 4)
-    sub_boxes = np.tile([np.inf, -np.inf, np.inf, -np.inf], (subs.size, 1))
-    for j, red in ((0, np.minimum), (1, np.maximum), (2, np.minimum), (3, np.maximum)):
-        col = sub_boxes[:, j].copy()
-        red.at(col, inverse, boxes_all[:, j])
-        sub_boxes[:, j] = col
+    sub_boxes = _reduce_boxes(inverse, subs.size, np.concatenate([res[2] for res in results]).reshape(-1, 4))
     seen_lo = np.min([res[3][0] for res in results], axis=0)
     seen_hi = np.max([res[3][1] for res in results], axis=0)
     return (*_tiles_of_subs(subs, sub_counts, sub_boxes, ny, fine), (seen_lo, seen_hi)), table

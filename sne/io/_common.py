@@ -125,6 +125,16 @@ def finish(path, points, normals, properties, meta) -> Cloud:
     return Cloud(np.ascontiguousarray(points, dtype=np.float64), normals, properties, meta, Path(path))
 
 
+def normal_fields(dtype: np.dtype, normal_names) -> tuple[str, str, str] | None:
+    """The three scalar fields of a structured `dtype` that hold input normals: the
+    format's `normal_names` if all are there, else nx ny nz, else None."""
+    names = dtype.names or ()
+    for nn in (tuple(normal_names), NORMAL_NAMES):
+        if all(f in names and not dtype[f].shape for f in nn):
+            return nn
+    return None
+
+
 def from_structured(path, data: np.ndarray, meta: dict, normal_names) -> Cloud:
     names = list(data.dtype.names)
     for f in ("x", "y", "z"):
@@ -136,10 +146,9 @@ def from_structured(path, data: np.ndarray, meta: dict, normal_names) -> Cloud:
             raise CloudFileError(f"{path}: field {f!r} has dtype {data.dtype[f]}; expected real numbers "
                                  "(x, y, z one per point)")
     normals = None
-    found = [nn for nn in (normal_names, NORMAL_NAMES) if all(f in names and not data.dtype[f].shape for f in nn)]
+    nn = normal_fields(data.dtype, normal_names)
     used = {"x", "y", "z"}
-    if found:
-        nn = found[0]
+    if nn is not None:
         normals = np.stack([np.asarray(data[f], dtype=np.float32) for f in nn], axis=1)
         used.update(nn)
     pdt = np.result_type(*(data.dtype[f] for f in ("x", "y", "z")))

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import NORMAL_NAMES, PCD_NORMAL_NAMES, CloudFileError, ext_of, open_check, reader_errors
+from ._common import NORMAL_NAMES, PCD_NORMAL_NAMES, CloudFileError, ext_of, normal_fields, open_check, reader_errors
 
 __all__ = ["CHUNK_ROWS", "Chunk", "Source", "count_hint", "open_source", "open_writer", "STREAM_READ", "STREAM_WRITE"]
 
@@ -208,9 +208,7 @@ def _npy_source(path) -> Source:
             if base.kind not in "biuf" or base.names or (f in ("x", "y", "z") and dtype[f].shape):
                 raise CloudFileError(f"{path}: field {f!r} has dtype {dtype[f]}; expected real numbers "
                                      "(x, y, z one per point)")
-        used = {"x", "y", "z"}
-        if all(f in names and not dtype[f].shape for f in NORMAL_NAMES):
-            used.update(NORMAL_NAMES)
+        used = {"x", "y", "z", *(normal_fields(dtype, NORMAL_NAMES) or ())}
         meta["point_dtype"] = np.result_type(*(dtype[f] for f in ("x", "y", "z")))
         return _MapSource(path, meta, arr, ("x", "y", "z"), [f for f in names if f not in used and f != "_"])
     if arr.ndim != 2 or arr.shape[1] not in (3, 6) or dtype.kind not in "biuf":
@@ -292,11 +290,7 @@ def _pcd_source(path) -> Source:
             or any(f not in names or dtype[f].shape for f in ("x", "y", "z"))):
         return _WholeSource(path)
     arr = np.memmap(path, dtype=dtype, mode="r", offset=pos, shape=(npts,))
-    used = {"x", "y", "z"}
-    for nn in (PCD_NORMAL_NAMES, NORMAL_NAMES):  # as sne.io._common.from_structured picks them
-        if all(f in names and not dtype[f].shape for f in nn):
-            used.update(nn)
-            break
+    used = {"x", "y", "z", *(normal_fields(dtype, PCD_NORMAL_NAMES) or ())}  # as the in-memory reader picks them
     meta = {"format": ".pcd", "data": "binary", "viewpoint": header.get("VIEWPOINT"),
             "point_dtype": np.result_type(*(dtype[f] for f in ("x", "y", "z")))}
     return _MapSource(path, meta, arr, ("x", "y", "z"), [f for f in names if f not in used and not f.startswith("_")])
@@ -451,7 +445,6 @@ class _LasSource(Source):
         return np.asarray(header.mins, dtype=np.float64).copy(), np.asarray(header.maxs, dtype=np.float64).copy()
 
     def chunks(self, rows=CHUNK_ROWS, properties=True, start=0, stop=None):
-        whole = start == 0 and stop is None
         stop = self.n if stop is None else min(int(stop), self.n)
         start = int(start)
         try:
@@ -470,7 +463,7 @@ class _LasSource(Source):
                     start += m
         except self._laspy.errors.LaspyException as exc:
             raise CloudFileError(f"{self.path}: cannot read LAS/LAZ: {str(exc)[:200]}") from None
-        if start != stop or (whole and start != self.n):
+        if start != stop:
             raise CloudFileError(f"{self.path}: LAS header says {self.n} points, the file holds {start} or more "
                                  "(truncated or wrong count?)")
 
