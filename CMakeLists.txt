@@ -32,6 +32,7 @@ pybind11_add_module(_core
   csrc/edge.cpp
   csrc/normals.cpp
   csrc/attention.cpp
+  csrc/pointwise.cpp
   csrc/merge.cpp
   csrc/raycast.cpp
   csrc/orient.cpp

@@ -14,19 +14,21 @@ void register_graph(py::module_& m);
 void register_edge(py::module_& m);
 void register_normals(py::module_& m);
 void register_attention(py::module_& m);
+void register_pointwise(py::module_& m);
 void register_merge(py::module_& m);
 void register_raycast(py::module_& m);
 void register_orient(py::module_& m);
 }  // namespace sne
 
 PYBIND11_MODULE(_core, m) {
-  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, merge, ray casting, orientation";
+  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation";
   sne::register_knn(m);
   sne::register_patches(m);
   sne::register_graph(m);
   sne::register_edge(m);
   sne::register_normals(m);
   sne::register_attention(m);
+  sne::register_pointwise(m);
   sne::register_merge(m);
   sne::register_raycast(m);
   sne::register_orient(m);

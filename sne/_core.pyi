@@ -1,13 +1,13 @@
 # Type stub of the compiled core, generated with pybind11-stubgen (pip install pybind11-stubgen;
 # PYTHONPATH=. pybind11-stubgen sne._core -o /tmp/stubs). tests/test_core_stub.py checks it names every binding.
 """
-sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, merge, ray casting, orientation
+sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation
 """
 from __future__ import annotations
 import numpy
 import numpy.typing
 import typing
-__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'patch_graph']
+__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'patch_graph']
 class KDTree:
     """
     kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
@@ -55,13 +55,17 @@ class TriangleBVH:
     @property
     def n_triangles(self) -> int:
         ...
-def attention_f32(qkv: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], scale: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False) -> numpy.typing.NDArray[numpy.float32]:
+def attention_f32(qkv: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], scale: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False, bias: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None) -> numpy.typing.NDArray[numpy.float32]:
     """
-    out (B,P,H,D) = softmax(scale q k^T) v per (batch, head), from qkv (B,P,3,H,D) float32
+    out (B,P,H,D) = softmax(scale q k^T) v per (batch, head), from qkv (B,P,3,H,D) float32; bias (3*H*D,), if given, is added to q, k and v as they are read
     """
 def attention_kernel(D: typing.SupportsInt | typing.SupportsIndex, portable: bool = False) -> str:
     """
     which attention kernel runs for head dim D: 'avx2' or 'portable'
+    """
+def bias_gelu_f32(x: numpy.ndarray, bias: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False) -> None:
+    """
+    x = gelu(x + bias), exact (erf) form, in place; x: writeable C-contiguous float32 (..., C)
     """
 def classical_normals(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], method: typing.SupportsInt | typing.SupportsIndex, k: typing.SupportsInt | typing.SupportsIndex, radius: typing.SupportsFloat | typing.SupportsIndex, order: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
     """
@@ -107,6 +111,14 @@ def gather_max_f64(ac: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], 
     """
     (out, argmax): out (B,P,C) = leaky_relu(ac[...,C:] + max_s ac[graph[b,c,s], :C]), argmax (B,P,C) int32 point indices (shape (0,0,0) when with_argmax is false)
     """
+def knn_self(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+    """
+    (N,3) f32 -> (sqdist (N,k) f32, idx (N,k) int64): each point's k nearest points of the same cloud (itself included), ascending by (squared distance, row); exact, independent of workers
+    """
+def layer_norm_f32(x: numpy.ndarray, gamma: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], beta: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], eps: typing.SupportsFloat | typing.SupportsIndex = 1e-05, bias: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None, carry: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False) -> numpy.typing.NDArray[numpy.float32]:
+    """
+    y (..., C) = LayerNorm over the last axis of (x + bias), times gamma plus beta; with bias or carry (C,), x becomes x + bias + carry in place (x must then be a writeable C-contiguous float32 array)
+    """
 def merge_add(acc: numpy.typing.NDArray[numpy.float64], best_w: numpy.typing.NDArray[numpy.float64], best_n: numpy.typing.NDArray[numpy.float64], indices: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], weights: typing.Annotated[numpy.typing.ArrayLike, numpy.float64]) -> None:
     """
     in place: acc[i] += w n n^T (xx xy xz yy yz zz), best_* keep the largest-weight contribution
@@ -114,10 +126,6 @@ def merge_add(acc: numpy.typing.NDArray[numpy.float64], best_w: numpy.typing.NDA
 def merge_finish(acc: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], best_w: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], best_n: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float32]:
     """
     (N,3) f32: principal eigenvector of acc per point, signed like best_n; NaN where best_w <= 0
-    """
-def knn_self(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
-    """
-    (N,3) f32 -> (sqdist (N,k) f32, idx (N,k) int64): each point's k nearest points of the same cloud (itself included), ascending by (squared distance, row); exact, independent of workers
     """
 def morton_order(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]) -> numpy.typing.NDArray[numpy.int64]:
     """

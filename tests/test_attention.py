@@ -124,3 +124,25 @@ def test_model_same_output_with_either_attention():
             blk.attention_impl = "sdpa"
         b = model(local, graph)
     torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("portable", KERNELS)
+@pytest.mark.parametrize("B,P,H,D", [(2, 17, 2, 16), (1, 7, 3, 8), (2, 250, 4, 16), (1, 19, 1, 32)])
+def test_bias_is_added_as_q_k_v_are_read(B, P, H, D, portable):
+    # The fused inference path runs the qkv linear without its bias and hands it to the kernel.
+    qkv = make_qkv(B, P, H, D, seed=7 + P)
+    bias = torch.randn(3 * H * D, generator=torch.Generator().manual_seed(P)) * 3.0
+    with torch.inference_mode():
+        out = attention(qkv, H, impl="core", portable=portable, bias=bias)
+        sdpa = attention(qkv, H, impl="sdpa", bias=bias)
+    ref = reference((qkv + bias).numpy(), H)
+    np.testing.assert_allclose(out.numpy(), ref, atol=2e-5, rtol=1e-4)
+    np.testing.assert_allclose(sdpa.numpy(), ref, atol=2e-5, rtol=1e-4)
+
+
+def test_bias_of_the_wrong_shape_is_rejected():
+    qkv = make_qkv(1, 4, 2, 8)
+    with pytest.raises(ValueError, match="bias must have shape"):
+        attention(qkv, 2, bias=torch.zeros(5))
+    with pytest.raises(ValueError, match="bias: expected shape"):
+        _core.attention_f32(qkv.numpy().reshape(1, 4, 3, 2, 8), 0.5, 1, False, np.zeros(5, np.float32))

@@ -44,7 +44,7 @@ def _core_ok(qkv: torch.Tensor) -> bool:
 
 
 def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bool = False,
-              dropout_p: float = 0.0) -> torch.Tensor:
+              dropout_p: float = 0.0, bias: torch.Tensor | None = None) -> torch.Tensor:
     """Self-attention of every patch point over all points of its patch.
 
     qkv: `(B, P, 3 * C)` float tensor, the fused projection laid out as
@@ -53,6 +53,8 @@ def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bo
         "core" (C++ kernel; TypeError when it cannot run), "sdpa" (always torch).
     portable: with the C++ kernel, use its plain-C++ path even on an AVX2 CPU (tests).
     dropout_p: attention dropout (training); > 0 always runs SDPA.
+    bias: `(3 * C,)`, the projection's bias when `qkv` was computed without it; the C++
+        kernel adds it as it reads q, k and v (SDPA adds it first).
     Returns `(B, P, C)` with qkv's dtype and device.
     """
     if impl not in IMPLS:
@@ -66,14 +68,17 @@ def attention(qkv: torch.Tensor, heads: int, *, impl: str = "auto", portable: bo
         raise ValueError(f"qkv's last dimension ({C3}) must be 3 * heads * head_dim with heads={heads}")
     if dropout_p and impl == "core":
         raise TypeError("impl='core' has no dropout (inference only)")
+    if bias is not None and tuple(bias.shape) != (C3,):
+        raise ValueError(f"bias must have shape ({C3},), got {tuple(bias.shape)}")
     use_core = impl == "core" or (impl == "auto" and _core_ok(qkv) and not dropout_p)
     if not use_core or B == 0 or P == 0:
-        return attention_sdpa(qkv, heads, dropout_p)
+        return attention_sdpa(qkv if bias is None else qkv + bias, heads, dropout_p)
     if not _core_ok(qkv):
         raise TypeError("impl='core' needs a CPU float32 tensor and no gradient (inference)")
     D = C3 // (3 * heads)
     arr = qkv.detach().contiguous().numpy().reshape(B, P, 3, heads, D)
-    out = _core.attention_f32(arr, D**-0.5, resolve_workers(-1), portable)
+    b = None if bias is None else bias.detach().to(torch.float32).contiguous().numpy()
+    out = _core.attention_f32(arr, D**-0.5, resolve_workers(-1), portable, b)
     return torch.from_numpy(out).view(B, P, C3 // 3)
 
 

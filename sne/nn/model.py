@@ -22,6 +22,7 @@ from torch import nn
 from ..config import dataclass_from_dict
 from .attention import attention
 from .edgeconv import EdgeConv
+from .fused import bias_gelu_, fused_ok, layer_norm
 
 
 @dataclass
@@ -71,11 +72,27 @@ class TransformerLayer(nn.Module):
         self.attention_impl = "auto"
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
+        if fused_ok(h, self):
+            return self._forward_fused(h)
         qkv = self.qkv(self.norm1(h))  # (B, P, 3C) = (B, P, 3, heads, C/heads)
         drop = self.dropout if self.training else 0.0
         a = attention(qkv, self.heads, impl=self.attention_impl, dropout_p=drop)  # (B, P, C)
         h = h + F.dropout(self.proj(a), drop, self.training)
         return h + F.dropout(self.ffn(self.norm2(h)), drop, self.training)
+
+    def _forward_fused(self, h: torch.Tensor) -> torch.Tensor:
+        """`forward` for CPU inference: bias-free linears, their biases added by the next
+        op that reads their output (`sne.nn.fused`); same math, one pass per step."""
+        B, P, C = h.shape
+        x = layer_norm(h, self.norm1).view(B * P, C)
+        qkv = torch.mm(x, self.qkv.weight.t()).view(B, P, 3 * C)
+        a = attention(qkv, self.heads, impl=self.attention_impl, bias=self.qkv.bias).view(B * P, C)
+        r = torch.addmm(h.reshape(B * P, C), a, self.proj.weight.t())  # h + a Wp^T, a new tensor
+        lin1, lin2 = self.ffn[0], self.ffn[2]
+        # r += proj bias (the norm's input) and the FFN's output bias (kept out of it).
+        x = layer_norm(r, self.norm2, bias=self.proj.bias, carry=lin2.bias)
+        u = bias_gelu_(torch.mm(x, lin1.weight.t()), lin1.bias)
+        return r.addmm_(u, lin2.weight.t()).view(B, P, C)
 
 
 class SNETransformer(nn.Module):
@@ -106,11 +123,21 @@ class SNETransformer(nn.Module):
             raise ValueError(f"local must have shape (B, P, 3), got {tuple(local.shape)}")
         if graph.ndim != 3 or graph.shape[:2] != local.shape[:2]:
             raise ValueError(f"graph must have shape (B, P, k) matching local, got {tuple(graph.shape)}")
+        fused = fused_ok(local, self)  # CPU inference: the one-pass ops of sne.nn.fused
         f = local
         for i, (conv, norm, block) in enumerate(zip(self.convs, self.conv_norms, self.blocks)):
-            g = norm(conv(local, f, graph))
-            f = g if i == 0 else f + g
+            c = conv(local, f, graph)
+            g = layer_norm(c, norm) if fused else norm(c)
+            if i == 0:
+                f = g
+            else:  # f is this forward's own tensor (a block's output) in the fused path
+                f = f.add_(g) if fused else f + g
             f = block(f)
+        if fused:
+            lin1, lin2 = self.head[0], self.head[2]
+            B, P, C = f.shape
+            u = bias_gelu_(torch.mm(f.reshape(B * P, C), lin1.weight.t()), lin1.bias)
+            return F.normalize(torch.addmm(lin2.bias, u, lin2.weight.t()).view(B, P, 3), dim=-1, eps=1e-8)
         return F.normalize(self.head(f), dim=-1, eps=1e-8)
 
 
