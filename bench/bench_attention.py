@@ -37,6 +37,7 @@ def main() -> int:
     import numpy as np
     import torch
 
+    import sne.nn.model as model_mod
     from sne import patches
     from sne.nn.attention import attention, attention_sdpa, kernel_name
     from sne.nn.checkpoint import load_model
@@ -71,6 +72,20 @@ def main() -> int:
             assert diff < 1e-4, f"model output differs between attention implementations by {diff}"
             print(f"model forward B={B}: sne attention {B / res['auto'] * 1e3:.0f} patches/s, "
                   f"SDPA {B / res['sdpa'] * 1e3:.0f} patches/s (x{res['sdpa'] / res['auto']:.2f})")
+            # The fused CPU path (sne.nn.fused) against the plain torch modules, both with sne attention.
+            for blk in model.blocks:
+                blk.attention_impl = "auto"
+            real = model_mod.fused_ok
+            model_mod.fused_ok = lambda t, m: False
+            try:
+                plain = model(local, g)
+                t_plain = best_ms(lambda: model(local, g), max(2, args.reps // 4))
+            finally:
+                model_mod.fused_ok = real
+            diff = (out["auto"] - plain).abs().max().item()
+            assert diff < 1e-4, f"fused path differs from the torch modules by {diff}"
+            print(f"model forward B={B}: fused ops {B / res['auto'] * 1e3:.0f} patches/s, "
+                  f"torch modules {B / t_plain * 1e3:.0f} patches/s (x{t_plain / res['auto']:.2f})")
     return 0
 
 

@@ -99,12 +99,6 @@ def _as_numpy(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def _as_numpy(x) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 class PatchBatch(NamedTuple):
     """One model batch of B patches (stage 4's output)."""
 
