@@ -2,7 +2,9 @@
 
     python bench/adaptive_cover_trial.py [--data data/bench-val] [--configs 0.35 0.6:0.35:0.03 ...]
 
-A config "F" is the shipped one-pass cover at cover_fraction F. A config "F1:F2:TAU" runs a
+A config "F" is the one-pass cover at cover_fraction F (`cover_passes=1`, the default);
+"two-pass" is `predict_normals(cover_passes=2)` with its defaults (the cover shipped, as an
+option, from this trial). A config "F1:F2:TAU" runs a
 sparse cover at F1 first, measures per point how much its predictions disagree (the RMS
 angle spread sqrt(1 - n^T S n / tr S) of the weighted scatter S = sum w n n^T, in
 radians, with n the merged normal), then covers only the points whose spread exceeds
@@ -108,8 +110,13 @@ def main() -> int:
                     if ":" in cfg:
                         f1, f2, tau = (float(x) for x in cfg.split(":"))
                         pred, p1, p2 = two_pass(pts, model, f1, f2, tau)
+                    elif cfg == "two-pass":  # predict_normals' own two-pass cover, its defaults
+                        pred, info = predict_normals(pts, model=model, cover_passes=2, return_info=True)
+                        p1 = info["n_patches_first_pass"]
+                        p2 = info["n_patches"] - p1
                     else:
-                        pred, info = predict_normals(pts, model=model, cover_fraction=float(cfg), return_info=True)
+                        pred, info = predict_normals(pts, model=model, cover_fraction=float(cfg), cover_passes=1,
+                                                     return_info=True)
                         p1, p2 = info["n_patches"], 0
                 patches[0] += p1
                 patches[1] += p2

@@ -113,7 +113,7 @@ def estimate_normals_file(
     output_path: any format `sne.io.write_cloud` writes; one row per input row, in input
         order, every input property kept; written atomically (a failure leaves nothing).
     method, k, drop_invalid, options: as for `estimate_normals` ("sne": weights, mode,
-        batch_size, threads, device, cover_fraction, seed, ...; "pca"/"jet": radius, order,
+        batch_size, threads, device, cover_fraction, cover_passes, seed, ...; "pca"/"jet": radius, order,
         threads). `model=` is accepted without `client`.
     tile_size: None: the cloud is estimated whole when the estimate fits `memory_limit`,
         else in x-y tiles sized to fit it; a size (cloud units) forces those tiles.

@@ -6,7 +6,9 @@ Stages, each its own module (in -> out):
    (float64 centring, power-of-two scaling) and the finite-row mask.
 2. `sne.dedupe`: exact duplicates -> one representative per location.
 3. `sne.cover` (cover mode): patch centres such that every point is in the inner part
-   of some patch; per-point mode uses one patch per query point instead.
+   of some patch; per-point mode uses one patch per query point instead. With two
+   cover passes (the default) the first cover is sparse, and after its merge a second
+   cover runs over the points whose predictions disagree (`spread`).
 4. `sne.patches` + the model (`_patch_predictions` here): for each batch of centres,
    the canonical patches and the model's per-point normals, back in the world frame.
 5. `sne.merge` (cover mode): every point's predictions merged into one normal; per-point
@@ -20,7 +22,9 @@ cover (default)
     points nearest to it; see `sne.cover.select_centers`), run the model on those
     patches only, and merge each point's predictions from all patches that contain
     it (`sne.merge`). A cloud needs roughly `1.7-1.9 N / (cover_fraction * P)`
-    patches instead of `N`.
+    patches instead of `N`. By default this runs twice: a sparse cover of every point
+    (`first_pass_fraction`), then a cover at `cover_fraction` of only the points whose
+    merged predictions still disagree by more than `refine_spread` radians, both merged.
 
 per-point
     One patch per query point; the point's normal is the prediction for the
@@ -181,11 +185,10 @@ def _patch_predictions(model, tree: KDTree, centres: np.ndarray, P: int, k: int,
             yield from batches
 
 
-def _merge_cover(batches: Iterator[PatchBatch], n: int, merge_sigma: float, r_min, outlier_ratio,
-                 workers: int, progress, total: int) -> np.ndarray:
-    """Stage 5, cover mode: every point's predictions merged -> `(n, 3)` float32."""
-    merger = Merger(n, workers)
-    done = 0
+def _merge_cover(batches: Iterator[PatchBatch], merger: Merger, merge_sigma: float, r_min, outlier_ratio,
+                 progress, done: int, total: int) -> int:
+    """Stage 5, cover mode: every point's predictions added to `merger`. Returns the
+    patches done so far (`done` plus this pass's)."""
     for b in batches:
         nw = _as_numpy(_patches.to_world(b.predicted, b.rotations))
         w = patch_weights(b.local, b.indices, b.radii, merge_sigma, r_min, outlier_ratio)
@@ -193,7 +196,22 @@ def _merge_cover(batches: Iterator[PatchBatch], n: int, merge_sigma: float, r_mi
         done += b.indices.shape[0]
         if progress is not None:
             progress(done, total)
-    return merger.result()
+    return done
+
+
+def spread(acc: np.ndarray, merged: np.ndarray) -> np.ndarray:
+    """How much each point's predictions disagree: the RMS angle (radians, small-angle)
+    `sqrt(1 - n^T S n / tr S)` of the weighted scatter `S = sum w n_i n_i^T` (`acc`, `(N, 6)`
+    upper triangle, as `sne.merge.Merger` keeps it) about the merged normal `n`
+    (`merged`, `(N, 3)`). `(N,)` float64; inf where a point has no prediction."""
+    xx, xy, xz, yy, yz, zz = acc.T
+    n = merged.astype(np.float64)
+    tr = xx + yy + zz
+    q = (xx * n[:, 0] ** 2 + yy * n[:, 1] ** 2 + zz * n[:, 2] ** 2
+         + 2.0 * (xy * n[:, 0] * n[:, 1] + xz * n[:, 0] * n[:, 2] + yz * n[:, 1] * n[:, 2]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.sqrt(np.clip(1.0 - q / tr, 0.0, None))
+    return np.where(np.isfinite(s) & (tr > 0), s, np.inf)
 
 
 def _centre_predictions(batches: Iterator[PatchBatch], progress, total: int) -> np.ndarray:
@@ -269,7 +287,10 @@ def predict_normals(
     progress: Callable[[int, int], None] | None = None,
     drop_invalid: bool = False,
     chunk_size: int | None = None,
-    cover_fraction: float = 0.35,
+    cover_fraction: float | None = None,
+    cover_passes: int = 1,
+    first_pass_fraction: float = 0.9,
+    refine_spread: float = 0.08,
     merge_sigma: float = 1.0,
     outlier_ratio: float | None = 1.5,
     return_info: bool = False,
@@ -311,13 +332,24 @@ def predict_normals(
         aligned with the input).
     cover_fraction: the inner part of a patch that counts as covered (in-plane radius
         sqrt(cover_fraction), about that share of its P points; see `select_centers`).
-        Larger = fewer patches, faster, a little less accurate: more patches mean more
-        predictions per point to merge. merge_sigma: width of the merge weight (see
-        module doc). Defaults (0.35, 1.0) were chosen on the validation shapes (never
-        the test split; 30 clouds of 100k points, whole-cloud cover): 0.35 ran 27 %
-        fewer patches than the earlier 3-D-rank greedy cover at 0.3, for +0.06 deg
-        RMSE (12.88 vs 12.82); 0.3 with this cover matched the old accuracy exactly
-        with 16 % fewer patches. merge_sigma 1.5 made no difference (12.877).
+        Smaller = more patches, slower, a little more accurate: more patches mean more
+        predictions per point to merge. Default: 0.6 with two passes, 0.35 with one.
+    cover_passes: 1 (default) is the single even cover at `cover_fraction`. 2 is faster
+        on most clouds for a little accuracy: a sparse cover first (`first_pass_fraction`),
+        then, after its merge, a cover at `cover_fraction` of only the points whose
+        predictions disagree by more than `refine_spread` radians RMS (`spread`), both
+        passes merged. Predictions that already agree gain nothing from more patches;
+        noisy regions and sharp features do. (0.9, 0.6, 0.08) were chosen on the
+        validation shapes: 21 % fewer patches than one pass at 0.35 for +0.03 deg there
+        (one pass at 0.5: 29 % fewer for +0.25); on the held-out test split +0.09 deg
+        (7.98 vs 7.89), with 0.69-0.73x the patches on clean, low-noise and
+        variable-density clouds but 1.1-1.2x at medium and high noise (bench/RESULTS.md).
+        Which points are refined is a threshold on a computed quantity, so float rounding
+        (another offset or scale of the same cloud) can change a few of them and the
+        greedy second cover around them: normals then differ by up to a few degrees
+        there, where one pass is stable to rounding.
+    merge_sigma: width of the merge weight (see module doc); 1.0 was chosen on the
+        validation shapes (1.5 made no difference).
     outlier_ratio: a patch's contribution to a point is scaled by
         `min(1, outlier_ratio * r_min / r)^4`, with `r` the patch radius and `r_min`
         the smallest radius of any cover patch holding the point. A patch centred on a
@@ -348,7 +380,14 @@ def predict_normals(
     threads = check_int(threads, "threads", allow_none=True)
     if parallel not in ("batches", "intra-op"):
         raise ValueError(f"parallel must be 'batches' or 'intra-op', got {parallel!r}")
+    if cover_passes not in (1, 2) or isinstance(cover_passes, bool):
+        raise ValueError(f"cover_passes must be 1 or 2, got {cover_passes!r}")
+    if cover_fraction is None:
+        cover_fraction = 0.6 if cover_passes == 2 else 0.35
     check_cover_fraction(cover_fraction)
+    check_cover_fraction(first_pass_fraction)
+    if not float(refine_spread) >= 0.0:  # inf: no second pass
+        raise ValueError(f"refine_spread must be a number >= 0 (radians), got {refine_spread!r}")
     if not (float(merge_sigma) > 0.0 and math.isfinite(float(merge_sigma))):
         raise ValueError(f"merge_sigma must be a positive number, got {merge_sigma!r}")
     if outlier_ratio is not None and not (float(outlier_ratio) > 0.0 and math.isfinite(float(outlier_ratio))):
@@ -398,32 +437,59 @@ def predict_normals(
         model.eval()
         model.to(dev)
         tree = KDTree._from_internal(pts_all, IDENTITY)
-        # Stage 3: the centres.
+        # Stage 3: the centres (cover mode: of the first pass; the second follows its merge).
         t_cover = time.perf_counter()
         r_min = None
-        if mode == "cover":
-            # r_min: narrowest cover patch holding each point, for the merge's outlier guard.
-            whole = q_local is not None and cover_scope == "cloud"
-            centres, r_min = cover(pts_all, P, cover_fraction, tree=tree, candidates=None if whole else q_local,
-                                   seed=seed, keys=ids, workers=workers, min_radius=outlier_ratio is not None)
-            if whole:
-                centres = _holding(tree, centres, q_local, P, workers)
+        whole = q_local is not None and cover_scope == "cloud"
+
+        def cover_pass(fraction, candidates, holding):
+            c, r = cover(pts_all, P, fraction, tree=tree, candidates=candidates, seed=seed, keys=ids,
+                         workers=workers, min_radius=outlier_ratio is not None)
+            if holding:  # only the patches that reach a query point run
+                c = _holding(tree, c, q_local, P, workers)
             # Spatially coherent order: each chunk of centres then shares tree nodes and
             # cache lines (the chunks are small in parallel="batches").
-            centres = centres[_core.morton_order(np.ascontiguousarray(pts_all[centres]))]
+            return c[_core.morton_order(np.ascontiguousarray(pts_all[c]))], r
+
+        def run(c):
+            return _patch_predictions(model, tree, c, P, k, batch_size=batch_size, chunk_size=chunk_size,
+                                      dev=dev, workers=workers, parallel=parallel, timing=timing)
+
+        n_first, n_refined = None, None
+        if mode == "cover":
+            two = cover_passes == 2
+            # r_min: narrowest cover patch holding each point, for the merge's outlier guard.
+            # With two passes and cover_scope="cloud", every first-pass patch runs: the
+            # spreads near the query points decide the second pass there.
+            centres, r_min = cover_pass(first_pass_fraction if two else cover_fraction,
+                                        None if whole else q_local, whole and not two)
         else:
             centres = np.arange(n_unique, dtype=np.int64) if q_local is None else q_local
         t_cover = time.perf_counter() - t_cover
         total = int(centres.size)
         # Stages 4 and 5.
-        batches = _patch_predictions(model, tree, centres, P, k, batch_size=batch_size, chunk_size=chunk_size,
-                                     dev=dev, workers=workers, parallel=parallel, timing=timing)
         if mode == "cover":
-            merged = _merge_cover(batches, n_unique, merge_sigma, r_min, outlier_ratio, workers, progress, total)
+            merger = Merger(n_unique, workers)
+            done = _merge_cover(run(centres), merger, merge_sigma, r_min, outlier_ratio, progress, 0, total)
+            if two:
+                n_first = total
+                t1 = time.perf_counter()
+                disagree = spread(merger.acc, merger.result()) > float(refine_spread)
+                cand = np.flatnonzero(disagree) if q_local is None or whole else q_local[disagree[q_local]]
+                n_refined = 0
+                if cand.size:
+                    c2, r2 = cover_pass(cover_fraction, cand, whole)
+                    n_refined = int(c2.size)
+                    if r_min is not None:
+                        r_min = np.minimum(r_min, r2)
+                    t_cover += time.perf_counter() - t1
+                    total += int(c2.size)
+                    _merge_cover(run(c2), merger, merge_sigma, r_min, outlier_ratio, progress, done, total)
+            merged = merger.result()
             if q_local is not None:
                 merged = merged[q_local]
         else:
-            merged = _centre_predictions(batches, progress, total)
+            merged = _centre_predictions(run(centres), progress, total)
         if expand is not None and q_local is None:
             merged = merged[expand]
         info = {
@@ -436,6 +502,9 @@ def predict_normals(
             "patch_size": P,
             "k_graph": k,
             "cover_fraction": float(cover_fraction) if mode == "cover" else None,
+            "cover_passes": cover_passes if mode == "cover" else None,
+            "n_patches_first_pass": n_first,
+            "n_patches_second_pass": n_refined,
             "device": str(dev),
             "threads": workers,
             "parallel": parallel,

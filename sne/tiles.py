@@ -79,6 +79,14 @@ _ANCHOR_RUN = 16  # interior points per anchor of the cheap reach bound
 # one patch radius at the border) plus this many typical patch radii, because the cover is
 # local but reaches a few patch radii (bench/RESULTS.md, "Tiling").
 MODEL_HALO = 5.0
+# With two cover passes the second covers the points whose first-pass predictions disagree,
+# and those are right only a few radii in from the halo's outer edge: with 5, 98.6 % of a
+# test's points were within 0.5 deg of the whole-cloud run, with 8 over 99.9 %.
+MODEL_HALO_TWO_PASS = 8.0
+
+
+def _model_halo(options: dict) -> float:
+    return MODEL_HALO_TWO_PASS if options.get("cover_passes", 1) == 2 else MODEL_HALO
 _REACH_SAMPLE = 256  # interior points whose P-th neighbour distance gives the typical patch radius
 _COARSE = 8  # the anchors' reach is bounded on every 8th point of the tile plus halo
 
@@ -477,7 +485,7 @@ def estimate_normals_tiled(
     n_valid = pts.shape[0]
     valid_rows = None if cloud.valid is None else np.flatnonzero(cloud.valid)
     # The next tile's first guess of its sufficient halo (the model's adds MODEL_HALO reaches).
-    guess_per_halo = 1.25 / (1.0 + MODEL_HALO) if method == "sne" else 1.25
+    guess_per_halo = 1.25 / (1.0 + _model_halo(options)) if method == "sne" else 1.25
     grid = TileGrid(pts, tile_size / cloud.frame.scale)
     n_tiles = len(grid)
 
@@ -495,7 +503,8 @@ def estimate_normals_tiled(
         t0 = time.perf_counter()
         interior = grid.interior(t)
         if method == "sne":
-            rows, h = _halo(grid, t, interior, reach_k, need, halo_start, workers, extra_reaches=MODEL_HALO)
+            rows, h = _halo(grid, t, interior, reach_k, need, halo_start, workers,
+                            extra_reaches=_model_halo(options))
             t_halo += time.perf_counter() - t0
             pos = np.searchsorted(rows, interior)
             res, n_p = _estimate_tile(pts, rows, pos, cloud.frame, options,
@@ -807,7 +816,7 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
             if plan.method == "sne":
                 rows, h = _halo(grid, tl, interior, plan.reach_k, plan.need, start, workers,
                                 n_total=plan.n_valid, complete=complete,
-                                extra_reaches=MODEL_HALO)
+                                extra_reaches=_model_halo(plan.options))
             else:
                 rows, h, normals = _classical_tile(grid, tl, interior, plan.reach_k, plan.radius, start, frame,
                                                    plan.method, plan.k, options, False, n_total=plan.n_valid,

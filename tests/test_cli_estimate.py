@@ -230,6 +230,9 @@ def test_bad_inputs_clear_error_no_output(tmp_path, pts, case, needle, capsys):
         (["--cover-fraction", "abc"], "argument --cover-fraction: expected a number"),
         (["--method", "pca", "--cover-fraction", "0.5"], "--cover-fraction applies"),
         (["--mode", "per-point", "--cover-fraction", "0.5"], "--cover-fraction applies"),
+        (["--method", "jet", "--cover-passes", "1"], "--cover-passes applies"),
+        (["--mode", "per-point", "--cover-passes", "2"], "--cover-passes applies"),
+        (["--cover-passes", "3"], "argument --cover-passes: invalid choice"),
         (["--weights", "/nonexistent/w.pt"], "no such"),
     ],
 )
@@ -345,7 +348,7 @@ def test_help_texts(capsys):
     assert e.value.code == 0
     text = capsys.readouterr().out
     for flag in ("--method", "--k", "--batch-size", "--threads", "--device", "--weights", "--mode", "--cover-fraction",
-                 "--drop-invalid", "--quiet", "--force", ".normals", "examples"):
+                 "--cover-passes", "--drop-invalid", "--quiet", "--force", ".normals", "examples"):
         assert flag in text
     flat = " ".join(text.split())
     # The rules a user needs: .xyz columns, one output row per input row, NaN for dropped points.
@@ -400,3 +403,16 @@ def test_xyz_extra_columns_kept_verbatim_normals_appended(tmp_path, pts, pca_ref
     table = np.array(rows, dtype=np.float64)
     np.testing.assert_allclose(table[:, :3], pts, atol=1e-5)
     assert np.all(same_lines(table[:, 6:], pca_ref) > 1 - 1e-4)
+
+
+def test_cover_passes_reach_the_predictor(tmp_path, pts, tiny_ckpt):
+    from sne.api import estimate_normals
+
+    inp = tmp_path / "in.xyz"
+    sio.write_cloud(inp, pts)
+    for passes in (1, 2):
+        out = tmp_path / f"out{passes}.npy"
+        assert run(inp, "-o", out, "--weights", tiny_ckpt, "--cover-passes", passes, "--quiet", "--threads", 1) == 0
+        want = estimate_normals(pts, method="sne", weights=str(tiny_ckpt), cover_passes=passes, threads=1)
+        got = np.load(out)[:, 3:6]
+        assert np.all(same_lines(got, want) > 1 - 1e-5)

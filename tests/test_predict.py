@@ -385,6 +385,11 @@ def test_options_validated_and_restored():
         (dict(threads=0), "threads"),
         (dict(chunk_size=-1), "chunk_size"),
         (dict(cover_fraction=0), "cover_fraction"),
+        (dict(first_pass_fraction=1.5), "cover_fraction"),
+        (dict(cover_passes=3), "cover_passes"),
+        (dict(cover_passes=True), "cover_passes"),
+        (dict(refine_spread=-0.1), "refine_spread"),
+        (dict(refine_spread=float("nan")), "refine_spread"),
         (dict(outlier_ratio=0), "outlier_ratio"),
         (dict(outlier_ratio=float("nan")), "outlier_ratio"),
         (dict(device="tpu"), "device"),
@@ -495,3 +500,70 @@ def test_point_ids_are_checked():
                       (np.zeros(500, dtype=np.int64), "increasing")):
         with pytest.raises(ValueError, match="point_ids"):
             predict_normals(pts, model=m, point_ids=bad)
+
+
+# ----------------------------------------------------------------------------- two-pass cover
+
+
+def test_spread_matches_the_eigen_definition():
+    # 1 - lambda_max / trace of the weighted scatter, per point, by numpy's eigh.
+    from sne.merge import Merger
+    from sne.predict import spread
+
+    rng = np.random.default_rng(3)
+    n, e = 40, 400
+    idx = rng.integers(0, n, e)
+    base = rng.normal(size=(n, 3))
+    nrm = base[idx] + rng.normal(scale=0.2, size=(e, 3)) * rng.uniform(0, 1, (e, 1))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm *= rng.choice([-1.0, 1.0], size=(e, 1))  # sign-invariant
+    w = rng.uniform(0.1, 1.0, e)
+    m = Merger(n + 1)  # the last point gets nothing
+    m.add(idx, nrm.astype(np.float32), w)
+    got = spread(m.acc, m.result())
+    for i in range(n):
+        sel = idx == i
+        if not sel.any():
+            assert got[i] == np.inf
+            continue
+        S = (w[sel, None, None] * nrm[sel, :, None] * nrm[sel, None, :]).sum(0)
+        lam = np.linalg.eigvalsh(S)
+        assert got[i] == pytest.approx(np.sqrt(max(0.0, 1.0 - lam[-1] / lam.sum())), abs=2e-4)
+    assert got[n] == np.inf
+
+
+def test_two_pass_refines_only_where_predictions_disagree():
+    pts = cloud(3000, "torus", seed=1)
+    m = tiny_model()
+    kw = dict(model=m, threads=1, return_info=True, cover_passes=2)
+    # refine_spread=inf: nothing disagrees that much, the first pass is the whole cover.
+    _, none = predict_normals(pts, refine_spread=float("inf"), **kw)
+    assert none["n_patches_second_pass"] == 0 and none["n_patches"] == none["n_patches_first_pass"]
+    # The first pass is the even cover at first_pass_fraction.
+    assert none["n_patches"] == select_centers(pts, 64, 0.9).size
+    # refine_spread=0: every point with any disagreement is covered again at cover_fraction
+    # (not those a single first-pass patch holds: one prediction has spread 0), which costs
+    # about a full cover at that fraction (centres drawn from those points only leave a
+    # few more gaps to fill).
+    _, every = predict_normals(pts, refine_spread=0.0, **kw)
+    assert every["cover_fraction"] == 0.6
+    single = select_centers(pts, 64, 0.6).size
+    assert 0.8 * single <= every["n_patches_second_pass"] <= 1.5 * single
+    assert every["n_patches"] == every["n_patches_first_pass"] + every["n_patches_second_pass"]
+    _, default = predict_normals(pts, **kw)
+    assert default["n_patches_first_pass"] == none["n_patches"] <= default["n_patches"]
+    _, one = predict_normals(pts, model=m, threads=1, return_info=True)
+    assert one["cover_passes"] == 1 and one["cover_fraction"] == 0.35 and one["n_patches_first_pass"] is None
+
+
+def test_two_pass_plane_model_stays_exact_and_single_pass_is_the_old_cover():
+    # The plane model predicts each patch's PCA normal: on a plane every prediction is the
+    # plane's normal, they agree, and no second pass runs.
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (2000, 2)), np.zeros(2000)].astype(np.float32)
+    n, info = predict_normals(pts, model=PlaneModel(), threads=1, return_info=True, cover_passes=2)
+    assert info["n_patches_second_pass"] == 0
+    assert np.allclose(np.abs(n[:, 2]), 1.0, atol=1e-5)
+    one, info1 = predict_normals(pts, model=PlaneModel(), threads=1, cover_passes=1, return_info=True)
+    centres = select_centers(pts, 32, 0.35)
+    assert info1["n_patches"] == centres.size and info1["n_patches_first_pass"] is None

@@ -166,7 +166,8 @@ def test_small_clouds_and_method_errors():
         estimate_normals_tiled(pts, 0.1, "nope")
 
 
-def test_model_tiled_matches_whole_cloud():
+@pytest.mark.parametrize("passes", [1, 2])  # 2: the second cover pass needs the wider halo
+def test_model_tiled_matches_whole_cloud(passes):
     """A model on 18 tiles of a wavy terrain (a small random one: it tells covers apart
     better than a trained one): the cover is keyed by input rows and local, so the tiles
     reproduce the whole-cloud run up to float rounding."""
@@ -180,8 +181,9 @@ def test_model_tiled_matches_whole_cloud():
     xy = rng.random((18000, 2)) * [24.0, 12.0]
     pts = np.c_[xy, np.sin(xy[:, 0] / 1.5) + 0.5 * np.cos(xy[:, 1] / 2.0)] + UTM
     pts = np.concatenate([pts, np.full((3, 3), np.nan)])[rng.permutation(18003)]  # input rows != valid rows
-    ref = sne.estimate_normals(pts, model=model, threads=2, drop_invalid=True)
-    got, info = estimate_normals_tiled(pts, 4.0, "sne", model=model, threads=2, return_info=True, drop_invalid=True)
+    ref = sne.estimate_normals(pts, model=model, threads=2, drop_invalid=True, cover_passes=passes)
+    got, info = estimate_normals_tiled(pts, 4.0, "sne", model=model, threads=2, return_info=True, drop_invalid=True,
+                                       cover_passes=passes)
     assert info["n_tiles"] == 18 and 0 < info["halo_points"] < 18 * 9000  # tiles with halo are not the cloud
     ok = ~np.isnan(ref[:, 0])
     assert np.array_equal(ok, ~np.isnan(got[:, 0])) and ok.sum() == 18000

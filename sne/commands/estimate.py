@@ -89,9 +89,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sne: cover the cloud with patches and merge (default, fast) or "
                              "one patch per point (slow reference)")
     parser.add_argument("--cover-fraction", type=_cover_fraction, default=None, metavar="F",
-                        help="sne cover: inner share of a patch that counts as covered, in [0.05, 1]; "
-                             "larger = fewer patches, faster, slightly less accurate "
-                             "(default 0.35; 0.3 is ~0.06 deg better for ~15 %% more time)")
+                        help="sne cover: inner share of a patch that counts as covered, in [0.05, 1], "
+                             "where points need it; larger = fewer patches, faster, slightly less accurate "
+                             "(default 0.35 with one cover pass, 0.6 with two)")
+    parser.add_argument("--cover-passes", type=int, choices=(1, 2), default=None, metavar="{1,2}",
+                        help="sne cover: 1 (default) is one even cover; 2 covers sparsely, then again "
+                             "where the predictions disagree: 1.5x faster on clean and low-noise clouds, "
+                             "slower at high noise, +0.09 deg on the held-out test average")
     parser.add_argument("--batch-size", type=int, default=16, metavar="B",
                         help="sne: patches per model call (default 16)")
     parser.add_argument("--threads", type=int, default=None, metavar="T",
@@ -211,7 +215,8 @@ def _read(path: Path, drop_invalid: bool):
 def _check_options(args: argparse.Namespace) -> None:
     if args.method != "sne":
         for flag, val, default in (("--weights", args.weights, None), ("--mode", args.mode, "cover"),
-                                   ("--device", args.device, "cpu"), ("--cover-fraction", args.cover_fraction, None)):
+                                   ("--device", args.device, "cpu"), ("--cover-fraction", args.cover_fraction, None),
+                                   ("--cover-passes", args.cover_passes, None)):
             if val != default:
                 raise _error(f"{flag} applies to --method sne only")
     elif args.k is not None:
@@ -220,6 +225,8 @@ def _check_options(args: argparse.Namespace) -> None:
         raise _error(f"--k must be a positive integer, got {args.k}")
     if args.cover_fraction is not None and args.mode != "cover":
         raise _error("--cover-fraction applies to --mode cover only")
+    if args.cover_passes is not None and args.mode != "cover":
+        raise _error("--cover-passes applies to --mode cover only")
     if args.batch_size < 1:
         raise _error(f"--batch-size must be a positive integer, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:
@@ -328,6 +335,8 @@ def main(args: argparse.Namespace) -> int:
             options["model"] = model
         if args.cover_fraction is not None:
             options["cover_fraction"] = args.cover_fraction
+        if args.cover_passes is not None:
+            options["cover_passes"] = args.cover_passes
         if not args.quiet and args.tile_size is None:
             from tqdm import tqdm
 
@@ -336,6 +345,9 @@ def main(args: argparse.Namespace) -> int:
                 if bar is None:
                     bar = state["bar"] = tqdm(total=total, unit="patch", file=sys.stderr, desc="sne estimate",
                                               dynamic_ncols=True, leave=False)
+                if bar.total != total:  # the second cover pass adds patches
+                    bar.total = total
+                    bar.refresh()
                 bar.update(done - bar.n)
 
             options["progress"] = progress
@@ -434,6 +446,8 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
                 options["model"] = model
         if args.cover_fraction is not None:
             options["cover_fraction"] = args.cover_fraction
+        if args.cover_passes is not None:
+            options["cover_passes"] = args.cover_passes
     t0 = time.perf_counter()
 
     def log(text):
