@@ -1,6 +1,6 @@
 """Speed solo and under load: the model (both parallel modes), PCA, jet and Open3D's PCA.
 
-    python bench/bench_load.py [--points 100000] [--methods sne sne-one-pass sne-intra-op pca jet open3d]
+    python bench/bench_load.py [--points 100000] [--methods sne sne-two-pass sne-intra-op pca jet open3d]
 
 Every figure is the wall time of the estimate call alone, in a fresh subprocess, on the
 same 100k-point cloud (a torus sampled area-uniformly with 0.3 % noise, shuffled), in
@@ -10,7 +10,7 @@ three conditions measured in one run:
 * busy: one unrelated CPU-bound process beside it (`while True: pass`);
 * pair: two copies of the same command started together (the slower one counts).
 
-"sne" is the default (two-pass cover), "sne-one-pass" the single cover (`cover_passes=1`).
+"sne" is the default (one cover pass), "sne-two-pass" the optional two-pass cover (`cover_passes=2`).
 
 The issue-12 targets are ratios: busy/solo and pair/solo at most 2.5 for every method,
 and the model's solo time at most 10x Open3D's PCA (k=30). Before timing, each method's
@@ -46,7 +46,7 @@ if method == "open3d":
 else:
     import sne
     kw = {{"sne": dict(method="sne"), "sne-intra-op": dict(method="sne", parallel="intra-op"),
-          "sne-one-pass": dict(method="sne", cover_passes=1),
+          "sne-two-pass": dict(method="sne", cover_passes=2),
           "pca": dict(method="pca", k=30), "jet": dict(method="jet", k=30)}}[method]
     if kw["method"] == "sne":
         sne.estimate_normals(pts[:3000], **kw)  # load the model and warm up outside the timing
@@ -134,7 +134,7 @@ def main() -> int:
         assert np.percentile(unoriented_deg(n[sub], ref), 99) < 0.5, "sne PCA disagrees with NumPy PCA"
     if "open3d" in rows:
         base = rows["open3d"][0]
-        for m in ("sne", "sne-one-pass", "sne-intra-op", "pca", "jet"):
+        for m in ("sne", "sne-two-pass", "sne-intra-op", "pca", "jet"):
             if m in rows:
                 print(f"{m:<13} solo = {rows[m][0] / base:.1f}x Open3D PCA k=30 time ({base:.3f} s)")
     return 0
