@@ -8,7 +8,9 @@ option, from this trial). A config "F1:F2:TAU" runs a
 sparse cover at F1 first, measures per point how much its predictions disagree (the RMS
 angle spread sqrt(1 - n^T S n / tr S) of the weighted scatter S = sum w n n^T, in
 radians, with n the merged normal), then covers only the points whose spread exceeds
-TAU at F2, and merges the predictions of both passes. Every configuration predicts each
+TAU at F2, and merges the predictions of both passes. "even:F1:F2:TAU:RAMP:AGG" takes the
+second pass from the even cover at F2 instead, keeping the patches whose inner points'
+spread (AGG = max or mean) exceeds TAU, weighted min(1, (need - TAU) / (RAMP TAU)). Every configuration predicts each
 whole cloud and is scored on its .pidx points (RMS unoriented angle, degrees); the table
 gives the average over the six PCPNet categories and the patches summed over the clouds.
 """
@@ -83,6 +85,48 @@ def two_pass(points, model, f1: float, f2: float, tau: float, workers: int = 2):
         torch.set_num_threads(old)
 
 
+def two_pass_even(points, model, f1: float, f2: float, tau: float, ramp: float, agg: str, workers: int = 2):
+    """Second pass from the even cover at f2 (as one pass would place it), keeping the patches
+    whose inner points' spread (max or mean) exceeds tau, weighted min(1, (need - tau) / (ramp tau)):
+    continuous in the spreads, so rounding cannot switch a patch on at full weight."""
+    from sne import patches as _patches
+
+    cloud = as_cloud(points, "points")
+    pts = cloud.points
+    n = pts.shape[0]
+    P, k = int(model.config.patch_size), int(model.config.k_graph)
+    tree = KDTree._from_internal(pts, IDENTITY)
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    timing = {"model": 0.0}
+    dev = torch.device("cpu")
+    try:
+        c1, r1 = cover(pts, P, f1, tree=tree, workers=workers, min_radius=True)
+        m = Merger(n, workers)
+        for b in _patch_predictions(model, tree, c1, P, k, batch_size=16, chunk_size=1024, dev=dev,
+                                    workers=workers, parallel="batches", timing=timing):
+            m.add(b.indices, np.asarray(to_world(b.predicted, b.rotations)),
+                  patch_weights(b.local, b.indices, b.radii, 1.0, r1, 1.5))
+        s = np.minimum(spread(m.acc, m.result()), 1.0)
+        c2, r2 = cover(pts, P, f2, tree=tree, workers=workers, min_radius=True)
+        inner = max(1, int(np.ceil(f2 * P)))
+        idx = np.asarray(_patches.extract_at(None, c2, P, tree=tree, workers=workers, allow_smaller=True).indices)
+        vals = s[idx[:, :inner]]
+        need = vals.max(axis=1) if agg == "max" else vals.mean(axis=1)
+        keep = need > tau
+        c2 = c2[keep]
+        scale = np.minimum(1.0, (need[keep] - tau) / (ramp * tau))
+        r = np.minimum(r1, r2)
+        for b in _patch_predictions(model, tree, c2, P, k, batch_size=16, chunk_size=1024, dev=dev,
+                                    workers=workers, parallel="batches", timing=timing):
+            w = patch_weights(b.local, b.indices, b.radii, 1.0, r, 1.5)
+            w = w * scale[b.start : b.start + b.indices.shape[0], None]
+            m.add(b.indices, np.asarray(to_world(b.predicted, b.rotations)), w)
+        return m.result(), c1.size, c2.size
+    finally:
+        torch.set_num_threads(old)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=ROOT / "data" / "bench-val")
@@ -107,7 +151,10 @@ def main() -> int:
                 gt = np.loadtxt(f"{stem}.normals", dtype=np.float64)
                 q = np.loadtxt(f"{stem}.pidx", dtype=np.int64)
                 with torch.inference_mode():
-                    if ":" in cfg:
+                    if cfg.startswith("even:"):
+                        _, f1, f2, tau, ramp, agg = cfg.split(":")
+                        pred, p1, p2 = two_pass_even(pts, model, float(f1), float(f2), float(tau), float(ramp), agg)
+                    elif ":" in cfg:
                         f1, f2, tau = (float(x) for x in cfg.split(":"))
                         pred, p1, p2 = two_pass(pts, model, f1, f2, tau)
                     elif cfg == "two-pass":  # predict_normals' own two-pass cover, its defaults
