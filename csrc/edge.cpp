@@ -21,8 +21,11 @@
 #include <stdexcept>
 #include <string>
 
+#include <type_traits>
+
 #include "common.h"
 #include "parallel.h"
+#include "simd.h"
 
 namespace sne {
 namespace {
@@ -161,6 +164,33 @@ inline void max_only(T* __restrict o, const T* __restrict src, int64_t C) {
   for (int64_t q = 0; q < C; ++q) o[q] = o[q] < src[q] ? src[q] : o[q];
 }
 
+#ifdef SNE_X86_SIMD
+// One output row of the inference gather-max, float32, C % 8 == 0: the max over the K
+// neighbour rows of a (row stride C2), plus the centre term, then LeakyReLU. The module is
+// built for the baseline ISA, where the generic loop ran 8-wide at best; this keeps four
+// 8-wide running maxima in registers across the neighbours.
+__attribute__((target("avx2,fma"))) void gather_max_row_avx2(float* o, const float* a, const int64_t* g, int64_t K,
+                                                              int64_t P, int64_t C2, int64_t C, const float* cen,
+                                                              float slope) {
+  const __m256 zero = _mm256_setzero_ps(), sl = _mm256_set1_ps(slope);
+  for (int64_t q0 = 0; q0 < C; q0 += 32) {
+    const int nv = static_cast<int>(std::min<int64_t>(4, (C - q0) / 8));
+    __m256 m[4];
+    const float* src = a + checked(g[0], P) * C2 + q0;
+    for (int v = 0; v < nv; ++v) m[v] = _mm256_loadu_ps(src + 8 * v);
+    for (int64_t s = 1; s < K; ++s) {
+      src = a + checked(g[s], P) * C2 + q0;
+      for (int v = 0; v < nv; ++v) m[v] = _mm256_max_ps(m[v], _mm256_loadu_ps(src + 8 * v));
+    }
+    for (int v = 0; v < nv; ++v) {
+      const __m256 z = _mm256_add_ps(m[v], _mm256_loadu_ps(cen + q0 + 8 * v));
+      const __m256 pos = _mm256_cmp_ps(z, zero, _CMP_GT_OQ);
+      _mm256_storeu_ps(o + q0 + 8 * v, _mm256_blendv_ps(_mm256_mul_ps(sl, z), z, pos));
+    }
+  }
+}
+#endif
+
 template <class T>
 py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool with_argmax) {
   require_shape(ac, "ac", {-1, -1, -1});
@@ -179,6 +209,10 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool
   T* op = out.mutable_data();
   int32_t* argp = arg.mutable_data();
   const T sl = static_cast<T>(slope);
+  bool avx2 = false;
+#ifdef SNE_X86_SIMD
+  avx2 = std::is_same_v<T, float> && !with_argmax && C % 8 == 0 && simd::cpu_has_avx2_fma();
+#endif
   {
     py::gil_scoped_release release;
     parallel_for(static_cast<size_t>(B * P), nw, 64, [&](size_t lo, size_t hi) {
@@ -187,6 +221,14 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool
         const int64_t* g = gp + r * K;
         T* o = op + r * C;
         const T* cen = ap + r * C2 + C;
+#ifdef SNE_X86_SIMD
+        if constexpr (std::is_same_v<T, float>) {
+          if (avx2) {
+            gather_max_row_avx2(o, ap + b * P * C2, g, K, P, C2, C, cen, sl);
+            continue;
+          }
+        }
+#endif
         const int64_t j0 = checked(g[0], P);
         const T* src = ap + (b * P + j0) * C2;
         std::memcpy(o, src, sizeof(T) * C);

@@ -300,3 +300,21 @@ def test_inference_path_without_argmax():
     out, arg = _core.gather_max_f32(arr, graph.numpy(), 0.2, 1, False)
     assert arg.shape == (0, 0, 0)
     torch.testing.assert_close(torch.from_numpy(out), F_.leaky_relu(gather_max_torch(f, f, graph), 0.2))
+
+
+@pytest.mark.parametrize("C", [64, 40, 8, 12])
+@pytest.mark.parametrize("slope", [1.0, 0.2])
+def test_inference_gather_max_f32_matches_torch(C, slope):
+    # Without the arg-max (inference) and C % 8 == 0, float32 takes the AVX2 row kernel
+    # where the CPU has it (C = 40: a block of 4 vectors plus one of 1); C = 12 the generic loop.
+    _, _, graph = make_inputs(3, 50, 7, 1)
+    gen = torch.Generator().manual_seed(C)
+    ac = torch.randn(3, 50, 2 * C, generator=gen)
+    out, arg = _core.gather_max_f32(ac.numpy(), graph.numpy(), slope, 2, False)
+    ref = F_.leaky_relu(gather_max_torch(ac[..., :C], ac[..., C:], graph), slope)
+    assert arg.size == 0
+    np.testing.assert_allclose(out, ref.numpy(), rtol=0, atol=1e-6)
+    bad = graph.clone()
+    bad[2, 49, 6] = 50
+    with pytest.raises(ValueError, match=r"graph indices must lie in \[0, P\) = \[0, 50\), got 50"):
+        _core.gather_max_f32(ac.numpy(), bad.numpy(), slope, 1, False)
