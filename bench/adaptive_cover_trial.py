@@ -2,13 +2,14 @@
 
     python bench/adaptive_cover_trial.py [--data data/bench-val] [--configs 0.35 0.6:0.35:0.03 ...]
 
-A config "F" is the one-pass cover at cover_fraction F (`cover_passes=1`, the default);
-"two-pass" is `predict_normals(cover_passes=2)` with its defaults (the cover shipped, as an
-option, from this trial). A config "F1:F2:TAU" runs a
+A config "F" is the one-pass cover at cover_fraction F (`cover_passes=1`, the default). A config "F1:F2:TAU" runs a
 sparse cover at F1 first, measures per point how much its predictions disagree (the RMS
 angle spread sqrt(1 - n^T S n / tr S) of the weighted scatter S = sum w n n^T, in
 radians, with n the merged normal), then covers only the points whose spread exceeds
-TAU at F2, and merges the predictions of both passes. "even:F1:F2:TAU:RAMP:AGG" takes the
+TAU at F2, and merges the predictions of both passes: `predict_normals(cover_passes=2,
+first_pass_fraction=F1, cover_fraction=F2, refine_spread=TAU)`. (The RESULTS rows before
+that option existed came from a copy of it in this script that weighted the first pass's
+patches with both passes' narrowest radii; on 0.9:0.6:0.08 the two gave 12.021 and 12.020.) "even:F1:F2:TAU:RAMP:AGG" takes the
 second pass from the even cover at F2 instead, keeping the patches whose inner points'
 spread (AGG = max or mean) exceeds TAU, weighted min(1, (need - TAU) / (RAMP TAU)). Every configuration predicts each
 whole cloud and is scored on its .pidx points (RMS unoriented angle, degrees); the table
@@ -36,53 +37,7 @@ from sne.knn import KDTree  # noqa: E402
 from sne.merge import Merger, patch_weights  # noqa: E402
 from sne.nn.checkpoint import load_model  # noqa: E402
 from sne.patches import to_world  # noqa: E402
-from sne.predict import _patch_predictions, predict_normals  # noqa: E402
-
-
-def spread(acc: np.ndarray, merged: np.ndarray) -> np.ndarray:
-    """(N,) RMS angle spread (radians) of each point's contributions; inf where none."""
-    xx, xy, xz, yy, yz, zz = acc.T
-    n = merged.astype(np.float64)
-    tr = xx + yy + zz
-    q = (xx * n[:, 0] ** 2 + yy * n[:, 1] ** 2 + zz * n[:, 2] ** 2
-         + 2 * (xy * n[:, 0] * n[:, 1] + xz * n[:, 0] * n[:, 2] + yz * n[:, 1] * n[:, 2]))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.sqrt(np.clip(1.0 - q / tr, 0.0, None))
-    return np.where(np.isfinite(s) & (tr > 0), s, np.inf)
-
-
-def two_pass(points, model, f1: float, f2: float, tau: float, workers: int = 2):
-    cloud = as_cloud(points, "points")
-    pts = cloud.points
-    n = pts.shape[0]
-    P, k = int(model.config.patch_size), int(model.config.k_graph)
-    tree = KDTree._from_internal(pts, IDENTITY)
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    timing = {"model": 0.0}
-    try:
-        c1, r1 = cover(pts, P, f1, tree=tree, workers=workers, min_radius=True)
-        b1 = list(_patch_predictions(model, tree, c1, P, k, batch_size=16, chunk_size=1024,
-                                     dev=torch.device("cpu"), workers=workers, parallel="batches", timing=timing))
-        m1 = Merger(n, workers)
-        for b in b1:
-            m1.add(b.indices, np.asarray(to_world(b.predicted, b.rotations)),
-                   patch_weights(b.local, b.indices, b.radii, 1.0, r1, 1.5))
-        first = m1.result()
-        cand = np.flatnonzero(spread(m1.acc, first) > tau)
-        if cand.size == 0:
-            return first, c1.size, 0
-        c2, r2 = cover(pts, P, f2, tree=tree, candidates=cand, workers=workers, min_radius=True)
-        r = np.minimum(r1, r2)
-        b2 = list(_patch_predictions(model, tree, c2, P, k, batch_size=16, chunk_size=1024,
-                                     dev=torch.device("cpu"), workers=workers, parallel="batches", timing=timing))
-        m = Merger(n, workers)
-        for b in b1 + b2:
-            m.add(b.indices, np.asarray(to_world(b.predicted, b.rotations)),
-                  patch_weights(b.local, b.indices, b.radii, 1.0, r, 1.5))
-        return m.result(), c1.size, c2.size
-    finally:
-        torch.set_num_threads(old)
+from sne.predict import _patch_predictions, predict_normals, spread  # noqa: E402
 
 
 def two_pass_even(points, model, f1: float, f2: float, tau: float, ramp: float, agg: str, workers: int = 2):
@@ -156,11 +111,9 @@ def main() -> int:
                         pred, p1, p2 = two_pass_even(pts, model, float(f1), float(f2), float(tau), float(ramp), agg)
                     elif ":" in cfg:
                         f1, f2, tau = (float(x) for x in cfg.split(":"))
-                        pred, p1, p2 = two_pass(pts, model, f1, f2, tau)
-                    elif cfg == "two-pass":  # predict_normals' own two-pass cover, its defaults
-                        pred, info = predict_normals(pts, model=model, cover_passes=2, return_info=True)
-                        p1 = info["n_patches_first_pass"]
-                        p2 = info["n_patches"] - p1
+                        pred, info = predict_normals(pts, model=model, cover_passes=2, first_pass_fraction=f1,
+                                                     cover_fraction=f2, refine_spread=tau, return_info=True)
+                        p1, p2 = info["n_patches_first_pass"], info["n_patches_second_pass"]
                     else:
                         pred, info = predict_normals(pts, model=model, cover_fraction=float(cfg), cover_passes=1,
                                                      return_info=True)

@@ -27,9 +27,6 @@
 #include "parallel.h"
 
 #include "simd.h"
-#ifdef SNE_X86_SIMD
-#define SNE_ATTN_X86 1
-#endif
 
 namespace sne {
 namespace {
@@ -114,7 +111,7 @@ void attend_portable(const float* qkv, float* out, const Shape& sh, float scale,
 }
 
 // ---------------------------------------------------------------- AVX2 + FMA path
-#ifdef SNE_ATTN_X86
+#ifdef SNE_X86_SIMD
 
 // NV = D / 8 vectors per head row (D in {8, 16, 24, 32}); R query rows per block.
 // Scores come 16 keys at a time, so the score loop keeps 2R independent FMA chains
@@ -123,6 +120,7 @@ void attend_portable(const float* qkv, float* out, const Shape& sh, float scale,
 template <int NV, int R>
 __attribute__((target("avx2,fma"))) void attend_avx2(const float* qkv, float* out, const Shape& sh, float scale,
                                                       int64_t b, int64_t h, Scratch& w) {
+  static_assert(R <= kMaxRows, "the scratch holds kMaxRows score rows");
   constexpr int D = 8 * NV;
   const int64_t P = sh.P, Pp = (P + 15) / 16 * 16;
   const int64_t row = 3 * sh.H * D;
@@ -209,12 +207,12 @@ __attribute__((target("avx2,fma"))) void attend_avx2(const float* qkv, float* ou
   }
 }
 
-#endif  // SNE_ATTN_X86
+#endif  // SNE_X86_SIMD
 
 using Kernel = void (*)(const float*, float*, const Shape&, float, int64_t, int64_t, Scratch&);
 
 Kernel pick_kernel(int64_t D, bool portable) {
-#ifdef SNE_ATTN_X86
+#ifdef SNE_X86_SIMD
   if (!portable && simd::cpu_has_avx2_fma()) {
     switch (D) {
       // R: as many rows as 16 ymm registers hold (2R score + R*NV value accumulators).

@@ -209,7 +209,7 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool
   T* op = out.mutable_data();
   int32_t* argp = arg.mutable_data();
   const T sl = static_cast<T>(slope);
-  bool avx2 = false;
+  [[maybe_unused]] bool avx2 = false;
 #ifdef SNE_X86_SIMD
   avx2 = std::is_same_v<T, float> && !with_argmax && C % 8 == 0 && simd::cpu_has_avx2_fma();
 #endif

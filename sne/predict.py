@@ -7,7 +7,7 @@ Stages, each its own module (in -> out):
 2. `sne.dedupe`: exact duplicates -> one representative per location.
 3. `sne.cover` (cover mode): patch centres such that every point is in the inner part
    of some patch; per-point mode uses one patch per query point instead. With two
-   cover passes (the default) the first cover is sparse, and after its merge a second
+   cover passes (optional) the first cover is sparse, and after its merge a second
    cover runs over the points whose predictions disagree (`spread`).
 4. `sne.patches` + the model (`_patch_predictions` here): for each batch of centres,
    the canonical patches and the model's per-point normals, back in the world frame.
@@ -22,9 +22,10 @@ cover (default)
     points nearest to it; see `sne.cover.select_centers`), run the model on those
     patches only, and merge each point's predictions from all patches that contain
     it (`sne.merge`). A cloud needs roughly `1.7-1.9 N / (cover_fraction * P)`
-    patches instead of `N`. By default this runs twice: a sparse cover of every point
-    (`first_pass_fraction`), then a cover at `cover_fraction` of only the points whose
-    merged predictions still disagree by more than `refine_spread` radians, both merged.
+    patches instead of `N`. With `cover_passes=2` this runs twice: a sparse cover of
+    every point (`first_pass_fraction`), then a cover at `cover_fraction` of only the
+    points whose merged predictions still disagree by more than `refine_spread` radians,
+    both merged.
 
 per-point
     One patch per query point; the point's normal is the prediction for the
@@ -455,7 +456,7 @@ def predict_normals(
             return _patch_predictions(model, tree, c, P, k, batch_size=batch_size, chunk_size=chunk_size,
                                       dev=dev, workers=workers, parallel=parallel, timing=timing)
 
-        n_first, n_refined = None, None
+        n_first, n_second = None, None
         if mode == "cover":
             two = cover_passes == 2
             # r_min: narrowest cover patch holding each point, for the merge's outlier guard.
@@ -472,17 +473,17 @@ def predict_normals(
             merger = Merger(n_unique, workers)
             done = _merge_cover(run(centres), merger, merge_sigma, r_min, outlier_ratio, progress, 0, total)
             if two:
-                n_first = total
                 t1 = time.perf_counter()
                 disagree = spread(merger.acc, merger.result()) > float(refine_spread)
                 cand = np.flatnonzero(disagree) if q_local is None or whole else q_local[disagree[q_local]]
-                n_refined = 0
+                c2 = cand  # empty: no second pass
                 if cand.size:
                     c2, r2 = cover_pass(cover_fraction, cand, whole)
-                    n_refined = int(c2.size)
                     if r_min is not None:
                         r_min = np.minimum(r_min, r2)
-                    t_cover += time.perf_counter() - t1
+                t_cover += time.perf_counter() - t1
+                n_first, n_second = total, int(c2.size)
+                if c2.size:
                     total += int(c2.size)
                     _merge_cover(run(c2), merger, merge_sigma, r_min, outlier_ratio, progress, done, total)
             merged = merger.result()
@@ -504,7 +505,7 @@ def predict_normals(
             "cover_fraction": float(cover_fraction) if mode == "cover" else None,
             "cover_passes": cover_passes if mode == "cover" else None,
             "n_patches_first_pass": n_first,
-            "n_patches_second_pass": n_refined,
+            "n_patches_second_pass": n_second,
             "device": str(dev),
             "threads": workers,
             "parallel": parallel,

@@ -83,12 +83,13 @@ MODEL_HALO = 5.0
 # and those are right only a few radii in from the halo's outer edge: with 5, 98.6 % of a
 # test's points were within 0.5 deg of the whole-cloud run, with 8 over 99.9 %.
 MODEL_HALO_TWO_PASS = 8.0
+_REACH_SAMPLE = 256  # interior points whose P-th neighbour distance gives the typical patch radius
+_COARSE = 8  # the anchors' reach is bounded on every 8th point of the tile plus halo
 
 
 def _model_halo(options: dict) -> float:
+    """The model's extra halo reaches for these estimate options (two cover passes reach further)."""
     return MODEL_HALO_TWO_PASS if options.get("cover_passes", 1) == 2 else MODEL_HALO
-_REACH_SAMPLE = 256  # interior points whose P-th neighbour distance gives the typical patch radius
-_COARSE = 8  # the anchors' reach is bounded on every 8th point of the tile plus halo
 
 
 class TileReport(NamedTuple):
