@@ -8,6 +8,18 @@
 //    the one whose normal is most aligned with its axis (a closed surface's
 //    normal at its +x extreme points along +x). No dense structure anywhere, so
 //    large flat faces (all costs ~0, ties everywhere) cost the same as a sphere.
+//  * thin walls (orient_mst with thin_walls): where a plate is thinner than the
+//    k-neighbourhood, both of its sides share neighbours with parallel normals,
+//    1 - |n_i . n_j| is ~0 across the wall and the tree joins the sides with the
+//    wrong relation (a box of thin plates orients at ~52 %, a coin toss). A point
+//    whose neighbours' offsets along its normal split into two tight groups (its
+//    own side at ~0, the other side one-signed and well apart; 2-means on the
+//    offsets of 16, then 24 neighbours) is a wall point: it knows its outward
+//    side (away from the material, i.e. from the other side) and which of its
+//    edges cross the wall.
+//    In components with enough wall points, those are seeds of known sign (edges
+//    to a virtual root below every cost), crossing edges propagate with a flip,
+//    and edges no wall point vouches for cost 1 more, so the tree prefers them last.
 //  * orient_outward_votes: a coarse ray-parity test for closed shapes. Points are
 //    voxelised, the occupancy dilated, and the empty space reachable from the grid
 //    border flood-filled as "exterior". From each point one marches along +n and
@@ -38,9 +50,30 @@ struct Graph {
   // Bounding box of the points whose k-th neighbour lies within kInlierReach median radii:
   // isolated outliers (scanner noise far off the surface) left out, for the outward grid.
   float inlier_lo[3] = {0, 0, 0}, inlier_hi[3] = {0, 0, 0};
+  // Thin walls (only when asked): per point, the offset along its normal that splits
+  // its own side from the wall's other side (the far side has this sign); NaN if the
+  // point is not a wall point.
+  std::vector<float> wall;
+  size_t n_wall = 0;
 };
 
 constexpr float kInlierReach = 10.0f;
+// Wall points: the 2-means split of the offsets (self included) of a point and its
+// kWallNear nearest (where that fails, its kWallFar nearest: walls 2-3 spacings thick)
+// must leave at least kWallMinGroup on each side, separate the groups' means by
+// kWallMinZ pooled standard deviations and by kWallMinSeparation x the last
+// neighbour's distance (curved and noisy surfaces give clumpy offsets of a small
+// fraction of it), and a wall point needs kWallMinCluster of its kWallNear nearest
+// to be wall points too (walls are regions; the strays of noise are not). A component takes the wall rules when at
+// least kWallMinShare of its points, and kWallMinPoints, are wall points.
+constexpr size_t kWallNear = 16;
+constexpr size_t kWallFar = 24;
+constexpr size_t kWallMinGroup = 3;
+constexpr double kWallMinZ = 6.0;
+constexpr double kWallMinSeparation = 0.2;
+constexpr double kWallMinCluster = 0.2;
+constexpr double kWallMinShare = 0.1;
+constexpr size_t kWallMinPoints = 8;
 
 void check_cloud(const farray& pts, const farray& nrm) {
   require_shape(pts, "points", {-1, 3});
@@ -82,11 +115,105 @@ std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
   return nb;
 }
 
+// Wall thresholds (Graph::wall) from k-NN rows of width kr (kr >= kWallFar, or all the
+// cloud has): the wall test at kWallNear neighbours, and where it fails at kWallFar
+// (a wall 2-3 spacings thick has its other side beyond the 16 nearest); see the
+// constants above.
+std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, size_t kr,
+                                   const std::vector<uint32_t>& nb, int nw, size_t& n_wall) {
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  std::vector<float> thr(n, nan);
+  const size_t k_near = std::min(kWallNear, kr), k_far = std::min(kWallFar, kr);
+  n_wall = 0;
+  if (k_near + 1 < 2 * kWallMinGroup) return thr;
+  parallel_for(n, nw, 1024, [&](size_t lo, size_t hi) {
+    std::vector<double> o(k_far + 1), c1(k_far + 2), c2(k_far + 2);
+    // The 2-means split of the offsets of i and its kk nearest: the threshold, or NaN.
+    auto test = [&](size_t i, size_t kk) -> float {
+      const size_t K = kk + 1;
+      const float* pi = p + 3 * i;
+      const float* ni = nr + 3 * i;
+      const float* pk = p + 3 * size_t(nb[i * kr + kk - 1]);
+      const double dk = std::sqrt(double(pk[0] - pi[0]) * (pk[0] - pi[0]) + double(pk[1] - pi[1]) * (pk[1] - pi[1]) +
+                                  double(pk[2] - pi[2]) * (pk[2] - pi[2]));
+      o[0] = 0.0;
+      double reach = 0;
+      for (size_t t = 0; t < kk; ++t) {
+        const float* pj = p + 3 * size_t(nb[i * kr + t]);
+        o[t + 1] = double(ni[0]) * (pj[0] - pi[0]) + double(ni[1]) * (pj[1] - pi[1]) + double(ni[2]) * (pj[2] - pi[2]);
+        reach = std::max(reach, std::fabs(o[t + 1]));
+      }
+      // The groups' means are at most 2 * reach apart: most points (smooth surfaces,
+      // low noise) fail the separation test before the sort.
+      if (!(2.0 * reach > kWallMinSeparation * dk)) return nan;
+      std::sort(o.begin(), o.begin() + K);
+      const double scale = std::max(std::fabs(o[0]), std::fabs(o[K - 1]));
+      if (!(scale > 0)) return nan;
+      c1[0] = c2[0] = 0;
+      for (size_t t = 0; t < K; ++t) {
+        c1[t + 1] = c1[t] + o[t];
+        c2[t + 1] = c2[t] + o[t] * o[t];
+      }
+      double best = -1, best_sep = 0;
+      size_t best_s = 0;
+      const double floor2 = (1e-6 * scale) * (1e-6 * scale);
+      for (size_t sl = kWallMinGroup; sl + kWallMinGroup <= K; ++sl) {
+        const double nl = double(sl), nrr = double(K - sl);
+        const double ml = c1[sl] / nl, mr = (c1[K] - c1[sl]) / nrr;
+        const double ssw = (c2[sl] - nl * ml * ml) + (c2[K] - c2[sl] - nrr * mr * mr);
+        const double z = (mr - ml) / std::sqrt(std::max(ssw / double(K - 2), 0.0) + floor2);
+        if (z > best) {
+          best = z;
+          best_s = sl;
+          best_sep = mr - ml;
+        }
+      }
+      if (!(best > kWallMinZ && best_sep > kWallMinSeparation * dk)) return nan;
+      const float t = static_cast<float>(0.5 * (o[best_s - 1] + o[best_s]));
+      return t != 0 ? t : nan;
+    };
+    for (size_t i = lo; i < hi; ++i) {
+      float t = test(i, k_near);
+      if (std::isnan(t) && k_far > k_near && k_far + 1 >= 2 * kWallMinGroup) t = test(i, k_far);
+      thr[i] = t;
+    }
+  });
+  // Keep the wall points with enough wall points among their kWallNear nearest.
+  std::vector<float> out(n, nan);
+  const size_t need = static_cast<size_t>(std::ceil(kWallMinCluster * double(k_near) - 1e-9));
+  std::vector<size_t> counts(n, 0);
+  parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
+    for (size_t i = lo; i < hi; ++i) {
+      if (std::isnan(thr[i])) continue;
+      size_t c = 0;
+      for (size_t t = 0; t < k_near; ++t) c += !std::isnan(thr[nb[i * kr + t]]);
+      if (c >= need) {
+        out[i] = thr[i];
+        counts[i] = 1;
+      }
+    }
+  });
+  n_wall = std::accumulate(counts.begin(), counts.end(), size_t(0));
+  return out;
+}
+
 // Symmetrised graph: edge {i, j} for j in knn(i), kept once -- by the smaller
 // index when the relation is mutual, else by the point that lists the other.
 // Edges come out in a deterministic order (by i, then neighbour rank).
-Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float distance_weight, int nw) {
-  std::vector<uint32_t> nb = knn_rows(p, n, k, nw);
+Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float distance_weight, int nw,
+                  bool walls = false) {
+  std::vector<uint32_t> nb;
+  std::vector<float> wall;
+  size_t n_wall = 0;
+  if (walls) {  // the wall test looks at up to kWallFar neighbours (or k, if more); the graph at k
+    const size_t kw = std::min(std::max(k, kWallFar), n - 1);
+    std::vector<uint32_t> wide = knn_rows(p, n, kw, nw);
+    wall = wall_thresholds(p, nr, n, kw, wide, nw, n_wall);
+    nb.resize(n * k);
+    for (size_t i = 0; i < n; ++i) std::copy_n(&wide[i * kw], k, &nb[i * k]);
+  } else {
+    nb = knn_rows(p, n, k, nw);
+  }
   std::vector<uint8_t> keep(n * k);
   std::vector<size_t> count(n + 1, 0);
   parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
@@ -135,6 +262,8 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
       any = true;
     }
   }
+  g.wall = std::move(wall);
+  g.n_wall = n_wall;
   g.a.resize(E);
   g.b.resize(E);
   g.cost.resize(E);
@@ -244,7 +373,8 @@ py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float dis
   return py::make_tuple(edges, cost);
 }
 
-py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers) {
+py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers,
+                     bool thin_walls) {
   check_cloud(pts, nrm);
   const size_t n = static_cast<size_t>(pts.shape(0));
   if (k < 1 || (n > 1 && k >= n)) throw std::invalid_argument("k must be in [1, n_points - 1], got " + std::to_string(k));
@@ -261,58 +391,174 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   float* cp = conf.mutable_data();
   int64_t* lp = label.mutable_data();
   int64_t* pp = parent.mutable_data();
-  size_t n_edges = 0, n_components = 0, n_tree = 0;
+  size_t n_edges = 0, n_components = 0, n_tree = 0, n_wall = 0, n_anchors = 0, n_crossing = 0;
   uint64_t find_steps = 0, bfs_visits = 0;
   double tree_cost = 0;
   float median_knn_radius = 0;
   float inlier_lo[3] = {P[0], P[1], P[2]}, inlier_hi[3] = {P[0], P[1], P[2]};
+  std::vector<int64_t> wall_components;
   {
     py::gil_scoped_release release;
     Graph g;
     if (n > 1) {
-      g = build_graph(P, N, n, k, distance_weight, nw);
+      g = build_graph(P, N, n, k, distance_weight, nw, thin_walls);
       std::copy(g.inlier_lo, g.inlier_lo + 3, inlier_lo);
       std::copy(g.inlier_hi, g.inlier_hi + 3, inlier_hi);
     }
     n_edges = g.cost.size();
+    n_wall = g.n_wall;
     median_knn_radius = g.median_knn_radius;
-    const std::vector<uint32_t> order = sort_edges(g.cost);
     // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
-    UnionFind uf(n);
+    // Node n is the virtual root of the wall points (wall mode only).
     std::vector<uint32_t> ta, tb;
+    std::vector<uint8_t> tflip;  // tree edge crosses a wall: the signs propagate flipped
     ta.reserve(n);
     tb.reserve(n);
-    for (size_t r = 0; r < order.size() && ta.size() + 1 < n; ++r) {
-      const uint32_t e = order[r];
-      if (uf.unite(g.a[e], g.b[e])) {
-        ta.push_back(g.a[e]);
-        tb.push_back(g.b[e]);
-        tree_cost += g.cost[e];
+    tflip.reserve(n);
+    auto kruskal = [&](const std::vector<float>& cost, const std::vector<uint8_t>* crossing, UnionFind& uf,
+                       size_t limit) {
+      const std::vector<uint32_t> order = sort_edges(cost);
+      for (size_t r = 0; r < order.size() && ta.size() + 1 < limit; ++r) {
+        const uint32_t e = order[r];
+        if (uf.unite(g.a[e], g.b[e])) {
+          ta.push_back(g.a[e]);
+          tb.push_back(g.b[e]);
+          tflip.push_back(crossing ? (*crossing)[e] : 0);
+          tree_cost += g.cost[e];
+        }
+      }
+    };
+    UnionFind uf(n);
+    kruskal(g.cost, nullptr, uf, n);
+    // Components labelled in order of their lowest point index.
+    {
+      std::vector<int64_t> comp_of_root(n, -1);
+      for (size_t i = 0; i < n; ++i) {
+        const uint32_t r = uf.find(static_cast<uint32_t>(i));
+        if (comp_of_root[r] < 0) comp_of_root[r] = static_cast<int64_t>(n_components++);
+        lp[i] = comp_of_root[r];
       }
     }
+    find_steps = uf.steps;
+    // Wall mode, per component: the rules apply where enough points are wall points.
+    std::vector<uint8_t> walled(n_components, 0);
+    if (n_wall > 0) {
+      std::vector<size_t> csize(n_components, 0), cwall(n_components, 0);
+      for (size_t i = 0; i < n; ++i) {
+        ++csize[size_t(lp[i])];
+        cwall[size_t(lp[i])] += !std::isnan(g.wall[i]);
+      }
+      for (size_t c = 0; c < n_components; ++c)
+        if (cwall[c] >= kWallMinPoints && double(cwall[c]) >= kWallMinShare * double(csize[c])) {
+          walled[c] = 1;
+          wall_components.push_back(static_cast<int64_t>(c));
+        }
+    }
+    if (!wall_components.empty()) {
+      // Edges of walled components: crossing (a wall point sees the other end on its
+      // far side) and vouched for (a wall point at either end, the two not contradicting);
+      // unvouched edges cost 1 more, contradicted ones 3 more. Other edges keep their
+      // cost, so their relative order and hence their components' trees are unchanged.
+      const size_t E = g.cost.size();
+      std::vector<float> cost(g.cost);
+      std::vector<uint8_t> crossing(E, 0);
+      const std::vector<float>& W = g.wall;
+      parallel_for(E, nw, 4096, [&](size_t lo, size_t hi) {
+        for (size_t e = lo; e < hi; ++e) {
+          const uint32_t a = g.a[e], b = g.b[e];
+          if (!walled[size_t(lp[a])]) continue;
+          const float *pa = P + 3 * size_t(a), *pb = P + 3 * size_t(b);
+          const float *na = N + 3 * size_t(a), *nb = N + 3 * size_t(b);
+          const float d[3] = {pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]};
+          const bool wa = !std::isnan(W[a]), wb = !std::isnan(W[b]);
+          bool far_a = false, far_b = false;
+          if (wa) {
+            const float o = na[0] * d[0] + na[1] * d[1] + na[2] * d[2];  // b seen from a
+            far_a = W[a] > 0 ? o > W[a] : o < W[a];
+          }
+          if (wb) {
+            const float o = -(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]);  // a seen from b
+            far_b = W[b] > 0 ? o > W[b] : o < W[b];
+          }
+          const bool conflict = wa && wb && far_a != far_b;
+          if (conflict) cost[e] += 3.0f;
+          else if (!(wa || wb)) cost[e] += 1.0f;
+          else crossing[e] = far_a || far_b;
+        }
+      });
+      for (uint8_t c : crossing) n_crossing += c;
+      ta.clear();
+      tb.clear();
+      tflip.clear();
+      tree_cost = 0;
+      UnionFind uf2(n + 1);
+      for (size_t i = 0; i < n; ++i)  // the wall points hang from the root first
+        if (walled[size_t(lp[i])] && !std::isnan(W[i])) {
+          uf2.unite(static_cast<uint32_t>(n), static_cast<uint32_t>(i));
+          ta.push_back(static_cast<uint32_t>(n));
+          tb.push_back(static_cast<uint32_t>(i));
+          tflip.push_back(0);
+          ++n_anchors;
+        }
+      kruskal(cost, &crossing, uf2, n + 1);
+      find_steps += uf2.steps;
+    }
     n_tree = ta.size();
+    const size_t nodes = n + 1;
+    std::vector<float> wall = std::move(g.wall);
     g = Graph();  // free the graph before the traversal
-    std::vector<uint32_t> start(n + 1, 0), adj(2 * n_tree);
+    std::vector<uint32_t> start(nodes + 1, 0), adj(2 * n_tree);
+    std::vector<uint8_t> aflip(2 * n_tree);
     for (size_t t = 0; t < n_tree; ++t) {
       ++start[ta[t] + 1];
       ++start[tb[t] + 1];
     }
-    for (size_t i = 0; i < n; ++i) start[i + 1] += start[i];
+    for (size_t i = 0; i < nodes; ++i) start[i + 1] += start[i];
     {
       std::vector<uint32_t> fill(start.begin(), start.end() - 1);
       for (size_t t = 0; t < n_tree; ++t) {
+        aflip[fill[ta[t]]] = tflip[t];
         adj[fill[ta[t]]++] = tb[t];
+        aflip[fill[tb[t]]] = tflip[t];
         adj[fill[tb[t]]++] = ta[t];
       }
     }
-    // Components labelled in order of their lowest point index.
-    std::vector<int64_t> comp_of_root(n, -1);
-    for (size_t i = 0; i < n; ++i) {
-      const uint32_t r = uf.find(static_cast<uint32_t>(i));
-      if (comp_of_root[r] < 0) comp_of_root[r] = static_cast<int64_t>(n_components++);
-      lp[i] = comp_of_root[r];
+    std::vector<uint8_t> done(n, 0);
+    std::vector<uint32_t> queue;
+    queue.reserve(n);
+    // Breadth-first from the queue's head; each sign from the parent's (flipped across a wall).
+    auto propagate = [&]() {
+      for (size_t h = 0; h < queue.size(); ++h) {
+        const uint32_t u = queue[h];
+        ++bfs_visits;
+        const float* nu = op + 3 * size_t(u);
+        for (uint32_t t = start[u]; t < start[u + 1]; ++t) {
+          const uint32_t v = adj[t];
+          if (v >= n || done[v]) continue;
+          done[v] = 1;
+          const float* nv = N + 3 * size_t(v);
+          const float dot = nu[0] * nv[0] + nu[1] * nv[1] + nu[2] * nv[2];
+          const float s = (dot < 0) != (aflip[t] != 0) ? -1.0f : 1.0f;
+          for (int d = 0; d < 3; ++d) op[3 * size_t(v) + d] = s * nv[d];
+          cp[v] = std::fabs(dot);
+          pp[v] = u;
+          queue.push_back(v);
+        }
+      }
+    };
+    if (n_anchors > 0) {  // walled components: the wall points' signs are known
+      queue.clear();
+      for (uint32_t t = start[n]; t < start[n + 1]; ++t) {
+        const uint32_t v = adj[t];
+        const float s = wall[v] > 0 ? -1.0f : 1.0f;  // outward: away from the wall's other side
+        for (int d = 0; d < 3; ++d) op[3 * size_t(v) + d] = s * N[3 * size_t(v) + d];
+        cp[v] = 1.0f;
+        pp[v] = -1;
+        done[v] = 1;
+        queue.push_back(v);
+      }
+      propagate();
     }
-    find_steps = uf.steps;
     // Seed candidates: per component, argmin/argmax along x, y, z.
     std::vector<std::array<uint32_t, 6>> ext(n_components);
     std::vector<uint8_t> seen(n_components, 0);
@@ -329,10 +575,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
         if (P[3 * i + d] > P[3 * size_t(e[2 * d + 1]) + d]) e[2 * d + 1] = static_cast<uint32_t>(i);
       }
     }
-    std::vector<uint8_t> done(n, 0);
-    std::vector<uint32_t> queue;
-    queue.reserve(n);
     for (size_t c = 0; c < n_components; ++c) {
+      if (walled[c]) continue;
       uint32_t seed = ext[c][0];
       float best = -1, sign = 1;
       for (int s = 0; s < 6; ++s) {
@@ -350,27 +594,12 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
       done[seed] = 1;
       queue.clear();
       queue.push_back(seed);
-      for (size_t h = 0; h < queue.size(); ++h) {
-        const uint32_t u = queue[h];
-        ++bfs_visits;
-        const float* nu = op + 3 * size_t(u);
-        for (uint32_t t = start[u]; t < start[u + 1]; ++t) {
-          const uint32_t v = adj[t];
-          if (done[v]) continue;
-          done[v] = 1;
-          const float* nv = N + 3 * size_t(v);
-          const float dot = nu[0] * nv[0] + nu[1] * nv[1] + nu[2] * nv[2];
-          const float s = dot < 0 ? -1.0f : 1.0f;
-          for (int d = 0; d < 3; ++d) op[3 * size_t(v) + d] = s * nv[d];
-          cp[v] = std::fabs(dot);
-          pp[v] = u;
-          queue.push_back(v);
-        }
-      }
+      propagate();
     }
     // The component's sign: a vote of its most extreme points (2 % per axis direction,
     // each weighted by |n . axis|) rather than the seed alone, so a few outliers (the
-    // extremes of a scan) cannot flip a whole component.
+    // extremes of a scan) cannot flip a whole component. Walled components keep the
+    // sign their wall points gave.
     std::vector<size_t> cstart(n_components + 1, 0);
     for (size_t i = 0; i < n; ++i) ++cstart[size_t(lp[i]) + 1];
     for (size_t c = 0; c < n_components; ++c) cstart[c + 1] += cstart[c];
@@ -380,6 +609,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
       for (size_t i = 0; i < n; ++i) members[fill[size_t(lp[i])]++] = static_cast<uint32_t>(i);
     }
     for (size_t c = 0; c < n_components; ++c) {
+      if (walled[c]) continue;
       uint32_t* b = members.data() + cstart[c];
       const size_t nc = cstart[c + 1] - cstart[c];
       const size_t m = std::max<size_t>(1, nc / 50);
@@ -404,7 +634,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   }
   py::dict info;
   info["n_edges"] = n_edges;
-  info["n_tree_edges"] = n_tree;
+  info["n_tree_edges"] = n_tree - n_anchors;
   info["n_components"] = n_components;
   info["find_steps"] = find_steps;
   info["bfs_visits"] = bfs_visits;
@@ -412,7 +642,35 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   info["median_knn_radius"] = median_knn_radius;
   info["inlier_box"] = py::make_tuple(py::make_tuple(inlier_lo[0], inlier_lo[1], inlier_lo[2]),
                                       py::make_tuple(inlier_hi[0], inlier_hi[1], inlier_hi[2]));
+  if (thin_walls) {
+    info["n_wall_points"] = n_wall;
+    info["n_wall_seeds"] = n_anchors;
+    info["n_wall_crossings"] = n_crossing;
+    py::array_t<int64_t> wc(static_cast<py::ssize_t>(wall_components.size()));
+    if (!wall_components.empty())
+      std::memcpy(wc.mutable_data(), wall_components.data(), wall_components.size() * sizeof(int64_t));
+    info["wall_components"] = wc;
+  }
   return py::make_tuple(out, conf, label, parent, info);
+}
+
+// The wall thresholds alone (for tests and diagnostics): (N,) float32, NaN off walls.
+py::array_t<float> orient_walls(const farray& pts, const farray& nrm, int workers) {
+  check_cloud(pts, nrm);
+  const size_t n = static_cast<size_t>(pts.shape(0));
+  if (n < 2) throw std::invalid_argument("points: need at least 2");
+  const size_t k = std::min(kWallFar, n - 1);
+  require_coordinates(pts.data(), n, "points");
+  const int nw = resolve_workers(workers);
+  py::array_t<float> out(static_cast<py::ssize_t>(n));
+  {
+    py::gil_scoped_release release;
+    size_t n_wall = 0;
+    const std::vector<uint32_t> nb = knn_rows(pts.data(), n, k, nw);
+    const std::vector<float> w = wall_thresholds(pts.data(), nrm.data(), n, k, nb, nw, n_wall);
+    std::memcpy(out.mutable_data(), w.data(), n * sizeof(float));
+  }
+  return out;
 }
 
 // Per component c: votes(c, 0) = points whose normal points to exterior space on
@@ -534,9 +792,14 @@ void register_orient(py::module_& m) {
         "(N,3), (N,3) -> (edges (E,2) int64, cost (E,) float32): the symmetrised k-NN graph, "
         "each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)");
   m.def("orient_mst", &orient_mst, py::arg("points"), py::arg("normals"), py::arg("k"),
-        py::arg("distance_weight"), py::arg("workers"),
+        py::arg("distance_weight"), py::arg("workers"), py::arg("thin_walls") = false,
         "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
-        "parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component");
+        "parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component; "
+        "thin_walls: wall points seed their components and wall-crossing edges flip the sign");
+  m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
+        "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "
+        "side of a thin wall from the other (the far side has its sign), NaN where the point is no wall "
+        "point; the test orient_mst(thin_walls=True) runs (16, then 24 neighbours)");
   m.def("orient_outward_votes", &orient_outward_votes, py::arg("points"), py::arg("normals"),
         py::arg("labels"), py::arg("n_components"), py::arg("cell"), py::arg("dilate"),
         py::arg("max_steps"), py::arg("workers"),

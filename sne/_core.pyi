@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy
 import numpy.typing
 import typing
-__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'patch_graph']
+__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_walls', 'patch_graph']
 class KDTree:
     """
     kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
@@ -135,13 +135,17 @@ def orient_graph(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]
     """
     (N,3), (N,3) -> (edges (E,2) int64, cost (E,) float32): the symmetrised k-NN graph, each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)
     """
-def orient_mst(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weight: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+def orient_mst(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weight: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, thin_walls: bool = False) -> tuple:
     """
-    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component
+    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component; thin_walls: wall points seed their components and wall-crossing edges flip the sign
     """
 def orient_outward_votes(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], labels: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], n_components: typing.SupportsInt | typing.SupportsIndex, cell: typing.SupportsFloat | typing.SupportsIndex, dilate: typing.SupportsInt | typing.SupportsIndex, max_steps: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> numpy.typing.NDArray[numpy.int64]:
     """
     -> (C, 2) int64: per component, points whose normal points outward / inward by a voxel flood-fill parity test
+    """
+def orient_walls(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], workers: typing.SupportsInt | typing.SupportsIndex) -> numpy.typing.NDArray[numpy.float32]:
+    """
+    (N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its side of a thin wall from the other (the far side has its sign), NaN where the point is no wall point; the test orient_mst(thin_walls=True) runs (16, then 24 neighbours)
     """
 def patch_graph(local: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, method: typing.SupportsInt | typing.SupportsIndex = 0) -> numpy.typing.NDArray[numpy.int64]:
     """

@@ -37,6 +37,26 @@ Methods
         `inlier_box`, internal units) widened by a quarter of its extent: stray returns
         far off the surface take no part, so they cannot coarsen the grid.
 
+Thin walls (mst and auto, `thin_walls=True`, the default)
+    Where a part is thinner than a k-neighbourhood (sheet metal, a shell, a thin plate),
+    both of its sides share neighbours with parallel normals, ``1 - |n_i . n_j|`` is ~0
+    across the wall, and the tree joins the sides as if they were one surface: whole
+    regions come out flipped (a box of thin plates orients at ~52 %, a coin toss, for
+    Hoppe's tree and for Open3D alike; a plate 2-3 sample spacings thick is out of the
+    graph's reach but its rim turns too tightly for the tree). A point is a wall point
+    when the offsets of its 16 nearest neighbours along its normal (where that finds no
+    wall, its 24 nearest) split into two tight, well separated groups (its own side at
+    ~0, the other side one-signed; a 2-means split scored by the pooled deviation and
+    the separation against the neighbourhood radius, against curvature and noise), and
+    enough of its neighbours are wall points too. A wall point knows its outward side (away from the other side, i.e.
+    from the material) and which of its edges cross the wall. In a component where at
+    least 10 % of the points are wall points, these seed the tree with their signs,
+    crossing edges propagate the sign flipped, and edges no wall point vouches for are
+    taken last; such a component is outward without the grid check (which cannot see
+    inside walls thinner than its cells). Other components are oriented exactly as
+    without the option. Walls thinner than about 2-3 noise deviations are not told
+    apart (measured in bench/RESULTS.md, Orientation).
+
 Guide (mst and auto, `guide=`)
     A sharp estimate (the learned model's, which keeps creases crisp) is a poor field to
     propagate signs over: across a crease ``|n_i . n_j|`` is ~0 and the tree edge's sign
@@ -203,6 +223,7 @@ def orient_normals(
     *,
     distance_weight: float = DEFAULT_DISTANCE_WEIGHT,
     guide=None,
+    thin_walls: bool = True,
     return_confidence: bool = False,
     return_info: bool = False,
     drop_invalid: bool = False,
@@ -222,6 +243,9 @@ def orient_normals(
     guide: `(N, 3)` unoriented normals to propagate over instead (mst/auto; see the module
         doc), or "pca" for PCA normals (k=30) of the points, computed here: meant for the
         model's and jet's sharp normals. Not used with a viewpoint.
+    thin_walls: mst/auto: where both sides of a thin plate share k-neighbourhoods, orient
+        its points away from the plate's other side and flip signs across it (see the
+        module doc); False gives the plain Hoppe tree.
     return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
     return_info: also return a dict (method used, components, graph size, votes, ...).
     drop_invalid: rows with NaN/inf coordinates or NaN/inf/zero normals raise
@@ -240,6 +264,8 @@ def orient_normals(
     if isinstance(distance_weight, bool) or not isinstance(distance_weight, (int, float, np.floating, np.integer)) \
             or not np.isfinite(distance_weight) or distance_weight < 0:
         raise ValueError(f"distance_weight: expected a finite number >= 0, got {distance_weight!r}")
+    if not isinstance(thin_walls, (bool, np.bool_)):
+        raise TypeError(f"thin_walls: expected True or False, got {thin_walls!r}")
     k = check_int(DEFAULT_K if k is None else k, "k")
     nthreads = resolve_workers(workers)
 
@@ -312,7 +338,7 @@ def orient_normals(
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
         oriented_m, conf_m, labels_m, _parent, mst_info = _core.orient_mst(
-            np.take(pts, order, axis=0), unit32, kk, float(distance_weight), nthreads)
+            np.take(pts, order, axis=0), unit32, kk, float(distance_weight), nthreads, bool(thin_walls))
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)
@@ -321,6 +347,11 @@ def orient_normals(
         if method == "auto":
             flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
                                          float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"))
+            # Walled components are outward already (their wall points know their side), and
+            # the grid, coarser than the walls, cannot see inside them.
+            walled = mst_info.get("wall_components", np.empty(0, dtype=np.int64))
+            flip[walled] = 1.0
+            votes[walled] = 0
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals

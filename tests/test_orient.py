@@ -251,6 +251,72 @@ def test_flat_faced_cad_shape_orients_outward_without_extra_work():
     assert t_box < 5 * t_sph, (t_box, t_sph)
 
 
+def _thin_slab(n, rng, half=(0.5, 0.4, 0.005)):
+    """Area-uniform sample of a closed 1 x 0.8 x 0.01 plate with outward normals: at n = 20k
+    its two large faces are ~1.1 sample spacings apart, inside each other's k-neighbourhoods."""
+    rng = np.random.default_rng(rng)
+    ext = np.asarray(half)
+    faces = [(axis, sign) for axis in range(3) for sign in (-1.0, 1.0)]
+    areas = np.array([4 * np.prod(np.delete(ext, axis)) for axis, _ in faces])
+    counts = rng.multinomial(n, areas / areas.sum())
+    pts, nrm = [], []
+    for (axis, sign), m in zip(faces, counts):
+        q = rng.uniform(-ext, ext, (m, 3))
+        q[:, axis] = sign * ext[axis]
+        nr = np.zeros((m, 3))
+        nr[:, axis] = sign
+        pts.append(q)
+        nrm.append(nr)
+    return np.vstack(pts).astype(np.float32), np.vstack(nrm).astype(np.float32)
+
+
+def _thin_shell(n, rng, radius=1.0, thickness=0.02):
+    """A hollow ball: spheres of radius 1 and 0.98, outward normals (the inner one's point
+    into the cavity, away from the material)."""
+    rng = np.random.default_rng(rng)
+    n_out = int(round(n * radius**2 / (radius**2 + (radius - thickness) ** 2)))
+    d = rng.standard_normal((n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d.copy()
+    p[:n_out] *= radius
+    p[n_out:] *= radius - thickness
+    nr = d.copy()
+    nr[n_out:] *= -1.0
+    return p.astype(np.float32), nr.astype(np.float32)
+
+
+@pytest.mark.parametrize("shape", ["slab", "thicker_slab", "shell"])
+def test_thin_walls_orient_outward(shape):
+    # thicker_slab: 2.2 sample spacings thick, its other side beyond the 16 nearest (the
+    # second, 24-neighbour test finds it) and out of the k = 10 graph, but the two 90-deg
+    # turns of its rim are too tight for the plain tree as well.
+    if shape == "shell":
+        p, truth = _thin_shell(20000, rng=31)
+    else:
+        p, truth = _thin_slab(20000, rng=30, half=(0.5, 0.4, 0.005 if shape == "slab" else 0.0099))
+    for n in (_random_signs(truth, seed=32), classical_normals(p, "pca", k=30)):
+        out, info = sne.orient_normals(p, n, return_info=True)
+        assert info["n_wall_points"] > 0.1 * len(p) and len(info["wall_components"]) == 1
+        assert _outward_fraction(out, truth) >= (0.98 if shape != "thicker_slab" else 0.95)
+        np.testing.assert_array_equal(np.abs(out), np.abs(n))
+        # What the wall rules fix: the plain tree joins the two sides with parallel normals
+        # as if they were one surface, a coin toss per region (0.50-0.51 on these clouds).
+        plain = sne.orient_normals(p, n, thin_walls=False)
+        assert _outward_fraction(plain, truth) < 0.75
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus", "l_block", "steps"])
+def test_thin_walls_leave_other_shapes_unchanged(shape):
+    # Noise and curvature give a few stray wall points; too few to take a component over.
+    p, truth = sample_analytic(shape, 10000, rng=33)
+    p = p + np.random.default_rng(34).normal(0, 0.004, p.shape).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    a, info = sne.orient_normals(p, n, return_info=True)
+    b = sne.orient_normals(p, n, thin_walls=False)
+    assert len(info["wall_components"]) == 0
+    np.testing.assert_array_equal(a, b)
+
+
 # --------------------------------------------------------------------------- C++ against references
 def _brute_force_graph(p, nr, k):
     _, idx = cKDTree(p).query(p, k=k + 1)
@@ -294,6 +360,54 @@ def test_graph_and_spanning_forest_match_scipy():
     np.testing.assert_allclose(conf[child], np.abs(np.einsum("ij,ij->i", nr[child], nr[parent[child]])),
                                atol=1e-6)
     np.testing.assert_array_equal(np.abs(out), np.abs(nr))
+
+
+def _wall_thresholds_reference(p, nr, k_near=16, k_far=24):
+    """NumPy version of the wall test in csrc/orient.cpp (see its constants): the 2-means
+    split of the offsets along the normal of a point and its k_near nearest, or where that
+    fails its k_far nearest; kept where >= 20 % of the k_near nearest are wall points."""
+    p64, n64 = p.astype(np.float64), nr.astype(np.float64)
+    dist, idx = cKDTree(p64).query(p64, k=k_far + 1)
+    nb = idx[:, 1:]
+
+    def split(i, kk):
+        o = np.sort(np.concatenate([[0.0], (p64[nb[i, :kk]] - p64[i]) @ n64[i]]))
+        scale = max(abs(o[0]), abs(o[-1]))
+        if scale <= 0:
+            return np.nan
+        big_k = kk + 1
+        best, best_s, best_sep = -1.0, 0, 0.0
+        for sl in range(3, big_k - 3 + 1):
+            left, right = o[:sl], o[sl:]
+            ssw = ((left - left.mean()) ** 2).sum() + ((right - right.mean()) ** 2).sum()
+            z = (right.mean() - left.mean()) / np.sqrt(max(ssw / (big_k - 2), 0.0) + (1e-6 * scale) ** 2)
+            if z > best:
+                best, best_s, best_sep = z, sl, right.mean() - left.mean()
+        if best > 6.0 and best_sep > 0.2 * dist[i, kk]:
+            return 0.5 * (o[best_s - 1] + o[best_s])
+        return np.nan
+
+    thr = np.array([split(i, k_near) for i in range(len(p))])
+    retry = np.flatnonzero(np.isnan(thr))
+    thr[retry] = [split(i, k_far) for i in retry]
+    wall = ~np.isnan(thr)
+    keep = wall & (wall[nb[:, :k_near]].sum(axis=1) >= np.ceil(0.2 * k_near - 1e-9))
+    return np.where(keep, thr, np.nan)
+
+
+def test_wall_thresholds_match_numpy():
+    # A thin slab (walls everywhere but the rim) beside a noisy sphere (no walls).
+    ps, ts = _thin_slab(1500, rng=40, half=(0.5, 0.4, 0.01))
+    pb, tb = sample_analytic("sphere", 1500, rng=41)
+    pb = pb * 0.3 + np.float32([2.0, 0.0, 0.0]) + np.random.default_rng(42).normal(0, 0.003, pb.shape).astype(np.float32)
+    p = np.vstack([ps, pb]).astype(np.float32)
+    nr = np.vstack([ts, tb]).astype(np.float32)
+    got = _core.orient_walls(p, nr, 2)
+    ref = _wall_thresholds_reference(p, nr)
+    wall = ~np.isnan(ref)
+    assert wall[:1500].mean() > 0.5 and wall[1500:].mean() < 0.02
+    np.testing.assert_array_equal(np.isnan(got), ~wall)
+    np.testing.assert_allclose(got[wall], ref[wall], rtol=1e-5, atol=1e-7)
 
 
 def test_distance_weight_blends_edge_length():
@@ -372,6 +486,7 @@ def test_tiny_clouds():
         (np.ones((10, 3)), {"distance_weight": -1}, ValueError, "distance_weight"),
         (np.ones((10, 3)), {"workers": 0}, ValueError, "workers"),
         (np.ones((10, 3)), {"guide": "jet"}, ValueError, "guide: expected"),
+        (np.ones((10, 3)), {"thin_walls": "yes"}, TypeError, "thin_walls: expected True or False"),
         (np.ones((10, 3)), {"guide": np.ones((9, 3))}, ValueError, r"guide: expected shape \(10, 3\)"),
         (np.ones((10, 3)), {"guide": np.zeros((10, 3))}, ValueError, "guide has 10 row"),
     ],
