@@ -48,6 +48,7 @@ def test_estimate_orient_viewpoint(torus_file, tmp_path):
     (["--viewpoint", "0", "0", "1"], "with --orient only"),
     (["--orient", "mst", "--viewpoint", "0", "0", "1"], "ignores --viewpoint"),
     (["--orient", "--orient-k", "0"], "--orient-k"),
+    (["--no-thin-walls"], "with --orient only"),
 ])
 def test_estimate_orient_bad_options(torus_file, tmp_path, capsys, extra, match):
     path, _ = torus_file
@@ -55,6 +56,25 @@ def test_estimate_orient_bad_options(torus_file, tmp_path, capsys, extra, match)
     assert main(["estimate", str(path), "-o", str(out), "--method", "pca", *extra]) == 2
     assert match in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_estimate_orient_thin_walls(tmp_path):
+    # A closed 1 x 0.8 x 0.01 plate: its two faces share neighbourhoods (sne/orient.py, Thin walls).
+    rng = np.random.default_rng(5)
+    n_face = 10000
+    xy = rng.uniform([-0.5, -0.4], [0.5, 0.4], (2 * n_face, 2))
+    z = np.repeat([0.005, -0.005], n_face)
+    pts = np.column_stack([xy, z]) + UTM
+    gt = np.zeros_like(pts)
+    gt[:, 2] = np.sign(z)
+    path = tmp_path / "plate.ply"
+    sio.write_cloud(path, pts)
+    out, plain = tmp_path / "o.ply", tmp_path / "p.ply"
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient", "-q"]) == 0
+    assert np.mean(np.sum(sio.read_cloud(out).normals * gt, axis=1) > 0) > 0.98
+    assert main(["estimate", str(path), "-o", str(plain), "--method", "pca", "--orient", "--no-thin-walls",
+                 "-q"]) == 0
+    assert np.mean(np.sum(sio.read_cloud(plain).normals * gt, axis=1) > 0) < 0.75
 
 
 def test_reconstruct_sphere(tmp_path):

@@ -120,6 +120,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "origin_x; sne.io.sensor); for .xyz give the columns, e.g. col6 col7 col8")
     parser.add_argument("--orient-k", type=int, default=None, metavar="K",
                         help="--orient mst/auto: neighbours per point in the spanning-tree graph (default 10)")
+    parser.add_argument("--no-thin-walls", action="store_true",
+                        help="--orient mst/auto: the plain spanning tree, without the thin-wall rules (which "
+                             "orient both sides of a thin plate away from each other: wrong for two bodies "
+                             "separated by a thin gap)")
     parser.add_argument("--tile-size", type=float, default=None, metavar="S",
                         help="estimate one x-y tile of S x S (cloud units) at a time, each with a halo "
                              "derived from the data (sne.tiles): pca/jet results are identical to the "
@@ -232,8 +236,8 @@ def _check_options(args: argparse.Namespace) -> None:
     if args.threads is not None and args.threads < 1:
         raise _error(f"--threads must be a positive integer, got {args.threads}")
     if args.orient is None and (args.viewpoint is not None or args.orient_k is not None
-                                or args.sensor_fields is not None):
-        raise _error("--viewpoint, --sensor-fields and --orient-k apply with --orient only")
+                                or args.sensor_fields is not None or args.no_thin_walls):
+        raise _error("--viewpoint, --sensor-fields, --orient-k and --no-thin-walls apply with --orient only")
     if args.orient == "mst" and (args.viewpoint is not None or args.sensor_fields is not None):
         raise _error("--orient mst ignores --viewpoint and --sensor-fields; use --orient viewpoint or auto")
     if args.viewpoint is not None and args.sensor_fields is not None:
@@ -377,7 +381,8 @@ def main(args: argparse.Namespace) -> int:
         # The model's and jet's sharp normals orient over PCA normals (sne/orient.py, Guide).
         guide = "pca" if viewpoint is None and args.method != "pca" else None
         normals, oinfo = orient_normals(points, normals, method=args.orient, k=args.orient_k, viewpoint=viewpoint,
-                                        guide=guide, drop_invalid=bool(n_dropped), workers=threads if threads else -1,
+                                        guide=guide, thin_walls=not args.no_thin_walls,
+                                        drop_invalid=bool(n_dropped), workers=threads if threads else -1,
                                         return_info=True)
         oriented = f", oriented ({oinfo.get('method', args.orient)})"
     seconds = time.perf_counter() - t0
