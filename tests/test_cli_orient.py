@@ -58,7 +58,7 @@ def test_estimate_orient_bad_options(torus_file, tmp_path, capsys, extra, match)
     assert not out.exists()
 
 
-def test_estimate_orient_thin_walls(tmp_path):
+def test_estimate_orient_thin_walls(tmp_path, capsys):
     # A closed 1 x 0.8 x 0.01 plate: its two faces share neighbourhoods (sne/orient.py, Thin walls).
     rng = np.random.default_rng(5)
     n_face = 10000
@@ -70,7 +70,8 @@ def test_estimate_orient_thin_walls(tmp_path):
     path = tmp_path / "plate.ply"
     sio.write_cloud(path, pts)
     out, plain = tmp_path / "o.ply", tmp_path / "p.ply"
-    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient", "-q"]) == 0
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--orient"]) == 0
+    assert "oriented (auto; thin walls in 1 component)" in capsys.readouterr().err
     assert np.mean(np.sum(sio.read_cloud(out).normals * gt, axis=1) > 0) > 0.98
     assert main(["estimate", str(path), "-o", str(plain), "--method", "pca", "--orient", "--no-thin-walls",
                  "-q"]) == 0

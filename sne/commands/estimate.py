@@ -384,7 +384,9 @@ def main(args: argparse.Namespace) -> int:
                                         guide=guide, thin_walls=not args.no_thin_walls,
                                         drop_invalid=bool(n_dropped), workers=threads if threads else -1,
                                         return_info=True)
-        oriented = f", oriented ({oinfo.get('method', args.orient)})"
+        walled = len(oinfo.get("wall_components", ()))
+        walls = f"; thin walls in {walled} component{'s' if walled != 1 else ''}" if walled else ""
+        oriented = f", oriented ({oinfo.get('method', args.orient)}{walls})"
     seconds = time.perf_counter() - t0
 
     # Every input row is written, in order; dropped points keep their coordinates and get NaN normals.
