@@ -63,7 +63,8 @@ constexpr float kInlierReach = 10.0f;
 // must leave at least kWallMinGroup on each side, separate the groups' means by
 // kWallMinZ pooled standard deviations and by kWallMinSeparation x the last
 // neighbour's distance (curved and noisy surfaces give clumpy offsets of a small
-// fraction of it), and a wall point needs kWallMinCluster of its kWallNear nearest
+// fraction of it), with at least half of the far group's normals parallel to its own
+// (within kWallParallel), and a wall point needs kWallMinCluster of its kWallNear nearest
 // to be wall points too (walls are regions; the strays of noise are not). A component takes the wall rules when at
 // least kWallMinShare of its points, and kWallMinPoints, are wall points.
 constexpr size_t kWallNear = 16;
@@ -72,6 +73,7 @@ constexpr size_t kWallMinGroup = 3;
 constexpr double kWallMinZ = 6.0;
 constexpr double kWallMinSeparation = 0.2;
 constexpr double kWallMinCluster = 0.2;
+constexpr float kWallParallel = 0.8;  // |n_i . n_j| of the far group's points, >= (37 deg)
 constexpr double kWallMinShare = 0.1;
 constexpr size_t kWallMinPoints = 8;
 
@@ -127,7 +129,7 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
   n_wall = 0;
   if (k_near + 1 < 2 * kWallMinGroup) return thr;
   parallel_for(n, nw, 1024, [&](size_t lo, size_t hi) {
-    std::vector<double> o(k_far + 1), c1(k_far + 2), c2(k_far + 2);
+    std::vector<double> o(k_far + 1), ou(k_far), c1(k_far + 2), c2(k_far + 2);
     // The 2-means split of the offsets of i and its kk nearest: the threshold, or NaN.
     auto test = [&](size_t i, size_t kk) -> float {
       const size_t K = kk + 1;
@@ -141,6 +143,7 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
       for (size_t t = 0; t < kk; ++t) {
         const float* pj = p + 3 * size_t(nb[i * kr + t]);
         o[t + 1] = double(ni[0]) * (pj[0] - pi[0]) + double(ni[1]) * (pj[1] - pi[1]) + double(ni[2]) * (pj[2] - pi[2]);
+        ou[t] = o[t + 1];
         reach = std::max(reach, std::fabs(o[t + 1]));
       }
       // The groups' means are at most 2 * reach apart: most points (smooth surfaces,
@@ -169,7 +172,18 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
         }
       }
       if (!(best > kWallMinZ && best_sep > kWallMinSeparation * dk)) return nan;
-      const float t = static_cast<float>(0.5 * (o[best_s - 1] + o[best_s]));
+      const double split = 0.5 * (o[best_s - 1] + o[best_s]);
+      // The other side of a wall is parallel; a crease's other face is not (sharp
+      // normals turn there, and its offsets can pass for a second group).
+      size_t far = 0, parallel = 0;
+      for (size_t t = 0; t < kk; ++t) {
+        if (!(split > 0 ? ou[t] > split : ou[t] < split)) continue;
+        const float* nj = nr + 3 * size_t(nb[i * kr + t]);
+        ++far;
+        parallel += std::fabs(ni[0] * nj[0] + ni[1] * nj[1] + ni[2] * nj[2]) >= kWallParallel;
+      }
+      if (2 * parallel < far) return nan;
+      const float t = static_cast<float>(split);
       return t != 0 ? t : nan;
     };
     for (size_t i = lo; i < hi; ++i) {

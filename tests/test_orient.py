@@ -305,7 +305,7 @@ def test_thin_walls_orient_outward(shape):
         assert _outward_fraction(plain, truth) < 0.75
 
 
-@pytest.mark.parametrize("shape", ["sphere", "torus", "l_block", "steps"])
+@pytest.mark.parametrize("shape", ["sphere", "torus", "l_block", "steps", "box", "octahedron"])
 def test_thin_walls_leave_other_shapes_unchanged(shape):
     # Noise and curvature give a few stray wall points; too few to take a component over.
     p, truth = sample_analytic(shape, 10000, rng=33)
@@ -315,6 +315,11 @@ def test_thin_walls_leave_other_shapes_unchanged(shape):
     b = sne.orient_normals(p, n, thin_walls=False)
     assert len(info["wall_components"]) == 0
     np.testing.assert_array_equal(a, b)
+    # Sharp (exact) normals: beside a crease the other face's offsets form a second group,
+    # but its normals are not parallel, so it is no wall.
+    p, truth = sample_analytic(shape, 10000, rng=35)
+    _, info = sne.orient_normals(p, _random_signs(truth, seed=36), return_info=True)
+    assert len(info["wall_components"]) == 0
 
 
 # --------------------------------------------------------------------------- C++ against references
@@ -365,13 +370,15 @@ def test_graph_and_spanning_forest_match_scipy():
 def _wall_thresholds_reference(p, nr, k_near=16, k_far=24):
     """NumPy version of the wall test in csrc/orient.cpp (see its constants): the 2-means
     split of the offsets along the normal of a point and its k_near nearest, or where that
-    fails its k_far nearest; kept where >= 20 % of the k_near nearest are wall points."""
+    fails its k_far nearest, at least half of the far group parallel (|cos| >= 0.8); kept
+    where >= 20 % of the k_near nearest are wall points."""
     p64, n64 = p.astype(np.float64), nr.astype(np.float64)
     dist, idx = cKDTree(p64).query(p64, k=k_far + 1)
     nb = idx[:, 1:]
 
     def split(i, kk):
-        o = np.sort(np.concatenate([[0.0], (p64[nb[i, :kk]] - p64[i]) @ n64[i]]))
+        off = (p64[nb[i, :kk]] - p64[i]) @ n64[i]
+        o = np.sort(np.concatenate([[0.0], off]))
         scale = max(abs(o[0]), abs(o[-1]))
         if scale <= 0:
             return np.nan
@@ -383,9 +390,12 @@ def _wall_thresholds_reference(p, nr, k_near=16, k_far=24):
             z = (right.mean() - left.mean()) / np.sqrt(max(ssw / (big_k - 2), 0.0) + (1e-6 * scale) ** 2)
             if z > best:
                 best, best_s, best_sep = z, sl, right.mean() - left.mean()
-        if best > 6.0 and best_sep > 0.2 * dist[i, kk]:
-            return 0.5 * (o[best_s - 1] + o[best_s])
-        return np.nan
+        if not (best > 6.0 and best_sep > 0.2 * dist[i, kk]):
+            return np.nan
+        t = 0.5 * (o[best_s - 1] + o[best_s])
+        far = off > t if t > 0 else off < t
+        parallel = np.abs(n64[nb[i, :kk]][far] @ n64[i]) >= 0.8
+        return t if 2 * parallel.sum() >= far.sum() else np.nan
 
     thr = np.array([split(i, k_near) for i in range(len(p))])
     retry = np.flatnonzero(np.isnan(thr))
