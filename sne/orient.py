@@ -47,7 +47,8 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     when the offsets of its 16 nearest neighbours along its normal (where that finds no
     wall, its 24 nearest) split into two tight, well separated groups (its own side at
     ~0, the other side one-signed; a 2-means split scored by the pooled deviation and
-    the separation against the neighbourhood radius, against curvature and noise), and
+    the separation against the neighbourhood radius, against curvature and noise), the
+    far group's normals mostly parallel to its own (a crease's other face is not), and
     enough of its neighbours are wall points too. A wall point knows its outward side (away from the other side, i.e.
     from the material) and which of its edges cross the wall. In a component where at
     least 10 % of the points are wall points, these seed the tree with their signs,
