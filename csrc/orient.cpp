@@ -64,9 +64,11 @@ constexpr float kInlierReach = 10.0f;
 // kWallMinZ pooled standard deviations and by kWallMinSeparation x the last
 // neighbour's distance (curved and noisy surfaces give clumpy offsets of a small
 // fraction of it), with at least half of the far group's normals parallel to its own
-// (within kWallParallel), and a wall point needs kWallMinCluster of its kWallNear nearest
-// to be wall points too (walls are regions; the strays of noise are not). A component takes the wall rules when at
-// least kWallMinShare of its points, and kWallMinPoints, are wall points.
+// (within kWallParallel), and a wall point needs kWallMinCluster of its kWallNear
+// nearest to be wall points too (walls are regions; the strays of noise are not). A
+// component takes the wall rules when at least kWallMinShare of its points, and
+// kWallMinPoints, are wall points (without the share, a few dozen stray wall points
+// seeded whole regions of ordinary shapes wrongly).
 constexpr size_t kWallNear = 16;
 constexpr size_t kWallFar = 24;
 constexpr size_t kWallMinGroup = 3;

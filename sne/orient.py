@@ -49,14 +49,14 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     ~0, the other side one-signed; a 2-means split scored by the pooled deviation and
     the separation against the neighbourhood radius, against curvature and noise), the
     far group's normals mostly parallel to its own (a crease's other face is not), and
-    enough of its neighbours are wall points too. A wall point knows its outward side (away from the other side, i.e.
-    from the material) and which of its edges cross the wall. In a component where at
-    least 10 % of the points are wall points, these seed the tree with their signs,
-    crossing edges propagate the sign flipped, and edges no wall point vouches for are
-    taken last; such a component is outward without the grid check (which cannot see
-    inside walls thinner than its cells). Other components are oriented exactly as
-    without the option. Walls thinner than about 2-3 noise deviations are not told
-    apart (measured in bench/RESULTS.md, Orientation).
+    enough of its neighbours are wall points too. A wall point knows its outward side
+    (away from the other side, i.e. from the material) and which of its edges cross the
+    wall. In a component where at least 10 % of the points are wall points, these seed
+    the tree with their signs, crossing edges propagate the sign flipped, and edges no
+    wall point vouches for are taken last; such a component is outward without the grid
+    check (which cannot see inside walls thinner than its cells). Other components are
+    oriented exactly as without the option. Walls thinner than about 2-3 noise
+    deviations are not told apart (measured in bench/RESULTS.md, Orientation).
 
 Guide (mst and auto, `guide=`)
     A sharp estimate (the learned model's, which keeps creases crisp) is a poor field to
