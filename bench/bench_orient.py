@@ -74,6 +74,18 @@ def box_with_hole(n, rng):
     return np.vstack(pts).astype(np.float32), np.vstack(nrm).astype(np.float32)
 
 
+def variant_cloud(src, variant, n, rng):
+    """One benchmark cloud: a PCPNet variant (`sampling.make_variant`) or, for "scan", the
+    virtual scan. Returns points, true normals, the mask of points to score (a scan's
+    surface returns) and the scan's per-point sensor positions (None otherwise)."""
+    if variant == "scan":
+        s = scanner.scan(src, n, rng)
+        mask = (s.flags == scanner.SURFACE) & (np.linalg.norm(s.normals, axis=1) > 0.5)
+        return s.points, s.normals, mask, s.origins[s.view]
+    p, truth = sampling.make_variant(src, variant, n, rng)
+    return p, truth, np.ones(len(p), dtype=bool), None
+
+
 def _o3d_child(conn, points, normals, k):
     import open3d as o3d
 
@@ -138,16 +150,7 @@ def accuracy(args):
             src = (v, f)
             closed = bool(trimesh.Trimesh(v, f, process=True).is_watertight)
         for vi, variant in enumerate(variants):
-            rng = np.random.default_rng(1000 * si + vi)
-            viewpoint = None
-            if variant == "scan":
-                s = scanner.scan(src, args.points, rng)
-                p, truth = s.points, s.normals
-                mask = (s.flags == scanner.SURFACE) & (np.linalg.norm(truth, axis=1) > 0.5)
-                viewpoint = s.origins[s.view]
-            else:
-                p, truth = sampling.make_variant(src, variant, args.points, rng)
-                mask = np.ones(len(p), dtype=bool)
+            p, truth, mask, viewpoint = variant_cloud(src, variant, args.points, np.random.default_rng(1000 * si + vi))
             n = classical_normals(p, "pca", k=30).astype(np.float32) if not guided else sne.estimate_normals(p)
             (o_mst, info), _ = timed(sne.orient_normals, p, n, method="mst", k=args.k, return_info=True)
             labels = info["components"]

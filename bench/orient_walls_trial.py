@@ -19,11 +19,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, no
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from bench_orient import scores  # noqa: E402
+from bench_orient import scores, variant_cloud  # noqa: E402
 
 import sne  # noqa: E402
 from sne.classical import classical_normals  # noqa: E402
-from sne.data import sampling, scanner  # noqa: E402
+from sne.data import sampling  # noqa: E402
 
 
 def main() -> int:
@@ -44,14 +44,7 @@ def main() -> int:
             v, f = sampling.load_mesh(source)
             src = (sampling.normalize_vertices(v), f)
         for vi, variant in enumerate(variants):
-            rng = np.random.default_rng(5000 + 1000 * si + vi)
-            if variant == "scan":
-                s = scanner.scan(src, args.points, rng)
-                p, truth = s.points, s.normals
-                mask = (s.flags == scanner.SURFACE) & (np.linalg.norm(truth, axis=1) > 0.5)
-            else:
-                p, truth = sampling.make_variant(src, variant, args.points, rng)
-                mask = np.ones(len(p), dtype=bool)
+            p, truth, mask, _ = variant_cloud(src, variant, args.points, np.random.default_rng(5000 + 1000 * si + vi))
             n = classical_normals(p, "pca", k=30).astype(np.float32)
             off, info_off = sne.orient_normals(p, n, thin_walls=False, return_info=True)
             on, info_on = sne.orient_normals(p, n, return_info=True)

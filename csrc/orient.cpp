@@ -54,7 +54,6 @@ struct Graph {
   // its own side from the wall's other side (the far side has this sign); NaN if the
   // point is not a wall point.
   std::vector<float> wall;
-  size_t n_wall = 0;
 };
 
 constexpr float kInlierReach = 10.0f;
@@ -78,6 +77,12 @@ constexpr double kWallMinCluster = 0.2;
 constexpr float kWallParallel = 0.8;  // |n_i . n_j| of the far group's points, >= (37 deg)
 constexpr double kWallMinShare = 0.1;
 constexpr size_t kWallMinPoints = 8;
+
+// Whether an offset along a wall point's normal lies on the wall's other side of its
+// threshold (the far side has the threshold's sign).
+inline bool beyond(double offset, double threshold) {
+  return threshold > 0 ? offset > threshold : offset < threshold;
+}
 
 void check_cloud(const farray& pts, const farray& nrm) {
   require_shape(pts, "points", {-1, 3});
@@ -124,11 +129,10 @@ std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
 // (a wall 2-3 spacings thick has its other side beyond the 16 nearest); see the
 // constants above.
 std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, size_t kr,
-                                   const std::vector<uint32_t>& nb, int nw, size_t& n_wall) {
+                                   const std::vector<uint32_t>& nb, int nw) {
   const float nan = std::numeric_limits<float>::quiet_NaN();
   std::vector<float> thr(n, nan);
   const size_t k_near = std::min(kWallNear, kr), k_far = std::min(kWallFar, kr);
-  n_wall = 0;
   if (k_near + 1 < 2 * kWallMinGroup) return thr;
   parallel_for(n, nw, 1024, [&](size_t lo, size_t hi) {
     std::vector<double> o(k_far + 1), ou(k_far), c1(k_far + 2), c2(k_far + 2);
@@ -179,7 +183,7 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
       // normals turn there, and its offsets can pass for a second group).
       size_t far = 0, parallel = 0;
       for (size_t t = 0; t < kk; ++t) {
-        if (!(split > 0 ? ou[t] > split : ou[t] < split)) continue;
+        if (!beyond(ou[t], split)) continue;
         const float* nj = nr + 3 * size_t(nb[i * kr + t]);
         ++far;
         parallel += std::fabs(ni[0] * nj[0] + ni[1] * nj[1] + ni[2] * nj[2]) >= kWallParallel;
@@ -197,19 +201,14 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
   // Keep the wall points with enough wall points among their kWallNear nearest.
   std::vector<float> out(n, nan);
   const size_t need = static_cast<size_t>(std::ceil(kWallMinCluster * double(k_near) - 1e-9));
-  std::vector<size_t> counts(n, 0);
   parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
     for (size_t i = lo; i < hi; ++i) {
       if (std::isnan(thr[i])) continue;
       size_t c = 0;
       for (size_t t = 0; t < k_near; ++t) c += !std::isnan(thr[nb[i * kr + t]]);
-      if (c >= need) {
-        out[i] = thr[i];
-        counts[i] = 1;
-      }
+      if (c >= need) out[i] = thr[i];
     }
   });
-  n_wall = std::accumulate(counts.begin(), counts.end(), size_t(0));
   return out;
 }
 
@@ -220,11 +219,10 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
                   bool walls = false) {
   std::vector<uint32_t> nb;
   std::vector<float> wall;
-  size_t n_wall = 0;
   if (walls) {  // the wall test looks at up to kWallFar neighbours (or k, if more); the graph at k
     const size_t kw = std::min(std::max(k, kWallFar), n - 1);
     std::vector<uint32_t> wide = knn_rows(p, n, kw, nw);
-    wall = wall_thresholds(p, nr, n, kw, wide, nw, n_wall);
+    wall = wall_thresholds(p, nr, n, kw, wide, nw);
     nb.resize(n * k);
     for (size_t i = 0; i < n; ++i) std::copy_n(&wide[i * kw], k, &nb[i * k]);
   } else {
@@ -279,7 +277,6 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
     }
   }
   g.wall = std::move(wall);
-  g.n_wall = n_wall;
   g.a.resize(E);
   g.b.resize(E);
   g.cost.resize(E);
@@ -422,7 +419,6 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
       std::copy(g.inlier_hi, g.inlier_hi + 3, inlier_hi);
     }
     n_edges = g.cost.size();
-    n_wall = g.n_wall;
     median_knn_radius = g.median_knn_radius;
     // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
     // Node n is the virtual root of the wall points (wall mode only).
@@ -431,21 +427,22 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     ta.reserve(n);
     tb.reserve(n);
     tflip.reserve(n);
-    auto kruskal = [&](const std::vector<float>& cost, const std::vector<uint8_t>* crossing, UnionFind& uf,
-                       size_t limit) {
-      const std::vector<uint32_t> order = sort_edges(cost);
-      for (size_t r = 0; r < order.size() && ta.size() + 1 < limit; ++r) {
+    UnionFind uf(n);
+    std::vector<uint32_t> tedge;  // graph edge of each tree edge
+    tedge.reserve(n);
+    {
+      const std::vector<uint32_t> order = sort_edges(g.cost);
+      for (size_t r = 0; r < order.size() && ta.size() + 1 < n; ++r) {
         const uint32_t e = order[r];
         if (uf.unite(g.a[e], g.b[e])) {
           ta.push_back(g.a[e]);
           tb.push_back(g.b[e]);
-          tflip.push_back(crossing ? (*crossing)[e] : 0);
+          tedge.push_back(e);
           tree_cost += g.cost[e];
         }
       }
-    };
-    UnionFind uf(n);
-    kruskal(g.cost, nullptr, uf, n);
+    }
+    tflip.assign(ta.size(), 0);
     // Components labelled in order of their lowest point index.
     {
       std::vector<int64_t> comp_of_root(n, -1);
@@ -458,55 +455,60 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     find_steps = uf.steps;
     // Wall mode, per component: the rules apply where enough points are wall points.
     std::vector<uint8_t> walled(n_components, 0);
-    if (n_wall > 0) {
+    if (thin_walls && n > 1) {
       std::vector<size_t> csize(n_components, 0), cwall(n_components, 0);
       for (size_t i = 0; i < n; ++i) {
         ++csize[size_t(lp[i])];
         cwall[size_t(lp[i])] += !std::isnan(g.wall[i]);
       }
-      for (size_t c = 0; c < n_components; ++c)
+      for (size_t c = 0; c < n_components; ++c) {
+        n_wall += cwall[c];
         if (cwall[c] >= kWallMinPoints && double(cwall[c]) >= kWallMinShare * double(csize[c])) {
           walled[c] = 1;
           wall_components.push_back(static_cast<int64_t>(c));
         }
+      }
     }
     if (!wall_components.empty()) {
-      // Edges of walled components: crossing (a wall point sees the other end on its
-      // far side) and vouched for (a wall point at either end, the two not contradicting);
-      // unvouched edges cost 1 more, contradicted ones 3 more. Other edges keep their
-      // cost, so their relative order and hence their components' trees are unchanged.
-      const size_t E = g.cost.size();
-      std::vector<float> cost(g.cost);
-      std::vector<uint8_t> crossing(E, 0);
+      // The walled components' trees again, from their own edges: crossing (a wall point
+      // sees the other end on its far side) and vouched for (a wall point at either end,
+      // the two not contradicting); unvouched edges cost 1 more, contradicted ones 3 more.
+      // The other components keep the tree just built.
+      std::vector<uint32_t> sub;  // edges of walled components
+      for (size_t e = 0; e < g.cost.size(); ++e)
+        if (walled[size_t(lp[g.a[e]])]) sub.push_back(static_cast<uint32_t>(e));
+      std::vector<float> cost(sub.size());
+      std::vector<uint8_t> crossing(sub.size(), 0);
       const std::vector<float>& W = g.wall;
-      parallel_for(E, nw, 4096, [&](size_t lo, size_t hi) {
-        for (size_t e = lo; e < hi; ++e) {
-          const uint32_t a = g.a[e], b = g.b[e];
-          if (!walled[size_t(lp[a])]) continue;
+      parallel_for(sub.size(), nw, 4096, [&](size_t lo, size_t hi) {
+        for (size_t s = lo; s < hi; ++s) {
+          const uint32_t e = sub[s], a = g.a[e], b = g.b[e];
           const float *pa = P + 3 * size_t(a), *pb = P + 3 * size_t(b);
           const float *na = N + 3 * size_t(a), *nb = N + 3 * size_t(b);
           const float d[3] = {pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]};
           const bool wa = !std::isnan(W[a]), wb = !std::isnan(W[b]);
-          bool far_a = false, far_b = false;
-          if (wa) {
-            const float o = na[0] * d[0] + na[1] * d[1] + na[2] * d[2];  // b seen from a
-            far_a = W[a] > 0 ? o > W[a] : o < W[a];
-          }
-          if (wb) {
-            const float o = -(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]);  // a seen from b
-            far_b = W[b] > 0 ? o > W[b] : o < W[b];
-          }
-          const bool conflict = wa && wb && far_a != far_b;
-          if (conflict) cost[e] += 3.0f;
-          else if (!(wa || wb)) cost[e] += 1.0f;
-          else crossing[e] = far_a || far_b;
+          // b seen from a, and a seen from b
+          const bool far_a = wa && beyond(na[0] * d[0] + na[1] * d[1] + na[2] * d[2], W[a]);
+          const bool far_b = wb && beyond(-(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]), W[b]);
+          cost[s] = g.cost[e];
+          if (wa && wb && far_a != far_b) cost[s] += 3.0f;
+          else if (!(wa || wb)) cost[s] += 1.0f;
+          else crossing[s] = far_a || far_b;
         }
       });
       for (uint8_t c : crossing) n_crossing += c;
-      ta.clear();
-      tb.clear();
-      tflip.clear();
+      size_t kept = 0;  // the plain components' tree edges stay
       tree_cost = 0;
+      for (size_t t = 0; t < ta.size(); ++t)
+        if (!walled[size_t(lp[ta[t]])]) {
+          ta[kept] = ta[t];
+          tb[kept] = tb[t];
+          tree_cost += g.cost[tedge[t]];
+          ++kept;
+        }
+      ta.resize(kept);
+      tb.resize(kept);
+      tflip.assign(kept, 0);
       UnionFind uf2(n + 1);
       for (size_t i = 0; i < n; ++i)  // the wall points hang from the root first
         if (walled[size_t(lp[i])] && !std::isnan(W[i])) {
@@ -516,7 +518,15 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
           tflip.push_back(0);
           ++n_anchors;
         }
-      kruskal(cost, &crossing, uf2, n + 1);
+      for (const uint32_t r : sort_edges(cost)) {
+        const uint32_t e = sub[r];
+        if (uf2.unite(g.a[e], g.b[e])) {
+          ta.push_back(g.a[e]);
+          tb.push_back(g.b[e]);
+          tflip.push_back(crossing[r]);
+          tree_cost += g.cost[e];
+        }
+      }
       find_steps += uf2.steps;
     }
     n_tree = ta.size();
@@ -681,9 +691,8 @@ py::array_t<float> orient_walls(const farray& pts, const farray& nrm, int worker
   py::array_t<float> out(static_cast<py::ssize_t>(n));
   {
     py::gil_scoped_release release;
-    size_t n_wall = 0;
     const std::vector<uint32_t> nb = knn_rows(pts.data(), n, k, nw);
-    const std::vector<float> w = wall_thresholds(pts.data(), nrm.data(), n, k, nb, nw, n_wall);
+    const std::vector<float> w = wall_thresholds(pts.data(), nrm.data(), n, k, nb, nw);
     std::memcpy(out.mutable_data(), w.data(), n * sizeof(float));
   }
   return out;

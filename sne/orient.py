@@ -146,12 +146,14 @@ def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.
 
 
 def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
-                   radius: float, workers: int, inlier_box=None):
+                   radius: float, workers: int, inlier_box=None, settled=None):
     """Per component: -1 to flip, +1 to keep (`(C,)`), and the deciding votes `(C, 2)`
     (outward, inward; zeros where no grid decided). `inlier_box`: `(lo, hi)` of the points
     that are not isolated (orient_mst's info): the grid spans it plus a margin, and points
     beyond (stray scanner returns far off the surface) take no part. Without that, a
-    few outliers stretched a 10k-point scan's grid to 3M voxels, 8x the median time a point."""
+    few outliers stretched a 10k-point scan's grid to 3M voxels, 8x the median time a point.
+    `settled`: component indices whose sign is known already (walled ones): they stay
+    in the grid (their points occupy voxels) but are not decided or retried."""
     if inlier_box is not None:
         lo, hi = np.asarray(inlier_box[0], dtype=np.float64), np.asarray(inlier_box[1], dtype=np.float64)
         margin = _BOX_MARGIN * float(np.max(hi - lo)) + 4.0 * _CELL_FACTOR * radius
@@ -173,6 +175,8 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
         return flip, final
     sizes = np.bincount(labels, minlength=n_comp)
     undecided = np.ones(n_comp, dtype=bool)
+    if settled is not None:
+        undecided[settled] = False
     # Sparse regions leak (the flood fill gets inside and everything abstains): retry
     # the undecided components on coarser grids, down to ~12 cells across.
     while undecided.any():
@@ -346,13 +350,11 @@ def orient_normals(
         sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), field) < 0, -1.0, 1.0)
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
-            flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
-                                         float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"))
             # Walled components are outward already (their wall points know their side), and
             # the grid, coarser than the walls, cannot see inside them.
-            walled = mst_info.get("wall_components", np.empty(0, dtype=np.int64))
-            flip[walled] = 1.0
-            votes[walled] = 0
+            flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
+                                         float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"),
+                                         settled=mst_info.get("wall_components"))
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
