@@ -87,7 +87,19 @@ def bench_graph(b, p, k, repeat, rng):
     out = sp.extract(X, X[rng.choice(len(X), b, replace=False)], p)
     local = out.local
     t_n, g = best(lambda: sp.graph(local, k), repeat)
-    line = f"graph B={b} P={p} k={k}: sne {t_n * 1e3:.1f} ms"
+    # The exact paths of _core.patch_graph, each checked against the scalar brute force
+    # (which tests/test_patches.py checks against a float64 reference) before it counts.
+    x32 = np.ascontiguousarray(local, dtype=np.float32)
+    brute = sne._core.patch_graph(x32, k, -1, 1)
+    assert np.array_equal(g, brute), "auto graph differs from the brute force"
+    t_tree, tree = best(lambda: sne._core.patch_graph(x32, k, -1, 2), repeat)
+    d2 = np.take_along_axis(((x32[:, :, None] - x32[:, None]) ** 2).sum(-1), tree, axis=2)
+    assert np.array_equal(d2, np.take_along_axis(((x32[:, :, None] - x32[:, None]) ** 2).sum(-1), brute, axis=2))
+    t_sel, sel = best(lambda: sne._core.patch_graph(x32, k, -1, 3), repeat)
+    assert np.array_equal(sel, brute), "threshold select differs from the brute force"
+    t_bf, _ = best(lambda: sne._core.patch_graph(x32, k, -1, 1), repeat)
+    line = (f"graph B={b} P={p} k={k}: sne {t_n * 1e3:.1f} ms (select {t_sel * 1e3:.1f}, kd-tree {t_tree * 1e3:.1f}, "
+            f"brute force {t_bf * 1e3:.1f})")
     try:
         import torch
 
@@ -127,8 +139,8 @@ def main():
         bench_patches(200_000 if args.quick else 1_000_000, 10_000 if args.quick else 100_000, 700,
                       args.repeat, rng)
     if "graph" not in args.skip:
-        for b in (32, 64):
-            bench_graph(b, 700, 16, args.repeat, rng)
+        for b, p in ((64, 256), (32, 700), (64, 700)):  # 256: the shipped model's patch
+            bench_graph(b, p, 16, args.repeat, rng)
 
 
 if __name__ == "__main__":

@@ -271,6 +271,46 @@ def test_graph_duplicates_ties_and_input_kinds():
     np.testing.assert_array_equal(gt.numpy(), g64)
 
 
+@pytest.mark.parametrize("kind", ["normal", "ties", "duplicates", "huge", "flat", "patch"])
+def test_graph_methods_identical(kind):
+    # The exact paths of _core.patch_graph give the same rows bit for bit: the scalar
+    # loop, the AVX2 threshold select and auto (which picks the select with AVX2), on
+    # sizes around the select's block of 8 and its count-ranking limit. The per-patch
+    # kd-tree finds the same neighbours but orders exact distance ties its own way.
+    from sne import _core
+
+    rng = np.random.default_rng(len(kind))
+    for P, k in [(1, 1), (2, 2), (7, 3), (9, 9), (40, 16), (97, 16), (256, 16), (300, 40), (700, 16)]:
+        x = rng.normal(size=(3, P, 3))
+        if kind == "ties":
+            x = np.round(x * 2) / 2
+        elif kind == "duplicates":
+            x[:, : (P + 1) // 2] = x[:, :1]
+        elif kind == "huge":  # near the boundary's 1e18 limit: squares near 1e36
+            x = np.clip(x, -3.0, 3.0) * 3e17
+        elif kind == "flat":
+            x[:, :, 2] *= 1e-4
+        elif kind == "patch":  # real patches: nearest-first points of a surface, unit radius; many
+            # near-ties at float32 resolution, where an FMA-contracted distance would reorder them
+            x = rng.uniform(-1, 1, size=(24, P, 3)) * [1.0, 1.0, 0.01]
+            x = np.take_along_axis(x, np.argsort((x**2).sum(-1), axis=1)[:, :, None], axis=1)
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        brute = _core.patch_graph(x, k, 1, 1)
+        for method in (0, 3):
+            np.testing.assert_array_equal(_core.patch_graph(x, k, 2, method), brute, err_msg=f"P={P} k={k} m={method}")
+        tree = _core.patch_graph(x, k, 2, 2)
+        if kind in ("ties", "duplicates"):
+            d2 = ref_graph(x, k)
+            np.testing.assert_array_equal(np.take_along_axis(d2, tree, axis=2), np.take_along_axis(d2, brute, axis=2))
+        else:
+            np.testing.assert_array_equal(tree, brute)
+    if kind == "normal":  # the float64 reference agrees with the brute force itself
+        x = np.ascontiguousarray(rng.normal(size=(2, 256, 3)), dtype=np.float32)
+        g = _core.patch_graph(x, 16, 1, 3)
+        d2 = ref_graph(x, 16)
+        np.testing.assert_allclose(np.take_along_axis(d2, g, axis=2), np.sort(d2, axis=2)[:, :, :16], atol=1e-5)
+
+
 def test_graph_bad_input():
     x = np.zeros((2, 10, 3), np.float32)
     with pytest.raises(ValueError, match="k"):
