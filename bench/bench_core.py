@@ -93,8 +93,8 @@ def bench_graph(b, p, k, repeat, rng):
     brute = sne._core.patch_graph(x32, k, -1, 1)
     assert np.array_equal(g, brute), "auto graph differs from the brute force"
     t_tree, tree = best(lambda: sne._core.patch_graph(x32, k, -1, 2), repeat)
-    d2 = np.take_along_axis(((x32[:, :, None] - x32[:, None]) ** 2).sum(-1), tree, axis=2)
-    assert np.array_equal(d2, np.take_along_axis(((x32[:, :, None] - x32[:, None]) ** 2).sum(-1), brute, axis=2))
+    d2 = ((x32[:, :, None] - x32[:, None]) ** 2).sum(-1)  # the kd-tree orders exact ties its own way
+    assert np.array_equal(np.take_along_axis(d2, tree, axis=2), np.take_along_axis(d2, brute, axis=2))
     t_sel, sel = best(lambda: sne._core.patch_graph(x32, k, -1, 3), repeat)
     assert np.array_equal(sel, brute), "threshold select differs from the brute force"
     t_bf, _ = best(lambda: sne._core.patch_graph(x32, k, -1, 1), repeat)

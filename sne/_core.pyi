@@ -149,6 +149,6 @@ def orient_walls(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]
     """
 def patch_graph(local: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, method: typing.SupportsInt | typing.SupportsIndex = 0) -> numpy.typing.NDArray[numpy.int64]:
     """
-    method: 0 auto (3 with AVX2, else 2 above P = 96, else 1), 1 brute force, 2 per-patch kd-tree, 3 AVX2 threshold select (as auto without AVX2); all give the same graph. local (B,P,3) f32 -> (B,P,k) int64: self first, then k-1 nearest in the patch
+    method: 0 auto (3 with AVX2, else 2 above P = 96, else 1), 1 brute force, 2 per-patch kd-tree, 3 AVX2 threshold select (as auto without AVX2); 1 and 3 agree bit for bit, 2 may order exact distance ties differently. local (B,P,3) f32 -> (B,P,k) int64: self first, then k-1 nearest in the patch
     """
 build_info: dict = {'nanoflann_version': '1.4.2', 'nanoflann_version_macro': 322, 'threads': 'openmp', 'hardware_concurrency': 2, 'native_build': False, 'compiler': '12.2.0'}

@@ -323,6 +323,8 @@ def test_graph_bad_input():
         sp.graph(np.zeros((2, 0, 3)), 1)
     with pytest.raises(ValueError, match="local"):
         sp.graph(np.full((1, 3, 3), np.nan), 1)
+    with pytest.raises(ValueError, match="local: coordinate 0 .* beyond 1e18"):  # squares would overflow
+        sp.graph(np.full((1, 3, 3), 1e19), 2)
     with pytest.raises(ValueError, match="workers"):
         sp.graph(x, 2, workers=-3)
     assert sp.graph(np.zeros((0, 10, 3)), 3).shape == (0, 10, 3)
