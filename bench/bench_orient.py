@@ -74,6 +74,15 @@ def box_with_hole(n, rng):
     return np.vstack(pts).astype(np.float32), np.vstack(nrm).astype(np.float32)
 
 
+def shape_source(source):
+    """A shape catalogue entry as `sampling.make_variant` / `scanner.scan` take it: an
+    analytic shape's name as is, a mesh path loaded with its vertices normalised."""
+    if isinstance(source, str):
+        return source
+    v, f = sampling.load_mesh(source)
+    return sampling.normalize_vertices(v), f
+
+
 def variant_cloud(src, variant, n, rng):
     """One benchmark cloud: a PCPNet variant (`sampling.make_variant`) or, for "scan", the
     virtual scan. Returns points, true normals, the mask of points to score (a scan's
@@ -140,15 +149,13 @@ def accuracy(args):
     print(head)
     rows = []
     for si, (name, source) in enumerate(cat):
-        if isinstance(source, str):
-            src, closed = source, source != "sine_sheet"
+        src = shape_source(source)
+        if isinstance(src, str):
+            closed = src != "sine_sheet"
         else:
             import trimesh
 
-            v, f = sampling.load_mesh(source)
-            v = sampling.normalize_vertices(v)
-            src = (v, f)
-            closed = bool(trimesh.Trimesh(v, f, process=True).is_watertight)
+            closed = bool(trimesh.Trimesh(*src, process=True).is_watertight)
         for vi, variant in enumerate(variants):
             p, truth, mask, viewpoint = variant_cloud(src, variant, args.points, np.random.default_rng(1000 * si + vi))
             n = classical_normals(p, "pca", k=30).astype(np.float32) if not guided else sne.estimate_normals(p)

@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, no
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from bench_orient import scores, variant_cloud  # noqa: E402
+from bench_orient import scores, shape_source, variant_cloud  # noqa: E402
 
 import sne  # noqa: E402
 from sne import _core  # noqa: E402
@@ -118,9 +118,9 @@ def interaction(pts, nrm, area, seg, nseg, h, near=0.0, chunk=400):
     return M
 
 
-def refine(pts, o, parent, conf, labels, walled, args, kk=10):
-    """(normals after the segment flips, segment count, flipped segments)."""
-    nseg, seg = segments(parent, conf, args.tau, args.mmin, args.smax)
+def refine(pts, o, nseg, seg, labels, walled, args, kk=10):
+    """(normals after the segment flips, segment count, flipped segments); `seg` `(N,)`
+    from `segments`."""
     wall_pts = np.isin(labels, walled) if walled is not None and len(walled) else np.zeros(len(o), bool)
     if wall_pts.any():  # each walled component is one segment that keeps its signs
         seg = seg.copy()
@@ -193,21 +193,17 @@ def main() -> int:
     for si, (name, source) in enumerate(shapes):
         if args.only and name not in args.only.split(","):
             continue
-        if isinstance(source, str):
-            src = source
-        else:
-            v, f = sampling.load_mesh(source)
-            src = (sampling.normalize_vertices(v), f)
+        src = shape_source(source)
         for vi, variant in enumerate(variants):
             p, truth, mask, _ = variant_cloud(src, variant, 10000, np.random.default_rng(args.seedbase + 1000 * si + vi))
             n = classical_normals(p, "pca", k=30).astype(np.float32)
             t0 = time.perf_counter()
             pts, o, parent, conf, info, minfo = tree_and_auto(p, n)
             labels = info["components"]
-            o2, nseg, flips = refine(pts, o, parent, conf, labels, minfo.get("wall_components"), args)
+            nseg_o, seg_o = segments(parent, conf, args.tau, args.mmin, args.smax)
+            o2, nseg, flips = refine(pts, o, nseg_o, seg_o, labels, minfo.get("wall_components"), args)
             dt = time.perf_counter() - t0
             a, b = scores(o, truth, labels, mask), scores(o2, truth, labels, mask)
-            nseg_o, seg_o = segments(parent, conf, args.tau, args.mmin, args.smax)
             agree = np.where(np.einsum("ij,ij->i", o, truth) > 0, 1.0, -1.0) * mask
             maj = np.bincount(seg_o, weights=agree, minlength=nseg_o)
             oracle = scores(o * np.where(maj < 0, -1.0, 1.0)[seg_o][:, None], truth, labels, mask)

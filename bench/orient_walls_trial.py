@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, no
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from bench_orient import scores, variant_cloud  # noqa: E402
+from bench_orient import scores, shape_source, variant_cloud  # noqa: E402
 
 import sne  # noqa: E402
 from sne.classical import classical_normals  # noqa: E402
@@ -38,11 +38,7 @@ def main() -> int:
     better, worse, total = [], [], 0
     sum_off = sum_on = 0.0
     for si, (name, source) in enumerate(shapes):
-        if isinstance(source, str):
-            src = source
-        else:
-            v, f = sampling.load_mesh(source)
-            src = (sampling.normalize_vertices(v), f)
+        src = shape_source(source)
         for vi, variant in enumerate(variants):
             p, truth, mask, _ = variant_cloud(src, variant, args.points, np.random.default_rng(5000 + 1000 * si + vi))
             n = classical_normals(p, "pca", k=30).astype(np.float32)
