@@ -36,6 +36,7 @@ pybind11_add_module(_core
   csrc/merge.cpp
   csrc/raycast.cpp
   csrc/orient.cpp
+  csrc/dipole.cpp
 )
 target_link_libraries(_core PRIVATE nanoflann::nanoflann Threads::Threads)
 # OpenMP (libgomp, as torch uses) lets the C++ loops share torch's thread pool;

@@ -2,17 +2,17 @@
 
     python bench/bench_orient.py --meshes ../shared/data/meshes [--points 10000]
         [--o3d-timeout 20] [--speed 100000,1000000] [--o3d-speed-timeout 300] [--k 10]
-        [--input pca|sne]
+        [--input pca|sne] [--split test|val|train,...] [--seedbase 0]
 
 Accuracy: the held-out test split (`sampling.shape_catalog(meshes, seed=0)["test"]`:
-meshes and analytic shapes) in the six PCPNet variants (`sampling.make_variant`) and
+meshes and analytic shapes; --split picks others) in the six PCPNet variants (`sampling.make_variant`) and
 the virtual scan (`sne.data.scanner.scan`, surface points only). Every method orients the
 same unoriented input: sne PCA normals (k=30), or with --input sne the default model's
 normals, which adds the column "auto+guide" (auto over `guide="pca"`, what `sne estimate
 --orient` and `sne reconstruct` do with the model's normals). Reported per cloud as the fraction of
 points whose normal has the ground truth's sign, as is ("out") and up to one global
 flip per connected component of sne's k-NN graph ("cons"). Methods: sne mst, sne auto
-(no viewpoint), for scans sne auto with the per-point scanner positions, and Open3D's
+(no viewpoint), sne auto without its dipole step ("auto-dipole"), for scans sne auto with the per-point scanner positions, and Open3D's
 `orient_normals_consistent_tangent_plane(k)` (same k; run in a child process that is
 killed after --o3d-timeout seconds).
 
@@ -132,20 +132,24 @@ def scores(oriented, truth, labels, mask):
     return float(agree.mean()), float(np.maximum(pos, tot - pos).sum() / mask.sum())
 
 
-def timed(fn, *a, **kw):
-    t0 = time.perf_counter()
-    out = fn(*a, **kw)
-    return out, time.perf_counter() - t0
+def timed(fn, *a, repeat=1, **kw):
+    """(fn's result, the best of `repeat` wall times)."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        best = min(best, time.perf_counter() - t0)
+    return out, best
 
 
 def accuracy(args):
-    cat = sampling.shape_catalog(args.meshes, seed=0)["test"]
+    cat = [s for split in args.split.split(",") for s in sampling.shape_catalog(args.meshes, seed=0)[split]]
     variants = list(sampling.VARIANTS) + ["scan"]
     guided = args.input != "pca"
     print(f"accuracy: {len(cat)} test shapes x {len(variants)} variants, {args.points} points, "
           f"input {'sne PCA k=30' if not guided else 'the sne model'}, orientation k={args.k}; out / cons (%)")
     head = f"{'shape':24s} {'variant':20s} {'closed':6s} {'sne mst':>13s} {'sne auto':>13s} {'auto+vp':>13s} " \
-           f"{'open3d':>13s} {'t_auto':>7s} {'t_o3d':>7s}" + (f" {'auto+guide':>13s}" if guided else "")
+           f"{'open3d':>13s} {'t_auto':>7s} {'t_o3d':>7s} {'auto-dipole':>13s}" + (f" {'auto+guide':>13s}" if guided else "")
     print(head)
     rows = []
     for si, (name, source) in enumerate(cat):
@@ -157,13 +161,15 @@ def accuracy(args):
 
             closed = bool(trimesh.Trimesh(*src, process=True).is_watertight)
         for vi, variant in enumerate(variants):
-            p, truth, mask, viewpoint = variant_cloud(src, variant, args.points, np.random.default_rng(1000 * si + vi))
+            p, truth, mask, viewpoint = variant_cloud(src, variant, args.points, np.random.default_rng(args.seedbase + 1000 * si + vi))
             n = classical_normals(p, "pca", k=30).astype(np.float32) if not guided else sne.estimate_normals(p)
             (o_mst, info), _ = timed(sne.orient_normals, p, n, method="mst", k=args.k, return_info=True)
             labels = info["components"]
-            o_auto, t_auto = timed(sne.orient_normals, p, n, method="auto", k=args.k)
+            # best of 3: a 10k cloud takes ~20-100 ms, where this VM's jitter is ~20 %
+            o_auto, t_auto = timed(sne.orient_normals, p, n, method="auto", k=args.k, repeat=3)
             r = {"shape": name, "variant": variant, "closed": closed, "n": len(p), "t_auto": t_auto,
-                 "mst": scores(o_mst, truth, labels, mask), "auto": scores(o_auto, truth, labels, mask)}
+                 "mst": scores(o_mst, truth, labels, mask), "auto": scores(o_auto, truth, labels, mask),
+                 "nodip": scores(sne.orient_normals(p, n, method="auto", k=args.k, dipole=False), truth, labels, mask)}
             if viewpoint is not None:
                 o_vp = sne.orient_normals(p, n, method="auto", viewpoint=viewpoint)
                 r["vp"] = scores(o_vp, truth, labels, mask)
@@ -179,7 +185,8 @@ def accuracy(args):
 
             t3s = f"{t3:7.2f}" if t3 is not None else f">{args.o3d_timeout:<6.0f}"
             print(f"{name:24s} {variant:20s} {closed!s:6s} {fmt(r['mst'])} {fmt(r['auto'])} "
-                  f"{fmt(r.get('vp'))} {fmt(r['o3d'])} {t_auto:7.3f} {t3s}" + (f" {fmt(r['guide'])}" if guided else ""),
+                  f"{fmt(r.get('vp'))} {fmt(r['o3d'])} {t_auto:7.3f} {t3s} {fmt(r['nodip'])}"
+                  + (f" {fmt(r['guide'])}" if guided else ""),
                   flush=True)
     print("\nper variant, mean over shapes (out / cons %); o3d over the clouds it finished:")
     for variant in variants:
@@ -194,6 +201,12 @@ def accuracy(args):
               f"  o3d {mean('o3d', 0)}/{mean('o3d', 1)} ({done}/{len(sel)} finished)"
               + (f"  auto+guide {mean('guide', 0)}/{mean('guide', 1)}" if guided else ""))
     closed_rows = [r for r in rows if r["closed"]]
+    for better, word in ((True, "more"), (False, "less")):
+        sel = [(r["shape"], r["variant"]) for r in rows
+               if (r["auto"][1] > r["nodip"][1] + 1e-9 if better else r["auto"][1] < r["nodip"][1] - 1e-9)]
+        print(f"clouds where sne auto is {word} consistent than without the dipole step: {len(sel)} {sel}")
+    print(f"mean consistent %: auto {100 * np.mean([r['auto'][1] for r in rows]):.2f}, "
+          f"without the dipole step {100 * np.mean([r['nodip'][1] for r in rows]):.2f}")
     for key in ("auto",) + (("guide",) if guided else ()):
         worse = [(r["shape"], r["variant"]) for r in rows if r["o3d"] is not None and r[key][1] < r["o3d"][1] - 1e-9]
         print(f"clouds where sne {key} is less consistent than Open3D: {len(worse)} {worse}")
@@ -235,6 +248,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--meshes", default=None, help="folder of meshes (test split used); omit: analytic only")
     ap.add_argument("--points", type=int, default=10000)
+    ap.add_argument("--split", default="test", help="comma-separated catalogue splits (test, val, train)")
+    ap.add_argument("--seedbase", type=int, default=0, help="added to every cloud's seed")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--o3d-timeout", type=float, default=20.0)
     ap.add_argument("--speed", default="100000,1000000", help="comma-separated cloud sizes ('' to skip)")

@@ -1,10 +1,11 @@
-"""Trial (not shipped): flip tree segments by a dipole-field energy after sne auto.
+"""Trial (the NumPy prototype of `sne.dipole`): flip tree segments by a dipole-field energy after sne auto.
 
     python bench/orient_dipole_trial.py --meshes ../shared/data/meshes --tau 0.95 --spectral
         [--split test | train,val --seedbase 5000] [--only horse_quad,round]
-        [--near R] [--hscale H] [--mmin M] [--smax S]
+        [--near R] [--hscale H] [--mmin M] [--smax S] [--graphseg] [--exactnum]
 
-Issue 13 ("a dipole/winding-number-style global step"). After `sne.orient_normals(method="auto")`
+Issue 13 ("a dipole/winding-number-style global step"). After `sne.orient_normals(method="auto",
+dipole=False)`
 on PCA k=30 normals (10k points, bench_orient.py's clouds and seeds; --seedbase 5000 with
 train,val gives orient_walls_trial.py's), the mst tree is cut at the edges whose confidence
 |n_i . n_parent| is below --tau; each remaining subtree is a segment of one sign. Every point
@@ -18,7 +19,11 @@ component's largest segment and every walled component keep their signs. Minimis
 single flips (largest gain first) from the tree's signs and, with --spectral, also from the
 signs of the three lowest eigenvectors of D^-1/2 M D^-1/2 (D = row sums of |M|), each polished
 by single flips: the lowest energy wins. Brute force in NumPy (O(N^2) pairs, O(S^3) eigh), so
-a measurement tool for 10k-point clouds, not an implementation. "oracle": each segment given
+a measurement tool for 10k-point clouds, not an implementation (the shipped one is
+`sne.dipole`). --exactnum smooths only the kernel's denominator (what sne.dipole does: smoothing
+|d|^2 in the numerator too makes the sides of a plate thinner than h prefer parallel normals);
+--graphseg segments by the components of the k-NN graph's agreeing edges instead of the tree
+(the same segments, by the spanning tree's minimax path property). "oracle": each segment given
 its majority sign from the ground truth (the best any segment flip can do). Prints per cloud
 the consistent % of auto and after the flips (bench_orient.py's scoring) and a summary.
 """
@@ -44,7 +49,8 @@ from sne.data import sampling  # noqa: E402
 
 def tree_and_auto(p, n, k=10):
     """sne auto's normals, plus the mst tree's parents and confidences (input order)."""
-    o_auto, _, info = sne.orient_normals(p, n, method="auto", k=k, return_confidence=True, return_info=True)
+    o_auto, _, info = sne.orient_normals(p, n, method="auto", k=k, dipole=False, return_confidence=True,
+                                         return_info=True)
     cloud = as_cloud(p, "points")
     pts = np.ascontiguousarray(cloud.points)
     unit = n / np.linalg.norm(n, axis=1, keepdims=True)
@@ -92,6 +98,20 @@ def segments(parent, conf, tau, m_min=1, s_max=10**9):
     return int(seg2.max()) + 1, seg2
 
 
+def graph_segments(pts, o, tau, k=10):
+    """(count, segment per point): connected components of the k-NN graph's edges whose
+    oriented normals agree, n_i . n_j >= tau."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges, _ = _core.orient_graph(np.ascontiguousarray(pts), np.ascontiguousarray(o, dtype=np.float32), k, 0.0, 1)
+    a, b = edges[:, 0], edges[:, 1]
+    ok = np.einsum("ij,ij->i", o[a], o[b]) >= tau
+    g = coo_matrix((np.ones(int(ok.sum())), (a[ok], b[ok])), shape=(len(pts), len(pts)))
+    nseg, seg = connected_components(g, directed=False)
+    return int(nseg), seg.astype(np.int64)
+
+
 def interaction(pts, nrm, area, seg, nseg, h, near=0.0, chunk=400):
     """M `(S, S)`: sum over i in S, j in T of a_i a_j n_i . grad_x w_j(x_i), symmetrised,
     zero diagonal; the kernel smoothed by h (r^2 -> r^2 + h^2)."""
@@ -106,7 +126,7 @@ def interaction(pts, nrm, area, seg, nseg, h, near=0.0, chunk=400):
         nd = np.einsum("nk,cnk->cn", N, d)
         ni = N[s:s + chunk]
         # n_i . grad_x [n_j . (p_j - x) / r^3] = (-(n_i . n_j) r^2 + 3 (n_j . d)(n_i . d)) / r^5
-        val = (-(ni @ N.T) * r2 + 3.0 * nd * np.einsum("ck,cnk->cn", ni, d)) * r2 ** -2.5
+        val = (-(ni @ N.T) * (r2 - h2 if interaction.exact_numerator else r2) + 3.0 * nd * np.einsum("ck,cnk->cn", ni, d)) * r2 ** -2.5
         val *= area[s:s + chunk, None] * area[None, :]
         if near > 0:
             val[r2 - h2 < (near * h) ** 2] = 0.0
@@ -169,6 +189,8 @@ def refine(pts, o, nseg, seg, labels, walled, args, kk=10):
             v = polish(v)
             if v @ M @ v < best @ M @ best:
                 best = v
+    one = np.ones(nseg)
+    refine.energy = (float(one @ M @ one), float(best @ M @ best), max(float(np.abs(M).sum()), 1e-300))
     return o * best[seg][:, None], nseg, int(np.count_nonzero(best < 0))
 
 
@@ -180,11 +202,14 @@ def main() -> int:
     ap.add_argument("--only", default="", help="comma-separated shape names")
     ap.add_argument("--tau", type=float, default=0.95)
     ap.add_argument("--spectral", action="store_true")
+    ap.add_argument("--graphseg", action="store_true")
+    ap.add_argument("--exactnum", action="store_true", help="smooth only the kernel's denominator")
     ap.add_argument("--near", type=float, default=0.0)
     ap.add_argument("--hscale", type=float, default=1.0)
     ap.add_argument("--mmin", type=int, default=1)
     ap.add_argument("--smax", type=int, default=10**9)
     args = ap.parse_args()
+    interaction.exact_numerator = args.exactnum
     cat = sampling.shape_catalog(args.meshes, seed=0)
     shapes = [s for split in args.split.split(",") for s in cat[split]]
     variants = list(sampling.VARIANTS) + ["scan"]
@@ -200,7 +225,10 @@ def main() -> int:
             t0 = time.perf_counter()
             pts, o, parent, conf, info, minfo = tree_and_auto(p, n)
             labels = info["components"]
-            nseg_o, seg_o = segments(parent, conf, args.tau, args.mmin, args.smax)
+            if args.graphseg:
+                nseg_o, seg_o = graph_segments(pts, o, args.tau)
+            else:
+                nseg_o, seg_o = segments(parent, conf, args.tau, args.mmin, args.smax)
             o2, nseg, flips = refine(pts, o, nseg_o, seg_o, labels, minfo.get("wall_components"), args)
             dt = time.perf_counter() - t0
             a, b = scores(o, truth, labels, mask), scores(o2, truth, labels, mask)
@@ -218,7 +246,8 @@ def main() -> int:
                 worse += 1
                 tag = "WORSE"
             print(f"{name:22s} {variant:20s} segs {nseg:5d} flips {flips:4d}  auto {100 * a[1]:6.2f}  dipole {100 * b[1]:6.2f} "
-                  f"out {100 * b[0]:6.2f} oracle {100 * oracle[1]:6.2f} {tag} {dt:.1f}s", flush=True)
+                  f"out {100 * b[0]:6.2f} oracle {100 * oracle[1]:6.2f} E {refine.energy[0] / refine.energy[2]:+.4f} "
+                  f"-> {refine.energy[1] / refine.energy[2]:+.4f} {tag} {dt:.1f}s", flush=True)
     print(f"{rows} clouds: better {better} worse {worse}; mean cons {100 * sum_auto / rows:.2f} -> {100 * sum_dip / rows:.2f}")
     return 0
 

@@ -47,6 +47,7 @@ struct Graph {
   std::vector<uint32_t> a, b;  // edge endpoints, a < b not implied
   std::vector<float> cost;
   float median_knn_radius = 0;  // median distance to the k-th neighbour (a sampling scale)
+  std::vector<float> knn_sq;    // per point, the squared distance to its k-th neighbour
   // Bounding box of the points whose k-th neighbour lies within kInlierReach median radii:
   // isolated outliers (scanner noise far off the surface) left out, for the outward grid.
   float inlier_lo[3] = {0, 0, 0}, inlier_hi[3] = {0, 0, 0};
@@ -275,6 +276,7 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
       }
       any = true;
     }
+    g.knn_sq = std::move(rk);
   }
   g.wall = std::move(wall);
   g.a.resize(E);
@@ -400,6 +402,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   py::array_t<float> conf(static_cast<py::ssize_t>(n));
   py::array_t<int64_t> label(static_cast<py::ssize_t>(n));
   py::array_t<int64_t> parent(static_cast<py::ssize_t>(n));
+  py::array_t<float> knn_sq(static_cast<py::ssize_t>(n));
   float* op = out.mutable_data();
   float* cp = conf.mutable_data();
   int64_t* lp = label.mutable_data();
@@ -420,6 +423,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     }
     n_edges = g.cost.size();
     median_knn_radius = g.median_knn_radius;
+    if (n > 1) std::copy(g.knn_sq.begin(), g.knn_sq.end(), knn_sq.mutable_data());
+    else if (n == 1) knn_sq.mutable_data()[0] = 0.0f;
     // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
     // Node n is the virtual root of the wall points (wall mode only).
     std::vector<uint32_t> ta, tb;
@@ -666,6 +671,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   info["bfs_visits"] = bfs_visits;
   info["tree_cost"] = tree_cost;
   info["median_knn_radius"] = median_knn_radius;
+  info["knn_sq_radius"] = knn_sq;
   info["inlier_box"] = py::make_tuple(py::make_tuple(inlier_lo[0], inlier_lo[1], inlier_lo[2]),
                                       py::make_tuple(inlier_hi[0], inlier_hi[1], inlier_hi[2]));
   if (thin_walls) {
@@ -699,8 +705,9 @@ py::array_t<float> orient_walls(const farray& pts, const farray& nrm, int worker
 }
 
 // Per component c: votes(c, 0) = points whose normal points to exterior space on
-// its + side and enclosed space on its - side, votes(c, 1) = the reverse.
-py::array_t<int64_t> orient_outward_votes(const farray& pts, const farray& nrm, const iarray& labels,
+// its + side and enclosed space on its - side, votes(c, 1) = the reverse; and each
+// point's own vote (+1, -1, 0 for none), which a sign flip of its normal negates.
+py::tuple orient_outward_votes(const farray& pts, const farray& nrm, const iarray& labels,
                                           size_t n_components, float cell, int dilate, int max_steps,
                                           int workers) {
   check_cloud(pts, nrm);
@@ -734,6 +741,8 @@ py::array_t<int64_t> orient_outward_votes(const farray& pts, const farray& nrm, 
       c[d] = static_cast<int64_t>(std::floor((q[d] - lo[d]) / cell)) + pad;
   };
   std::vector<int64_t> votes(2 * n_components, 0);
+  py::array_t<int8_t> point_votes(static_cast<py::ssize_t>(n));
+  int8_t* pv = point_votes.mutable_data();
   {
     py::gil_scoped_release release;
     // 0 empty, 1 occupied, 2 exterior
@@ -797,8 +806,9 @@ py::array_t<int64_t> orient_outward_votes(const farray& pts, const farray& nrm, 
       for (size_t i = b; i < e; ++i) {
         const float* d = N + 3 * i;
         const uint8_t plus = march(P + 3 * i, d, 1.0f), minus = march(P + 3 * i, d, -1.0f);
-        if (plus == 2 && minus == 0) ++local[2 * size_t(L[i])];
-        else if (plus == 0 && minus == 2) ++local[2 * size_t(L[i]) + 1];
+        pv[i] = 0;
+        if (plus == 2 && minus == 0) ++local[2 * size_t(L[i])], pv[i] = 1;
+        else if (plus == 0 && minus == 2) ++local[2 * size_t(L[i]) + 1], pv[i] = -1;
       }
       std::lock_guard<std::mutex> lock(mu);
       for (size_t t = 0; t < local.size(); ++t) votes[t] += local[t];
@@ -806,7 +816,7 @@ py::array_t<int64_t> orient_outward_votes(const farray& pts, const farray& nrm, 
   }
   py::array_t<int64_t> out({static_cast<py::ssize_t>(n_components), py::ssize_t(2)});
   std::memcpy(out.mutable_data(), votes.data(), votes.size() * sizeof(int64_t));
-  return out;
+  return py::make_tuple(out, point_votes);
 }
 
 }  // namespace
@@ -819,7 +829,8 @@ void register_orient(py::module_& m) {
   m.def("orient_mst", &orient_mst, py::arg("points"), py::arg("normals"), py::arg("k"),
         py::arg("distance_weight"), py::arg("workers"), py::arg("thin_walls") = false,
         "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
-        "parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component; "
+        "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): "
+        "Hoppe MST sign propagation per component; "
         "thin_walls: wall points seed their components and wall-crossing edges flip the sign");
   m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
         "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "
@@ -828,8 +839,8 @@ void register_orient(py::module_& m) {
   m.def("orient_outward_votes", &orient_outward_votes, py::arg("points"), py::arg("normals"),
         py::arg("labels"), py::arg("n_components"), py::arg("cell"), py::arg("dilate"),
         py::arg("max_steps"), py::arg("workers"),
-        "-> (C, 2) int64: per component, points whose normal points outward / inward by a "
-        "voxel flood-fill parity test");
+        "-> (votes (C, 2) int64, point votes (N,) int8): per component, points whose normal points "
+        "outward / inward by a voxel flood-fill parity test, and each point's vote (+1 out, -1 in, 0 none)");
 }
 
 }  // namespace sne

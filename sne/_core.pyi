@@ -1,13 +1,13 @@
 # Type stub of the compiled core, generated with pybind11-stubgen (pip install pybind11-stubgen;
 # PYTHONPATH=. pybind11-stubgen sne._core -o /tmp/stubs). tests/test_core_stub.py checks it names every binding.
 """
-sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation
+sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation, dipole interactions
 """
 from __future__ import annotations
 import numpy
 import numpy.typing
 import typing
-__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_walls', 'patch_graph']
+__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'dipole_polish', 'dipole_segment_matrix', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_walls', 'patch_graph', 'segment_labels']
 class KDTree:
     """
     kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
@@ -70,6 +70,14 @@ def bias_gelu_f32(x: numpy.ndarray, bias: typing.Annotated[numpy.typing.ArrayLik
 def classical_normals(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], method: typing.SupportsInt | typing.SupportsIndex, k: typing.SupportsInt | typing.SupportsIndex, radius: typing.SupportsFloat | typing.SupportsIndex, order: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
     """
     PCA / n-jet normals. points (N, 3) float32; method 0 = pca, 1 = jet; k neighbour cap (0 = radius only); radius <= 0 = pure kNN. Returns (normals (N, 3) float32 unit, status (N,) uint8: 0 ok, 1 jet fell back to PCA, 2 collinear, 3 identical; neighbour counts (N,) int32; reach (N,) float32, min(k-th neighbour distance, radius)).
+    """
+def dipole_polish(matrix: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], signs: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], field: typing.Annotated[numpy.typing.ArrayLike, numpy.float64], frozen: typing.Annotated[numpy.typing.ArrayLike, numpy.bool]) -> tuple:
+    """
+    (S,S) symmetric zero-diagonal float64, signs (S,) +-1, field = matrix @ signs (S,), frozen (S,) bool -> (signs (S,), energy): greedy single flips (largest decrease of s^T M s first) until none lowers it
+    """
+def dipole_segment_matrix(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], moments: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], starts: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], first_coupled: typing.SupportsInt | typing.SupportsIndex, h: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float64]:
+    """
+    points (D,3), moments (D,3) float32 sorted by segment, starts (S+1,) int64, F = first_coupled -> (S, S-F) float64: M[s, t-F] = sum over i in segment s, j in segment t >= F (t != s) of the dipole pair kernel (3 (m_i.d)(m_j.d) - (m_i.m_j)|d|^2) / (|d|^2 + h^2)^2.5, d = x_j - x_i; zero where t == s (pairs between two segments before F are not computed)
     """
 def edge_gather_backward_f32(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], F: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> tuple:
     """
@@ -137,11 +145,11 @@ def orient_graph(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]
     """
 def orient_mst(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weight: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, thin_walls: bool = False) -> tuple:
     """
-    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict): Hoppe MST sign propagation per component; thin_walls: wall points seed their components and wall-crossing edges flip the sign
+    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): Hoppe MST sign propagation per component; thin_walls: wall points seed their components and wall-crossing edges flip the sign
     """
-def orient_outward_votes(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], labels: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], n_components: typing.SupportsInt | typing.SupportsIndex, cell: typing.SupportsFloat | typing.SupportsIndex, dilate: typing.SupportsInt | typing.SupportsIndex, max_steps: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> numpy.typing.NDArray[numpy.int64]:
+def orient_outward_votes(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], labels: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], n_components: typing.SupportsInt | typing.SupportsIndex, cell: typing.SupportsFloat | typing.SupportsIndex, dilate: typing.SupportsInt | typing.SupportsIndex, max_steps: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
     """
-    -> (C, 2) int64: per component, points whose normal points outward / inward by a voxel flood-fill parity test
+    -> (votes (C, 2) int64, point votes (N,) int8): per component, points whose normal points outward / inward by a voxel flood-fill parity test, and each point's vote (+1 out, -1 in, 0 none)
     """
 def orient_walls(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], workers: typing.SupportsInt | typing.SupportsIndex) -> numpy.typing.NDArray[numpy.float32]:
     """
@@ -150,5 +158,9 @@ def orient_walls(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]
 def patch_graph(local: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, method: typing.SupportsInt | typing.SupportsIndex = 0) -> numpy.typing.NDArray[numpy.int64]:
     """
     method: 0 auto (3 with AVX2, else 2 above P = 96, else 1), 1 brute force, 2 per-patch kd-tree, 3 AVX2 threshold select (as auto without AVX2); 1 and 3 agree bit for bit, 2 may order exact distance ties differently. local (B,P,3) f32 -> (B,P,k) int64: self first, then k-1 nearest in the patch
+    """
+def segment_labels(n: typing.SupportsInt | typing.SupportsIndex, edges: typing.Annotated[numpy.typing.ArrayLike, numpy.int64]) -> numpy.typing.NDArray[numpy.int64]:
+    """
+    n, edges (E,2) int64 -> (n,) int64: connected component of each vertex, numbered 0..C-1 in order of the components' smallest vertices
     """
 build_info: dict = {'nanoflann_version': '1.4.2', 'nanoflann_version_macro': 322, 'threads': 'openmp', 'hardware_concurrency': 2, 'native_build': False, 'compiler': '12.2.0'}

@@ -36,6 +36,14 @@ Methods
         points that are not isolated (k-th neighbour within 10 median radii; the info's
         `inlier_box`, internal units) widened by a quarter of its extent: stray returns
         far off the surface take no part, so they cannot coarsen the grid.
+        Between the two, the dipole refinement (`dipole=True`, the default; `sne.dipole`):
+        the tree is cut at its weak edges (``|n_i . n_parent| < 0.95``), and the signs of
+        the pieces are chosen to minimise a global dipole-field energy (each normal should
+        point against the winding-number field of all the others), each component's
+        largest piece and the walled components keeping theirs. This repairs regions the
+        tree flipped as a whole where the normals are noisy or turn fast (thin limbs, noisy
+        CAD parts): horse_quad med noise 95.2 -> 98.9 % (bench/RESULTS.md, Orientation).
+        The outward decision is then recounted with the new signs.
 
 Thin walls (mst and auto, `thin_walls=True`, the default)
     Where a part is thinner than a k-neighbourhood (sheet metal, a shell, a thin plate),
@@ -76,6 +84,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
+from .dipole import refine_signs
 
 __all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
@@ -147,13 +156,17 @@ def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.
 
 def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
                    radius: float, workers: int, inlier_box=None, settled=None):
-    """Per component: -1 to flip, +1 to keep (`(C,)`), and the deciding votes `(C, 2)`
-    (outward, inward; zeros where no grid decided). `inlier_box`: `(lo, hi)` of the points
-    that are not isolated (orient_mst's info): the grid spans it plus a margin, and points
-    beyond (stray scanner returns far off the surface) take no part. Without that, a
-    few outliers stretched a 10k-point scan's grid to 3M voxels, 8x the median time a point.
-    `settled`: component indices whose sign is known already (walled ones): they stay
-    in the grid (their points occupy voxels) but are not decided or retried."""
+    """Per component: -1 to flip, +1 to keep (`(C,)`), the deciding votes `(C, 2)`
+    (outward, inward; zeros where no grid decided), and each point's vote on the grid that
+    decided its component `(N,)` int8 (+1 out, -1 in, 0 none or undecided). `inlier_box`:
+    `(lo, hi)` of the points that are not isolated (orient_mst's info): the grid spans it
+    plus a margin, and points beyond (stray scanner returns far off the surface) take no
+    part. Without that, a few outliers stretched a 10k-point scan's grid to 3M voxels, 8x
+    the median time a point. `settled`: component indices whose sign is known already
+    (walled ones): they stay in the grid (their points occupy voxels) but are not decided
+    or retried."""
+    point_votes = np.zeros(len(pts), dtype=np.int8)
+    inside = None
     if inlier_box is not None:
         lo, hi = np.asarray(inlier_box[0], dtype=np.float64), np.asarray(inlier_box[1], dtype=np.float64)
         margin = _BOX_MARGIN * float(np.max(hi - lo)) + 4.0 * _CELL_FACTOR * radius
@@ -161,7 +174,9 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
         for d in range(3):  # a column at a time: fast on (N, 3) float32
             col = pts[:, d]
             inside &= (col >= np.float32(lo[d] - margin)) & (col <= np.float32(hi[d] + margin))
-        if not inside.all():
+        if inside.all():
+            inside = None
+        else:
             pts, oriented, labels = pts[inside], oriented[inside], labels[inside]
     if len(pts):
         lo_all, hi_all = column_bounds(pts)
@@ -172,7 +187,8 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     flip = np.ones(n_comp)
     final = np.zeros((n_comp, 2), dtype=np.int64)
     if not cell > 0:  # a single location: nothing to decide
-        return flip, final
+        return flip, final, point_votes
+    decided_votes = np.zeros(len(pts), dtype=np.int8)
     sizes = np.bincount(labels, minlength=n_comp)
     undecided = np.ones(n_comp, dtype=bool)
     if settled is not None:
@@ -180,18 +196,29 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     # Sparse regions leak (the flood fill gets inside and everything abstains): retry
     # the undecided components on coarser grids, down to ~12 cells across.
     while undecided.any():
-        votes = core.orient_outward_votes(pts, oriented, labels, n_comp, cell, _DILATE, _MAX_MARCH_CELLS,
-                                          workers)
-        voted = votes.sum(axis=1)
-        decided = (undecided & (voted >= np.maximum(8, _MIN_VOTE_FRACTION * sizes))
-                   & (votes.max(axis=1) >= _MIN_MAJORITY * votes.min(axis=1)))
+        votes, level_votes = core.orient_outward_votes(pts, oriented, labels, n_comp, cell, _DILATE,
+                                                       _MAX_MARCH_CELLS, workers)
+        decided = undecided & _decisive(votes, sizes)
         flip[decided & (votes[:, 1] > votes[:, 0])] = -1.0
         final[decided] = votes[decided]
+        now = decided[labels]
+        decided_votes[now] = level_votes[now]
         undecided &= ~decided
         cell *= 2.0
         if cell > extent / _MIN_CELLS_PER_AXIS:
             break
-    return flip, final
+    if inside is None:
+        point_votes = decided_votes
+    else:
+        point_votes[inside] = decided_votes
+    return flip, final, point_votes
+
+
+def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """`(C,)` bool: enough of a component voted (`_MIN_VOTE_FRACTION` of its points, and 8),
+    by at least `_MIN_MAJORITY` to one."""
+    return (votes.sum(axis=1) >= np.maximum(8, _MIN_VOTE_FRACTION * sizes)) \
+        & (votes.max(axis=1) >= _MIN_MAJORITY * votes.min(axis=1))
 
 
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
@@ -229,6 +256,7 @@ def orient_normals(
     distance_weight: float = DEFAULT_DISTANCE_WEIGHT,
     guide=None,
     thin_walls: bool = True,
+    dipole: bool = True,
     return_confidence: bool = False,
     return_info: bool = False,
     drop_invalid: bool = False,
@@ -251,6 +279,8 @@ def orient_normals(
     thin_walls: mst/auto: where both sides of a thin plate share k-neighbourhoods, orient
         its points away from the plate's other side and flip signs across it (see the
         module doc); False gives the plain Hoppe tree.
+    dipole: auto: after the outward check, choose the signs of the tree's segments by a
+        global dipole-field energy (`sne.dipole`; see the module doc); False skips it.
     return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
     return_info: also return a dict (method used, components, graph size, votes, ...).
     drop_invalid: rows with NaN/inf coordinates or NaN/inf/zero normals raise
@@ -269,8 +299,9 @@ def orient_normals(
     if isinstance(distance_weight, bool) or not isinstance(distance_weight, (int, float, np.floating, np.integer)) \
             or not np.isfinite(distance_weight) or distance_weight < 0:
         raise ValueError(f"distance_weight: expected a finite number >= 0, got {distance_weight!r}")
-    if not isinstance(thin_walls, (bool, np.bool_)):
-        raise TypeError(f"thin_walls: expected True or False, got {thin_walls!r}")
+    for flag, value in (("thin_walls", thin_walls), ("dipole", dipole)):
+        if not isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{flag}: expected True or False, got {value!r}")
     k = check_int(DEFAULT_K if k is None else k, "k")
     nthreads = resolve_workers(workers)
 
@@ -342,19 +373,51 @@ def orient_normals(
         inverse = np.empty_like(order)
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
-        oriented_m, conf_m, labels_m, _parent, mst_info = _core.orient_mst(
-            np.take(pts, order, axis=0), unit32, kk, float(distance_weight), nthreads, bool(thin_walls))
+        pts_m = np.take(pts, order, axis=0)
+        oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
+            pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls))
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)
         sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), field) < 0, -1.0, 1.0)
+        knn_sq_m = mst_info.pop("knn_sq_radius")  # Morton order, for the dipole areas
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
             # Walled components are outward already (their wall points know their side), and
             # the grid, coarser than the walls, cannot see inside them.
-            flip, votes = _outward_flips(_core, pts, oriented, labels, int(mst_info["n_components"]),
-                                         float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"),
-                                         settled=mst_info.get("wall_components"))
+            walled = mst_info.get("wall_components")
+
+            def outward_check(normals_now):
+                return _outward_flips(_core, pts, normals_now, labels, int(mst_info["n_components"]),
+                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"),
+                                      settled=walled)
+
+            flip, votes, point_votes = outward_check(oriented)
+            if dipole:
+                # In Morton order, where the tree lives.
+                oriented_m *= np.take(flip[labels], order).astype(np.float32)[:, None]
+                dsign_m, dinfo = refine_signs(_core, pts_m, oriented_m, parent_m, conf_m, labels_m, walled, nthreads,
+                                              knn_sq_m)
+                info.update(dinfo)
+                if dinfo["dipole_flipped_points"]:
+                    # The outward decision again: a component's largest segment (which kept
+                    # its sign) need not be its majority. A flip negates a point's vote on
+                    # the same grid, so the decided components are recounted; if one is no
+                    # longer decisive, the whole check runs again.
+                    dsign = np.take(dsign_m, inverse)
+                    sign = sign * dsign
+                    pv = point_votes * dsign
+                    n_comp = int(mst_info["n_components"])
+                    recount = np.stack([np.bincount(labels, weights=pv > 0, minlength=n_comp),
+                                        np.bincount(labels, weights=pv < 0, minlength=n_comp)], axis=1).astype(np.int64)
+                    was = votes.sum(axis=1) > 0
+                    if np.all(_decisive(recount, np.bincount(labels, minlength=n_comp))[was]):
+                        # the votes are relative to the tree's signs, as the first decision was
+                        flip = np.where(was, np.where(recount[:, 1] > recount[:, 0], -1.0, 1.0), flip)
+                        votes = np.where(was[:, None], recount, votes)
+                    else:
+                        flip2, votes, _ = outward_check(oriented * (flip[labels] * dsign).astype(np.float32)[:, None])
+                        flip = flip * flip2
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
