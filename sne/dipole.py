@@ -14,10 +14,12 @@ seen as dipoles of moment ``a_i n_i`` (a_i an area), has a winding-number field 
 inside and 0 outside, so each normal points against the field of all the others.
 
 How:
-1. Segments: the tree is cut where the confidence is below `TAU` (0.95); each subtree keeps
-   one sign. Equivalently, the components of the k-NN graph's edges whose oriented normals
-   agree by ``n_i . n_j >= TAU`` (the minimax path property of the spanning tree); this is how
-   a subsample is segmented. A settled component is one segment.
+1. Segments: the tree is cut where the confidence is below `TAU` (0.95), and where an edge's
+   chord leaves the tangent plane of either end by more than ~30 deg (`CHORD`: creases and
+   thin-wall crossings, where parallel normals say nothing about the signs); each subtree
+   keeps one sign. A subsample is segmented over its own k-NN graph: the components of the
+   edges whose oriented normals agree by ``n_i . n_j >= TAU`` (without the chord cut, which
+   split a sample of a noisy 100k cloud too finely). A settled component is one segment.
 2. Dipoles: all points up to `MAX_DIPOLES` (10k); beyond, a random subsample of that many,
    segmented on its own k-NN graph. Area ``a_i``: the squared distance to the 10th neighbour;
    smoothing h: the median of that distance.
@@ -41,10 +43,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MAX_DIPOLES", "TAU", "refine_signs"]
+__all__ = ["CHORD", "MAX_DIPOLES", "TAU", "refine_signs"]
 
 #: Tree edges below this confidence separate segments.
 TAU = 0.95
+#: So do edges whose chord leaves the tangent plane of either end by more than ~30 deg
+#: (|cos| to the normal above this): creases and crossings of thin walls, where the sign
+#: relation across the edge is a guess even when the two normals are parallel.
+CHORD = 0.5
 #: Dipoles in the energy (all points up to this many, else a random subsample).
 MAX_DIPOLES = 10_000
 #: At most this many coupled segments (larger than _SMALL points): the (B, B) eigenvectors
@@ -68,11 +74,24 @@ _DENSE_EIGH = 64
 _LANCZOS_STEPS = 40
 
 
-def tree_segments(core, parent: np.ndarray, confidence: np.ndarray, tau: float = TAU) -> np.ndarray:
+def _chord_ok(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`(E,)` bool: the chord of each edge (a, b) lies within `CHORD` (as |cos| to the normal)
+    of both ends' tangent planes."""
+    d = pts[b].astype(np.float64) - pts[a]
+    length = np.linalg.norm(d, axis=1)
+    lim = CHORD * length
+    return (np.abs(np.einsum("ij,ij->i", normals[a], d)) <= lim) & (np.abs(np.einsum("ij,ij->i", normals[b], d)) <= lim)
+
+
+def tree_segments(core, parent: np.ndarray, confidence: np.ndarray, pts: np.ndarray | None = None,
+                  normals: np.ndarray | None = None, tau: float = TAU) -> np.ndarray:
     """Segment `(M,)` int64 of each point: the subtrees left when the tree edges of
-    confidence below `tau` are cut."""
+    confidence below `tau` are cut, and with `pts` and `normals` also those whose chord
+    leaves an end's tangent plane (`CHORD`)."""
     m = len(parent)
     child = np.flatnonzero((parent >= 0) & (confidence >= tau))
+    if pts is not None:
+        child = child[_chord_ok(pts, normals, child, parent[child])]
     edges = np.stack([child, parent[child]], axis=1).astype(np.int64)
     return core.segment_labels(m, edges)
 
@@ -81,6 +100,8 @@ def _graph_segments(core, pts: np.ndarray, normals: np.ndarray, tau: float, work
     """Segments `(D,)` of a subsample: components of its k-NN graph's agreeing edges."""
     edges, _ = core.orient_graph(pts, normals, min(_GRAPH_K, len(pts) - 1), 0.0, workers)
     a, b = edges[:, 0], edges[:, 1]
+    # No chord cut here: on a sample of a larger cloud it split the noisy clouds into too
+    # many segments (100k points: 4 of 14 clouds worse than without the step, bench/RESULTS.md)
     agree = np.einsum("ij,ij->i", normals[a], normals[b]) >= tau
     return core.segment_labels(len(pts), np.ascontiguousarray(edges[agree]))
 
@@ -158,7 +179,9 @@ def refine_signs(core, pts: np.ndarray, normals: np.ndarray, parent: np.ndarray,
     info = {"dipole_segments": 0, "dipole_flipped_points": 0}
     if m < 3:
         return sign, info
-    seg_full = tree_segments(core, parent, confidence)
+    # The chord cut where every point is a dipole; a sampled cloud's segments only carry the
+    # flips over, and finer ones did that worse (100k: decimated-max high noise 88.0 -> 86.6 %).
+    seg_full = tree_segments(core, parent, confidence, *((pts, normals) if m <= MAX_DIPOLES else ()))
     settled = np.asarray(settled if settled is not None else [], dtype=np.int64)
     in_settled = np.isin(labels, settled) if len(settled) else np.zeros(m, dtype=bool)
     # All points up to MAX_DIPOLES; fewer where that gives more than MAX_SEGMENTS segments

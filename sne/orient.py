@@ -37,12 +37,14 @@ Methods
         `inlier_box`, internal units) widened by a quarter of its extent: stray returns
         far off the surface take no part, so they cannot coarsen the grid.
         Between the two, the dipole refinement (`dipole=True`, the default; `sne.dipole`):
-        the tree is cut at its weak edges (``|n_i . n_parent| < 0.95``), and the signs of
+        the tree is cut at its weak edges (``|n_i . n_parent| < 0.95``) and where an edge's
+        chord leaves the tangent planes (creases, thin-wall crossings), and the signs of
         the pieces are chosen to minimise a global dipole-field energy (each normal should
         point against the winding-number field of all the others), each component's
         largest piece and the walled components keeping theirs. This repairs regions the
         tree flipped as a whole where the normals are noisy or turn fast (thin limbs, noisy
-        CAD parts): horse_quad med noise 95.2 -> 98.9 % (bench/RESULTS.md, Orientation).
+        CAD parts): horse_quad med noise 95.2 -> 99.1 %, a CAD pocket 83.5 -> 97.6 %
+        (bench/RESULTS.md, Orientation).
         The outward decision is then recounted with the new signs.
 
 Thin walls (mst and auto, `thin_walls=True`, the default)

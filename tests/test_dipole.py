@@ -94,10 +94,18 @@ def test_segment_labels_match_scipy():
         _core.segment_labels(3, np.array([[0, 3]], np.int64))
 
 
-def test_tree_segments_cut_at_low_confidence():
+def test_tree_segments_cut_at_low_confidence_and_steep_chords():
     parent = np.array([-1, 0, 1, 2, 3, -1, 5], np.int64)
     conf = np.array([1.0, 0.99, 0.5, 0.99, 0.97, 1.0, 0.2], np.float32)
-    assert dipole.tree_segments(_core, parent, conf).tolist() == [0, 0, 1, 1, 1, 2, 3]
+    pts = np.stack([np.arange(7.0), np.zeros(7), np.zeros(7)], axis=1).astype(np.float32)  # a line in z = 0
+    normals = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (7, 1))
+    assert dipole.tree_segments(_core, parent, conf, pts, normals).tolist() == [0, 0, 1, 1, 1, 2, 3]
+    # point 4 one unit above the plane: its chord to 3 is 45 deg off both tangent planes,
+    # as across a thin wall, though the normals are parallel
+    pts[4, 2] = 1.0
+    assert dipole.tree_segments(_core, parent, conf, pts, normals).tolist() == [0, 0, 1, 1, 2, 3, 4]
+    pts[4, 2] = 0.5  # 26.6 deg: kept (|cos| 0.447 < 0.5)
+    assert dipole.tree_segments(_core, parent, conf, pts, normals).tolist() == [0, 0, 1, 1, 1, 2, 3]
 
 
 def test_lanczos_finds_the_lowest_eigenvectors():
