@@ -1,13 +1,13 @@
 // Dipole-field interaction between segments of oriented points (policy in
-// sne/orient.py, "Dipole refinement").
+// sne/dipole.py).
 //
 // Every point i is a dipole of moment m_i = a_i n_i at x_i (a_i an area). For a pair,
 //   K_ij = (3 (m_i . d)(m_j . d) - (m_i . m_j) |d|^2) / (|d|^2 + h^2)^(5/2),  d = x_j - x_i,
 // which is m_i . grad_x [m_j . (x_j - x) / |x_j - x|^3] at x_i with only the denominator
 // smoothed (by h, against the 1/r^3 blow-up of close pairs). Smoothing |d|^2 in the
 // numerator as well would make the two sides of a plate thinner than h / sqrt(2)
-// prefer parallel normals, the wrong relation. K is symmetric in i and j, and an
-// outward-consistent surface has K_ij < 0 between its parts.
+// prefer parallel normals, the wrong relation. K is symmetric in i and j, and its sum
+// over the pairs of an outward-consistent surface's parts is negative.
 //
 // dipole_segment_matrix: M[S, T] = sum_{i in S, j in T} K_ij for S != T, 0 on the
 // diagonal, for the columns T >= first_coupled only (the segments before it are the
@@ -101,7 +101,7 @@ __attribute__((target("avx2,fma"))) void add_rows_avx2(const Dipoles& P, int64_t
 #endif
 
 py::array_t<double> dipole_segment_matrix(const farray& points, const farray& moments, const iarray& starts,
-                                          int64_t first_coupled, float h, int workers) {
+                                          int64_t first_coupled, float h, int workers, bool portable) {
   require_shape(points, "points", {-1, 3});
   const int64_t n = points.shape(0);
   require_shape(moments, "moments", {n, 3});
@@ -134,9 +134,10 @@ py::array_t<double> dipole_segment_matrix(const farray& points, const farray& mo
   }
   const float h2 = h * h;
 #ifdef SNE_X86_SIMD
-  const bool avx2 = simd::cpu_has_avx2_fma();
+  const bool avx2 = !portable && simd::cpu_has_avx2_fma();
 #else
   const bool avx2 = false;
+  (void)portable;
 #endif
   {
     py::gil_scoped_release release;
@@ -272,11 +273,11 @@ py::array_t<int64_t> segment_labels(int64_t n, const iarray& edges) {
 
 void register_dipole(py::module_& m) {
   m.def("dipole_segment_matrix", &dipole_segment_matrix, py::arg("points"), py::arg("moments"), py::arg("starts"),
-        py::arg("first_coupled"), py::arg("h"), py::arg("workers") = -1,
+        py::arg("first_coupled"), py::arg("h"), py::arg("workers") = -1, py::arg("portable") = false,
         "points (D,3), moments (D,3) float32 sorted by segment, starts (S+1,) int64, F = first_coupled -> "
         "(S, S-F) float64: M[s, t-F] = sum over i in segment s, j in segment t >= F (t != s) of the dipole pair "
         "kernel (3 (m_i.d)(m_j.d) - (m_i.m_j)|d|^2) / (|d|^2 + h^2)^2.5, d = x_j - x_i; zero where t == s "
-        "(pairs between two segments before F are not computed)");
+        "(pairs between two segments before F are not computed); portable: the scalar loop, not AVX2");
   m.def("dipole_polish", &dipole_polish, py::arg("matrix"), py::arg("signs"), py::arg("field"), py::arg("frozen"),
         "(S,S) symmetric zero-diagonal float64, signs (S,) +-1, field = matrix @ signs (S,), frozen (S,) bool "
         "-> (signs (S,), energy): "

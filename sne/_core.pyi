@@ -75,9 +75,9 @@ def dipole_polish(matrix: typing.Annotated[numpy.typing.ArrayLike, numpy.float64
     """
     (S,S) symmetric zero-diagonal float64, signs (S,) +-1, field = matrix @ signs (S,), frozen (S,) bool -> (signs (S,), energy): greedy single flips (largest decrease of s^T M s first) until none lowers it
     """
-def dipole_segment_matrix(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], moments: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], starts: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], first_coupled: typing.SupportsInt | typing.SupportsIndex, h: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float64]:
+def dipole_segment_matrix(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], moments: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], starts: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], first_coupled: typing.SupportsInt | typing.SupportsIndex, h: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False) -> numpy.typing.NDArray[numpy.float64]:
     """
-    points (D,3), moments (D,3) float32 sorted by segment, starts (S+1,) int64, F = first_coupled -> (S, S-F) float64: M[s, t-F] = sum over i in segment s, j in segment t >= F (t != s) of the dipole pair kernel (3 (m_i.d)(m_j.d) - (m_i.m_j)|d|^2) / (|d|^2 + h^2)^2.5, d = x_j - x_i; zero where t == s (pairs between two segments before F are not computed)
+    points (D,3), moments (D,3) float32 sorted by segment, starts (S+1,) int64, F = first_coupled -> (S, S-F) float64: M[s, t-F] = sum over i in segment s, j in segment t >= F (t != s) of the dipole pair kernel (3 (m_i.d)(m_j.d) - (m_i.m_j)|d|^2) / (|d|^2 + h^2)^2.5, d = x_j - x_i; zero where t == s (pairs between two segments before F are not computed); portable: the scalar loop, not AVX2
     """
 def edge_gather_backward_f32(grad: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], F: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> tuple:
     """

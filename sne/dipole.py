@@ -17,25 +17,27 @@ How:
 1. Segments: the tree is cut where the confidence is below `TAU` (0.95), and where an edge's
    chord leaves the tangent plane of either end by more than ~30 deg (`CHORD`: creases and
    thin-wall crossings, where parallel normals say nothing about the signs); each subtree
-   keeps one sign. A subsample is segmented over its own k-NN graph: the components of the
-   edges whose oriented normals agree by ``n_i . n_j >= TAU`` (without the chord cut, which
-   split a sample of a noisy 100k cloud too finely). A settled component is one segment.
-2. Dipoles: all points up to `MAX_DIPOLES` (10k); beyond, a random subsample of that many,
-   segmented on its own k-NN graph. Area ``a_i``: the squared distance to the 10th neighbour;
-   smoothing h: the median of that distance.
+   keeps one sign. A settled component is one segment.
+2. Dipoles: every point up to `MAX_DIPOLES` (10k); beyond, a random sample of that many,
+   segmented over its own k-NN graph (the components of the edges whose oriented normals
+   agree by ``n_i . n_j >= TAU``; no chord cut, which split a sample of a noisy 100k cloud
+   too finely). Area ``a_i``: the squared distance to the k-th neighbour (the tree's, or
+   the sample's 10th); smoothing h: the median of that distance.
 3. ``E(s) = s^T M s``, ``M[S, T] = sum_{i in S, j in T} K_ij`` (`sne._core.dipole_segment_matrix`,
-   O(D^2), threaded; K is ``m_i . grad w_j(x_i)`` with only the denominator smoothed: smoothing
-   the numerator as well makes both sides of a plate thinner than h prefer parallel normals,
-   and cost octagonal_pocket's low-noise cloud 83.5 -> 75.8 %).
-4. Signs: single flips (largest gain first) from the tree's signs, and from the signs of the
-   three lowest eigenvectors of ``D^-1/2 M D^-1/2`` (D: the row sums of |M|; dense eigh up to
-   64 segments, Lanczos beyond), each polished by single flips; the lowest energy wins. Each
-   component's largest segment and every settled component keep their signs (the outward
-   check runs again afterwards). Single flips alone barely help: a wrongly signed region falls
-   into many small segments that are all wrong together, and only the spectral starts move
-   them at once.
-5. With a subsample, each point of the cloud takes its nearest dipole's flip, and each
-   segment of the cloud's own tree the majority of its points' flips.
+   O(D^2) pairs, threaded; K is ``m_i . grad w_j(x_i)`` with only the denominator smoothed:
+   smoothing the numerator as well makes both sides of a plate thinner than h prefer parallel
+   normals, and cost octagonal_pocket's low-noise cloud 83.5 -> 75.8 %).
+4. Signs of the coupled segments (more than `_SMALL` points, or frozen): single flips (largest
+   gain first) from the tree's signs, and from the signs of the three lowest eigenvectors of
+   ``D^-1/2 M D^-1/2`` (D: the row sums of |M|; Lanczos), each polished by single flips; the
+   lowest energy wins. Each component's largest segment and every settled component keep their
+   signs (the outward check is recounted afterwards). Single flips alone barely help: a wrongly
+   signed region falls into many small segments that are all wrong together, and only the
+   spectral starts move them at once.
+5. The small segments (~80-90 % of a noisy cloud's) then take the sign the coupled ones' field
+   asks for; they never pull each other.
+6. With a sample, a segment of the cloud's own tree (cut at `TAU` only) takes the majority of
+   its points' nearest dipoles' flips.
 
 Measured in bench/RESULTS.md (Orientation, "Dipole refinement").
 """
@@ -64,8 +66,8 @@ _MIN_DIPOLES = 1_000
 #: others, after those are solved: ~90 % of the segments of a noisy cloud, so the (B, B)
 #: problem is small.
 _SMALL = 2
-# A subsample's own graph cuts more edges per point than the full cloud's tree (its
-# neighbours are farther apart), so the count shrinks by more than the segment excess.
+# A sample's own graph cuts more edges per point than the full cloud's tree (its neighbours
+# are farther apart), so the count shrinks by more than the segment excess.
 _SHRINK = 0.8
 _AREA_K = 10
 _GRAPH_K = 10
@@ -148,8 +150,8 @@ def _minimise(core, M: np.ndarray, frozen: np.ndarray, comp_of_seg: np.ndarray) 
         # float32 for the eigenvectors: the Lanczos steps are bound by reading A, and only
         # the signs of the result are used (then polished against the float64 M)
         A = M.astype(np.float32)
-        d = np.sqrt(np.abs(A).sum(axis=1, dtype=np.float64) + 1e-300)
-        inv = (1.0 / d).astype(np.float32)
+        d = np.sqrt(np.abs(A).sum(axis=1, dtype=np.float64))
+        inv = np.divide(1.0, d, out=np.zeros_like(d), where=d > 1e-30).astype(np.float32)  # a row of zeros stays 0
         A *= inv[:, None]
         A *= inv[None, :]
         V = _lowest_eigenvectors(A, min(_SPECTRAL_STARTS, S))
@@ -159,7 +161,7 @@ def _minimise(core, M: np.ndarray, frozen: np.ndarray, comp_of_seg: np.ndarray) 
         first_frozen[comp_of_seg[fz[::-1]]] = fz[::-1]  # any frozen segment of each component
         anchor = first_frozen[comp_of_seg]
         for col in range(V.shape[1]):
-            v = np.where(V[:, col] / d < 0, -1.0, 1.0)
+            v = np.where(V[:, col] * inv < 0, -1.0, 1.0)
             v *= np.where(anchor >= 0, v[np.maximum(anchor, 0)], 1.0)  # frozen segments at +1
             v[frozen] = 1.0
             v, e = core.dipole_polish(M, v, M @ v, frozen)
@@ -184,8 +186,9 @@ def refine_signs(core, pts: np.ndarray, normals: np.ndarray, parent: np.ndarray,
     seg_full = tree_segments(core, parent, confidence, *((pts, normals) if m <= MAX_DIPOLES else ()))
     settled = np.asarray(settled if settled is not None else [], dtype=np.int64)
     in_settled = np.isin(labels, settled) if len(settled) else np.zeros(m, dtype=bool)
-    # All points up to MAX_DIPOLES; fewer where that gives more than MAX_SEGMENTS segments
-    # (very noisy clouds), so that the (S, S) work stays within a few times the tree's cost.
+    # Every point up to MAX_DIPOLES, else a sample; fewer where that leaves more than
+    # MAX_SEGMENTS coupled (or MAX_MATRIX_SEGMENTS in all) segments, so that the O(B^2) and
+    # O(S B) work stays within a few times the tree's cost.
     count = min(m, MAX_DIPOLES)
     for _ in range(4):
         if count == m:

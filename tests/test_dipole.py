@@ -35,8 +35,8 @@ def test_segment_matrix_matches_brute_force(n, nseg, first):
     seg[: min(n, 2)] = 0
     starts = np.searchsorted(seg, np.arange(nseg + 2)).astype(np.int64)  # the last segment is empty
     ref = _brute_matrix(p, m, seg, nseg + 1, 0.05)[:, first:]
-    for workers in (1, 2):
-        got = _core.dipole_segment_matrix(p, m, starts, first, 0.05, workers)
+    for workers, portable in ((1, False), (2, False), (2, True)):  # AVX2 (where the CPU has it) and scalar
+        got = _core.dipole_segment_matrix(p, m, starts, first, 0.05, workers, portable)
         assert got.shape == (nseg + 1, nseg + 1 - first)
         # the block between two segments before `first` is not computed
         np.testing.assert_allclose(got[first:], ref[first:], rtol=2e-5, atol=2e-5 * np.abs(ref).max() + 1e-30)
