@@ -19,10 +19,11 @@ How:
    thin-wall crossings, where parallel normals say nothing about the signs); each subtree
    keeps one sign. A settled component is one segment.
 2. Dipoles: every point up to `MAX_DIPOLES` (10k); beyond, a random sample of that many,
-   segmented over its own k-NN graph (the components of the edges whose oriented normals
-   agree by ``n_i . n_j >= TAU``; no chord cut, which split a sample of a noisy 100k cloud
-   too finely). Area ``a_i``: the squared distance to the k-th neighbour (the tree's, or
-   the sample's 10th); smoothing h: the median of that distance.
+   each carrying the area-weighted sum of the oriented normals of the cloud points nearest
+   to it (a denoised normal), segmented over its own k-NN graph (the components of the
+   edges whose normals agree by ``n_i . n_j >= TAU``; no chord cut, which split a sample of a
+   noisy 100k cloud too finely). Area ``a_i``: the squared distance to the k-th neighbour
+   (the tree's, or the sample's 10th); smoothing h: the median of that distance.
 3. ``E(s) = s^T M s``, ``M[S, T] = sum_{i in S, j in T} K_ij`` (`sne._core.dipole_segment_matrix`,
    O(D^2) pairs, threaded; K is ``m_i . grad w_j(x_i)`` with only the denominator smoothed:
    smoothing the numerator as well makes both sides of a plate thinner than h prefer parallel
@@ -197,7 +198,17 @@ def refine_signs(core, pts: np.ndarray, normals: np.ndarray, parent: np.ndarray,
         else:
             idx = np.sort(np.random.default_rng(0).choice(m, count, replace=False))
             P = np.ascontiguousarray(pts[idx])
-            N = np.ascontiguousarray(normals[idx], dtype=np.float32)
+            # Each dipole carries the cloud points nearest to it: their oriented normals summed,
+            # weighted by area (a denoised normal; the sample's own normals made the step a wash
+            # at 100k points, 9 better / 16 worse, bench/RESULTS.md).
+            _, near = core.KDTree(P, 16).query(pts, 1, workers)
+            near = near.ravel()
+            weight = np.ones(m) if knn_sq is None else np.asarray(knn_sq, dtype=np.float64)
+            total = np.stack([np.bincount(near, weights=weight * normals[:, c], minlength=count) for c in range(3)],
+                             axis=1)
+            length = np.linalg.norm(total, axis=1, keepdims=True)
+            N = np.where(length > 0, total / np.where(length > 0, length, 1.0), normals[idx])
+            N = np.ascontiguousarray(N, dtype=np.float32)
             seg = _graph_segments(core, P, N, TAU, workers)
             lab = labels[idx]
         sub_settled = in_settled if idx is None else in_settled[idx]
@@ -260,8 +271,7 @@ def refine_signs(core, pts: np.ndarray, normals: np.ndarray, parent: np.ndarray,
     if idx is None:
         sign = flip
     else:  # each cloud segment takes the majority of its points' nearest dipoles' flips
-        _, near = core.KDTree(P, 16).query(pts, 1, workers)
-        vote = np.bincount(seg_full, weights=flip[near.ravel()], minlength=int(seg_full.max()) + 1)
+        vote = np.bincount(seg_full, weights=flip[near], minlength=int(seg_full.max()) + 1)
         sign = np.where(vote[seg_full] < 0, -1.0, 1.0)
     sign[in_settled] = 1.0
     info["dipole_flipped_points"] = int(np.count_nonzero(sign < 0))
