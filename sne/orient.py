@@ -420,6 +420,15 @@ def orient_normals(
                     else:
                         flip2, votes, _ = outward_check(oriented * (flip[labels] * dsign).astype(np.float32)[:, None])
                         flip = flip * flip2
+                    # Where the grid decides nothing (open or leaky surfaces, thin plates), the
+                    # component's sign stays its seed's (an axis-extreme point, normal along the
+                    # axis), which the flips may have turned: turn the whole component back.
+                    undecided = votes.sum(axis=1) == 0
+                    if walled is not None and len(walled):
+                        undecided[np.asarray(walled, dtype=np.int64)] = False
+                    roots = order[np.flatnonzero(parent_m < 0)]
+                    turned = roots[undecided[labels[roots]] & (dsign[roots] < 0)]
+                    flip[np.unique(labels[turned])] *= -1.0
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
