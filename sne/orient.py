@@ -421,14 +421,14 @@ def orient_normals(
                         flip2, votes, _ = outward_check(oriented * (flip[labels] * dsign).astype(np.float32)[:, None])
                         flip = flip * flip2
                     # Where the grid decides nothing (open or leaky surfaces, thin plates), the
-                    # component's sign stays its seed's (an axis-extreme point, normal along the
-                    # axis), which the flips may have turned: turn the whole component back.
+                    # tree's global sign (from its seed) stays the majority's: a component whose
+                    # points the flips turned for the most part is turned back as a whole.
                     undecided = votes.sum(axis=1) == 0
                     if walled is not None and len(walled):
                         undecided[np.asarray(walled, dtype=np.int64)] = False
-                    roots = order[np.flatnonzero(parent_m < 0)]
-                    turned = roots[undecided[labels[roots]] & (dsign[roots] < 0)]
-                    flip[np.unique(labels[turned])] *= -1.0
+                    turned = np.bincount(labels, weights=dsign < 0, minlength=n_comp)
+                    back = undecided & (turned > 0.5 * np.bincount(labels, minlength=n_comp))
+                    flip[back] *= -1.0
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
