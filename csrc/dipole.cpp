@@ -20,13 +20,13 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
-#include <numeric>
 #include <stdexcept>
 #include <vector>
 
 #include "common.h"
 #include "parallel.h"
 #include "simd.h"
+#include "unionfind.h"
 
 namespace sne {
 namespace {
@@ -238,9 +238,10 @@ py::tuple dipole_polish(const darray& matrix, const darray& signs, const darray&
 }
 
 // Connected components of the undirected graph (n vertices, edges (E, 2)): labels
-// 0..C-1 in order of each component's smallest vertex. Union-find with path halving.
+// 0..C-1 in order of each component's smallest vertex.
 py::array_t<int64_t> segment_labels(int64_t n, const iarray& edges) {
-  if (n < 0) throw std::invalid_argument("n must be >= 0");
+  if (n < 0 || static_cast<uint64_t>(n) > kMaxPoints)
+    throw std::invalid_argument("n must be in [0, " + std::to_string(kMaxPoints) + "]");
   require_shape(edges, "edges", {-1, 2});
   const int64_t E = edges.shape(0);
   const int64_t* ed = edges.data();
@@ -250,20 +251,14 @@ py::array_t<int64_t> segment_labels(int64_t n, const iarray& edges) {
   int64_t* lab = out.mutable_data();
   {
     py::gil_scoped_release release;
-    std::vector<int64_t> up(static_cast<size_t>(n));
-    std::iota(up.begin(), up.end(), int64_t(0));
-    auto find = [&](int64_t v) {
-      while (up[v] != v) v = up[v] = up[up[v]];
-      return v;
-    };
-    for (int64_t t = 0; t < E; ++t) {
-      const int64_t a = find(ed[2 * t]), b = find(ed[2 * t + 1]);
-      if (a != b) up[std::max(a, b)] = std::min(a, b);  // the smaller root wins: labels follow vertex order
-    }
+    UnionFind uf(static_cast<size_t>(n));
+    for (int64_t t = 0; t < E; ++t) uf.unite(static_cast<uint32_t>(ed[2 * t]), static_cast<uint32_t>(ed[2 * t + 1]));
+    std::vector<int64_t> root_label(static_cast<size_t>(n), -1);
     int64_t count = 0;
     for (int64_t v = 0; v < n; ++v) {
-      const int64_t r = find(v);
-      lab[v] = r == v ? count++ : lab[r];
+      int64_t& l = root_label[uf.find(static_cast<uint32_t>(v))];
+      if (l < 0) l = count++;  // first seen at the component's smallest vertex
+      lab[v] = l;
     }
   }
   return out;

@@ -33,12 +33,12 @@
 #include <cstring>
 #include <limits>
 #include <mutex>
-#include <numeric>
 #include <vector>
 
 #include "common.h"
 #include "leaftree.h"
 #include "parallel.h"
+#include "unionfind.h"
 
 namespace sne {
 namespace {
@@ -339,30 +339,6 @@ std::vector<uint32_t> sort_edges(const std::vector<float>& cost) {
   return idx;
 }
 
-struct UnionFind {
-  std::vector<uint32_t> parent, size;
-  uint64_t steps = 0;  // parent-pointer hops, the work that could degrade
-  explicit UnionFind(size_t n) : parent(n), size(n, 1) {
-    std::iota(parent.begin(), parent.end(), 0u);
-  }
-  uint32_t find(uint32_t x) {
-    while (parent[x] != x) {
-      parent[x] = parent[parent[x]];
-      x = parent[x];
-      ++steps;
-    }
-    return x;
-  }
-  bool unite(uint32_t x, uint32_t y) {
-    x = find(x);
-    y = find(y);
-    if (x == y) return false;
-    if (size[x] < size[y]) std::swap(x, y);
-    parent[y] = x;
-    size[x] += size[y];
-    return true;
-  }
-};
 
 py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers) {
   check_cloud(pts, nrm);

@@ -167,7 +167,7 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     the median time a point. `settled`: component indices whose sign is known already
     (walled ones): they stay in the grid (their points occupy voxels) but are not decided
     or retried."""
-    point_votes = np.zeros(len(pts), dtype=np.int8)
+    n_all = len(pts)
     inside = None
     if inlier_box is not None:
         lo, hi = np.asarray(inlier_box[0], dtype=np.float64), np.asarray(inlier_box[1], dtype=np.float64)
@@ -189,7 +189,7 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     flip = np.ones(n_comp)
     final = np.zeros((n_comp, 2), dtype=np.int64)
     if not cell > 0:  # a single location: nothing to decide
-        return flip, final, point_votes
+        return flip, final, np.zeros(n_all, dtype=np.int8)
     decided_votes = np.zeros(len(pts), dtype=np.int8)
     sizes = np.bincount(labels, minlength=n_comp)
     undecided = np.ones(n_comp, dtype=bool)
@@ -210,9 +210,9 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
         if cell > extent / _MIN_CELLS_PER_AXIS:
             break
     if inside is None:
-        point_votes = decided_votes
-    else:
-        point_votes[inside] = decided_votes
+        return flip, final, decided_votes
+    point_votes = np.zeros(n_all, dtype=np.int8)  # the strays outside the grid do not vote
+    point_votes[inside] = decided_votes
     return flip, final, point_votes
 
 
@@ -221,6 +221,36 @@ def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     by at least `_MIN_MAJORITY` to one."""
     return (votes.sum(axis=1) >= np.maximum(8, _MIN_VOTE_FRACTION * sizes)) \
         & (votes.max(axis=1) >= _MIN_MAJORITY * votes.min(axis=1))
+
+
+def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.ndarray, dsign: np.ndarray,
+                         labels: np.ndarray, walled, rerun):
+    """The outward decision again after the dipole flips `dsign` `(M,)`: a component's largest
+    segment (which kept its sign) need not be its majority. A flip negates a point's vote on
+    the same grid, so the decided components are recounted from `point_votes` (relative to
+    the tree's signs, as the first decision was); if one is no longer decisive, `rerun()`
+    runs the whole check on the flipped normals. Where the grid decides nothing (open or
+    leaky surfaces, thin plates), the tree's global sign (from its seed) stays the
+    majority's: a component whose points the flips turned for the most part is turned back
+    as a whole. Returns the new `(flip (C,), votes (C, 2))`."""
+    n_comp = len(flip)
+    sizes = np.bincount(labels, minlength=n_comp)
+    pv = point_votes * dsign
+    recount = np.stack([np.bincount(labels, weights=pv > 0, minlength=n_comp),
+                        np.bincount(labels, weights=pv < 0, minlength=n_comp)], axis=1).astype(np.int64)
+    was = votes.sum(axis=1) > 0
+    if np.all(_decisive(recount, sizes)[was]):
+        flip = np.where(was, np.where(recount[:, 1] > recount[:, 0], -1.0, 1.0), flip)
+        votes = np.where(was[:, None], recount, votes)
+    else:
+        flip2, votes, _ = rerun()
+        flip = flip * flip2
+    undecided = votes.sum(axis=1) == 0
+    if walled is not None and len(walled):
+        undecided[np.asarray(walled, dtype=np.int64)] = False
+    turned = np.bincount(labels, weights=dsign < 0, minlength=n_comp)
+    flip[undecided & (turned > 0.5 * sizes)] *= -1.0  # flip is a new array on both branches
+    return flip, votes
 
 
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
@@ -402,33 +432,11 @@ def orient_normals(
                                               knn_sq_m)
                 info.update(dinfo)
                 if dinfo["dipole_flipped_points"]:
-                    # The outward decision again: a component's largest segment (which kept
-                    # its sign) need not be its majority. A flip negates a point's vote on
-                    # the same grid, so the decided components are recounted; if one is no
-                    # longer decisive, the whole check runs again.
                     dsign = np.take(dsign_m, inverse)
                     sign = sign * dsign
-                    pv = point_votes * dsign
-                    n_comp = int(mst_info["n_components"])
-                    recount = np.stack([np.bincount(labels, weights=pv > 0, minlength=n_comp),
-                                        np.bincount(labels, weights=pv < 0, minlength=n_comp)], axis=1).astype(np.int64)
-                    was = votes.sum(axis=1) > 0
-                    if np.all(_decisive(recount, np.bincount(labels, minlength=n_comp))[was]):
-                        # the votes are relative to the tree's signs, as the first decision was
-                        flip = np.where(was, np.where(recount[:, 1] > recount[:, 0], -1.0, 1.0), flip)
-                        votes = np.where(was[:, None], recount, votes)
-                    else:
-                        flip2, votes, _ = outward_check(oriented * (flip[labels] * dsign).astype(np.float32)[:, None])
-                        flip = flip * flip2
-                    # Where the grid decides nothing (open or leaky surfaces, thin plates), the
-                    # tree's global sign (from its seed) stays the majority's: a component whose
-                    # points the flips turned for the most part is turned back as a whole.
-                    undecided = votes.sum(axis=1) == 0
-                    if walled is not None and len(walled):
-                        undecided[np.asarray(walled, dtype=np.int64)] = False
-                    turned = np.bincount(labels, weights=dsign < 0, minlength=n_comp)
-                    back = undecided & (turned > 0.5 * np.bincount(labels, minlength=n_comp))
-                    flip[back] *= -1.0
+                    flip, votes = _outward_after_flips(flip, votes, point_votes, dsign, labels, walled,
+                                                       lambda: outward_check(oriented * (flip[labels] * dsign)
+                                                                             .astype(np.float32)[:, None]))
             sign = sign * flip[labels]
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
