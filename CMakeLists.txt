@@ -37,6 +37,7 @@ pybind11_add_module(_core
   csrc/raycast.cpp
   csrc/orient.cpp
   csrc/dipole.cpp
+  csrc/engine.cpp
 )
 target_link_libraries(_core PRIVATE nanoflann::nanoflann Threads::Threads)
 # OpenMP (libgomp, as torch uses) lets the C++ loops share torch's thread pool;

@@ -10,7 +10,9 @@ three conditions measured in one run:
 * busy: one unrelated CPU-bound process beside it (`while True: pass`);
 * pair: two copies of the same command started together (the slower one counts).
 
-"sne" is the default (one cover pass), "sne-two-pass" the optional two-pass cover (`cover_passes=2`).
+"sne" is the default (one cover pass), "sne-two-pass" the optional two-pass cover (`cover_passes=2`),
+"sne-op-by-op" the default run op by op from Python instead of by the C++ engine
+(`SNE_MODEL_ENGINE=0`, the path before the engine existed).
 
 The issue-12 targets are ratios: busy/solo and pair/solo at most 2.5 for every method,
 and the model's solo time at most 10x Open3D's PCA (k=30). Before timing, each method's
@@ -31,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r"""
-import json, sys, time
+import json, os, sys, time
 sys.path.insert(0, {root!r})
 import numpy as np
 method, path, out = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -44,8 +46,10 @@ if method == "open3d":
     dt = time.perf_counter() - t
     n = np.asarray(pc.normals)
 else:
+    if method == "sne-op-by-op":  # the model op by op from Python, without the C++ engine
+        os.environ["SNE_MODEL_ENGINE"] = "0"
     import sne
-    kw = {{"sne": dict(method="sne"), "sne-intra-op": dict(method="sne", parallel="intra-op"),
+    kw = {{"sne": dict(method="sne"), "sne-op-by-op": dict(method="sne"), "sne-intra-op": dict(method="sne", parallel="intra-op"),
           "sne-two-pass": dict(method="sne", cover_passes=2),
           "pca": dict(method="pca", k=30), "jet": dict(method="jet", k=30)}}[method]
     if kw["method"] == "sne":
@@ -119,6 +123,10 @@ def main() -> int:
     if "sne" in rows and "sne-intra-op" in rows:
         err = unoriented_deg(np.load(args.out / "sne.npy"), np.load(args.out / "sne-intra-op.npy"))
         assert np.percentile(err, 99.9) < 0.5, f"the model's two parallel modes disagree: {err.max():.3f} deg"
+    if "sne" in rows and "sne-op-by-op" in rows:
+        err = unoriented_deg(np.load(args.out / "sne.npy"), np.load(args.out / "sne-op-by-op.npy"))
+        assert np.percentile(err, 99.9) < 0.5, f"the engine and the op-by-op path disagree: {err.max():.3f} deg"
+        print(f"engine vs op by op: max {err.max():.4f} deg, 99.9th percentile {np.percentile(err, 99.9):.4f} deg")
     if "pca" in rows:
         n = np.load(args.out / "pca.npy")
         sub = np.arange(0, len(pts), 97)
@@ -134,7 +142,7 @@ def main() -> int:
         assert np.percentile(unoriented_deg(n[sub], ref), 99) < 0.5, "sne PCA disagrees with NumPy PCA"
     if "open3d" in rows:
         base = rows["open3d"][0]
-        for m in ("sne", "sne-two-pass", "sne-intra-op", "pca", "jet"):
+        for m in ("sne", "sne-op-by-op", "sne-two-pass", "sne-intra-op", "pca", "jet"):
             if m in rows:
                 print(f"{m:<13} solo = {rows[m][0] / base:.1f}x Open3D PCA k=30 time ({base:.3f} s)")
     return 0

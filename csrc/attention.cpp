@@ -23,6 +23,7 @@
 
 #include <pybind11/stl.h>
 
+#include "attention.h"
 #include "common.h"
 #include "parallel.h"
 
@@ -262,6 +263,23 @@ std::string attention_kernel_name(int64_t D, bool portable) {
 }
 
 }  // namespace
+
+bool attention_patch_supported(int64_t D) { return pick_kernel(D, false) != &attend_portable; }
+
+void attention_patch(const float* qkv, float* out, int64_t P, int64_t H, int64_t D, const float* bias,
+                     float scale) {
+  const Shape sh{1, P, H, D, bias};
+  const Kernel kernel = pick_kernel(D, false);
+  const int64_t Pp = (P + 15) / 16 * 16;
+  thread_local Scratch w;
+  thread_local int64_t shape_d = -1, shape_p = -1;
+  if (shape_d != D || shape_p != P) {  // same shape: the zero padding past P is still zero
+    w.resize(D, Pp);
+    shape_d = D;
+    shape_p = P;
+  }
+  for (int64_t h = 0; h < H; ++h) kernel(qkv, out, sh, scale, 0, h, w);
+}
 
 void register_attention(py::module_& m) {
   using namespace pybind11::literals;

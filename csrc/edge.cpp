@@ -24,10 +24,38 @@
 #include <type_traits>
 
 #include "common.h"
+#include "edge.h"
 #include "parallel.h"
 #include "simd.h"
 
 namespace sne {
+#ifdef SNE_X86_SIMD
+// One output row of the inference gather-max, float32, C % 8 == 0, indices already checked: the max over the K
+// neighbour rows of a (row stride C2), plus the centre term, then LeakyReLU. The module is
+// built for the baseline ISA, where the generic loop ran 8-wide at best; this keeps four
+// 8-wide running maxima in registers across the neighbours.
+__attribute__((target("avx2,fma"))) void gather_max_row_avx2(float* o, const float* a, const int64_t* g, int64_t K,
+                                                              int64_t P, int64_t C2, int64_t C, const float* cen,
+                                                              float slope) {
+  const __m256 zero = _mm256_setzero_ps(), sl = _mm256_set1_ps(slope);
+  for (int64_t q0 = 0; q0 < C; q0 += 32) {
+    const int nv = static_cast<int>(std::min<int64_t>(4, (C - q0) / 8));
+    __m256 m[4];
+    const float* src = a + g[0] * C2 + q0;
+    for (int v = 0; v < nv; ++v) m[v] = _mm256_loadu_ps(src + 8 * v);
+    for (int64_t s = 1; s < K; ++s) {
+      src = a + g[s] * C2 + q0;
+      for (int v = 0; v < nv; ++v) m[v] = _mm256_max_ps(m[v], _mm256_loadu_ps(src + 8 * v));
+    }
+    for (int v = 0; v < nv; ++v) {
+      const __m256 z = _mm256_add_ps(m[v], _mm256_loadu_ps(cen + q0 + 8 * v));
+      const __m256 pos = _mm256_cmp_ps(z, zero, _CMP_GT_OQ);
+      _mm256_storeu_ps(o + q0 + 8 * v, _mm256_blendv_ps(_mm256_mul_ps(sl, z), z, pos));
+    }
+  }
+}
+#endif
+
 namespace {
 
 template <class T>
@@ -164,32 +192,6 @@ inline void max_only(T* __restrict o, const T* __restrict src, int64_t C) {
   for (int64_t q = 0; q < C; ++q) o[q] = o[q] < src[q] ? src[q] : o[q];
 }
 
-#ifdef SNE_X86_SIMD
-// One output row of the inference gather-max, float32, C % 8 == 0: the max over the K
-// neighbour rows of a (row stride C2), plus the centre term, then LeakyReLU. The module is
-// built for the baseline ISA, where the generic loop ran 8-wide at best; this keeps four
-// 8-wide running maxima in registers across the neighbours.
-__attribute__((target("avx2,fma"))) void gather_max_row_avx2(float* o, const float* a, const int64_t* g, int64_t K,
-                                                              int64_t P, int64_t C2, int64_t C, const float* cen,
-                                                              float slope) {
-  const __m256 zero = _mm256_setzero_ps(), sl = _mm256_set1_ps(slope);
-  for (int64_t q0 = 0; q0 < C; q0 += 32) {
-    const int nv = static_cast<int>(std::min<int64_t>(4, (C - q0) / 8));
-    __m256 m[4];
-    const float* src = a + checked(g[0], P) * C2 + q0;
-    for (int v = 0; v < nv; ++v) m[v] = _mm256_loadu_ps(src + 8 * v);
-    for (int64_t s = 1; s < K; ++s) {
-      src = a + checked(g[s], P) * C2 + q0;
-      for (int v = 0; v < nv; ++v) m[v] = _mm256_max_ps(m[v], _mm256_loadu_ps(src + 8 * v));
-    }
-    for (int v = 0; v < nv; ++v) {
-      const __m256 z = _mm256_add_ps(m[v], _mm256_loadu_ps(cen + q0 + 8 * v));
-      const __m256 pos = _mm256_cmp_ps(z, zero, _CMP_GT_OQ);
-      _mm256_storeu_ps(o + q0 + 8 * v, _mm256_blendv_ps(_mm256_mul_ps(sl, z), z, pos));
-    }
-  }
-}
-#endif
 
 template <class T>
 py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool with_argmax) {
@@ -224,6 +226,7 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool
 #ifdef SNE_X86_SIMD
         if constexpr (std::is_same_v<T, float>) {
           if (avx2) {
+            for (int64_t s = 0; s < K; ++s) checked(g[s], P);
             gather_max_row_avx2(o, ap + b * P * C2, g, K, P, C2, C, cen, sl);
             continue;
           }

@@ -19,10 +19,11 @@ void register_merge(py::module_& m);
 void register_raycast(py::module_& m);
 void register_orient(py::module_& m);
 void register_dipole(py::module_& m);
+void register_engine(py::module_& m);
 }  // namespace sne
 
 PYBIND11_MODULE(_core, m) {
-  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation, dipole interactions";
+  m.doc() = "sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation, dipole interactions, model inference engine";
   sne::register_knn(m);
   sne::register_patches(m);
   sne::register_graph(m);
@@ -34,6 +35,7 @@ PYBIND11_MODULE(_core, m) {
   sne::register_raycast(m);
   sne::register_orient(m);
   sne::register_dipole(m);
+  sne::register_engine(m);
 
   py::dict info;
   info["nanoflann_version"] = SNE_NANOFLANN_VERSION_STR;

@@ -23,9 +23,33 @@
 
 #include "common.h"
 #include "parallel.h"
+#include "pointwise.h"
 #include "simd.h"
 
 namespace sne {
+#ifdef SNE_X86_SIMD
+__attribute__((target("avx2,fma"))) void layer_norm_row_avx2(const float* x, float* y, const float* gamma,
+                                                              const float* beta, int64_t C, float eps, bool add) {
+  const __m256 inv_c = _mm256_set1_ps(1.0f / static_cast<float>(C));
+  __m256 s = _mm256_setzero_ps();
+  for (int64_t c = 0; c < C; c += 8) s = _mm256_add_ps(s, _mm256_loadu_ps(x + c));
+  const __m256 mean = _mm256_mul_ps(_mm256_set1_ps(simd::hsum(s)), inv_c);
+  __m256 q = _mm256_setzero_ps();  // two passes (row in L1): no cancellation in the variance
+  for (int64_t c = 0; c < C; c += 8) {
+    const __m256 d = _mm256_sub_ps(_mm256_loadu_ps(x + c), mean);
+    q = _mm256_fmadd_ps(d, d, q);
+  }
+  const float var = simd::hsum(q) / static_cast<float>(C);
+  const __m256 rstd = _mm256_set1_ps(1.0f / std::sqrt(var + eps));
+  for (int64_t c = 0; c < C; c += 8) {
+    const __m256 d = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(x + c), mean), rstd);
+    __m256 v = _mm256_fmadd_ps(d, _mm256_loadu_ps(gamma + c), _mm256_loadu_ps(beta + c));
+    if (add) v = _mm256_add_ps(v, _mm256_loadu_ps(y + c));
+    _mm256_storeu_ps(y + c, v);
+  }
+}
+#endif
+
 namespace {
 
 using carray = py::array_t<float, py::array::c_style>;
@@ -95,55 +119,16 @@ void bias_gelu_portable(float* x, const float* bias, int64_t C, int64_t r0, int6
 // Rows whose width is a multiple of 8; the portable path takes the others.
 __attribute__((target("avx2,fma"))) void layer_norm_avx2(const NormArgs& a, int64_t r0, int64_t r1) {
   const int64_t C = a.C;
-  const float *g = a.gamma, *b = a.beta, *bias = a.bias, *carry = a.carry;
-  const __m256 inv_c = _mm256_set1_ps(1.0f / static_cast<float>(C));
   for (int64_t r = r0; r < r1; ++r) {
     float* xr = a.x + r * C;
-    float* yr = a.y + r * C;
-    __m256 s = _mm256_setzero_ps();
-    for (int64_t c = 0; c < C; c += 8) {
-      __m256 v = _mm256_loadu_ps(xr + c);
-      if (bias) {
-        v = _mm256_add_ps(v, _mm256_loadu_ps(bias + c));
-        _mm256_storeu_ps(xr + c, v);
-      }
-      s = _mm256_add_ps(s, v);
-    }
-    const __m256 mean = _mm256_mul_ps(_mm256_set1_ps(simd::hsum(s)), inv_c);
-    __m256 q = _mm256_setzero_ps();  // two passes (row in L1): no cancellation in the variance
-    for (int64_t c = 0; c < C; c += 8) {
-      const __m256 d = _mm256_sub_ps(_mm256_loadu_ps(xr + c), mean);
-      q = _mm256_fmadd_ps(d, d, q);
-    }
-    const float var = simd::hsum(q) / static_cast<float>(C);
-    const __m256 rstd = _mm256_set1_ps(1.0f / std::sqrt(var + a.eps));
-    for (int64_t c = 0; c < C; c += 8) {
-      const __m256 v = _mm256_loadu_ps(xr + c);
-      const __m256 d = _mm256_mul_ps(_mm256_sub_ps(v, mean), rstd);
-      _mm256_storeu_ps(yr + c, _mm256_fmadd_ps(d, _mm256_loadu_ps(g + c), _mm256_loadu_ps(b + c)));
-      if (carry) _mm256_storeu_ps(xr + c, _mm256_add_ps(v, _mm256_loadu_ps(carry + c)));
-    }
+    if (a.bias)
+      for (int64_t c = 0; c < C; c += 8)
+        _mm256_storeu_ps(xr + c, _mm256_add_ps(_mm256_loadu_ps(xr + c), _mm256_loadu_ps(a.bias + c)));
+    layer_norm_row_avx2(xr, a.y + r * C, a.gamma, a.beta, C, a.eps, false);
+    if (a.carry)
+      for (int64_t c = 0; c < C; c += 8)
+        _mm256_storeu_ps(xr + c, _mm256_add_ps(_mm256_loadu_ps(xr + c), _mm256_loadu_ps(a.carry + c)));
   }
-}
-
-// gelu(z) = z/2 (1 + erf(z / sqrt 2)), erf by Abramowitz & Stegun 7.1.26 (absolute error
-// < 1.5e-7, the formula torch's own vectorised erf uses), exp by simd::exp2_nonpos.
-__attribute__((target("avx2,fma"))) inline __m256 gelu8(__m256 z) {
-  const __m256 sign = _mm256_set1_ps(-0.0f);
-  const __m256 u = _mm256_mul_ps(z, _mm256_set1_ps(0.70710678118654752f));
-  const __m256 a = _mm256_andnot_ps(sign, u);  // |u|
-  const __m256 one = _mm256_set1_ps(1.0f);
-  const __m256 t = _mm256_div_ps(one, _mm256_fmadd_ps(_mm256_set1_ps(0.3275911f), a, one));
-  __m256 p = _mm256_set1_ps(1.061405429f);
-  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(-1.453152027f));
-  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(1.421413741f));
-  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(-0.284496736f));
-  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(0.254829592f));
-  p = _mm256_mul_ps(p, t);
-  const __m256 e = simd::exp2_nonpos(_mm256_mul_ps(_mm256_mul_ps(a, a), _mm256_set1_ps(-1.44269504088896341f)));
-  const __m256 erf_abs = _mm256_fnmadd_ps(p, e, one);                       // erf(|u|)
-  const __m256 erf_u = _mm256_or_ps(erf_abs, _mm256_and_ps(sign, u));       // sign of u
-  return _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5f), z), _mm256_add_ps(one, erf_u));
 }
 
 __attribute__((target("avx2,fma"))) void bias_gelu_avx2(float* x, const float* bias, int64_t C, int64_t r0,
@@ -153,7 +138,7 @@ __attribute__((target("avx2,fma"))) void bias_gelu_avx2(float* x, const float* b
     for (int64_t c = 0; c < C; c += 8) {
       __m256 z = _mm256_loadu_ps(xr + c);
       if (bias) z = _mm256_add_ps(z, _mm256_loadu_ps(bias + c));
-      _mm256_storeu_ps(xr + c, gelu8(z));
+      _mm256_storeu_ps(xr + c, simd::gelu8(z));
     }
   }
 }

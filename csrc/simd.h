@@ -30,6 +30,26 @@ __attribute__((target("avx2,fma"))) inline __m256 exp2_nonpos(__m256 x) {
   return _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(y), e));
 }
 
+// gelu(z) = z/2 (1 + erf(z / sqrt 2)), erf by Abramowitz & Stegun 7.1.26 (absolute error
+// < 1.5e-7, the formula torch's own vectorised erf uses), exp by exp2_nonpos.
+__attribute__((target("avx2,fma"))) inline __m256 gelu8(__m256 z) {
+  const __m256 sign = _mm256_set1_ps(-0.0f);
+  const __m256 u = _mm256_mul_ps(z, _mm256_set1_ps(0.70710678118654752f));
+  const __m256 a = _mm256_andnot_ps(sign, u);  // |u|
+  const __m256 one = _mm256_set1_ps(1.0f);
+  const __m256 t = _mm256_div_ps(one, _mm256_fmadd_ps(_mm256_set1_ps(0.3275911f), a, one));
+  __m256 p = _mm256_set1_ps(1.061405429f);
+  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(-1.453152027f));
+  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(1.421413741f));
+  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(-0.284496736f));
+  p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(0.254829592f));
+  p = _mm256_mul_ps(p, t);
+  const __m256 e = exp2_nonpos(_mm256_mul_ps(_mm256_mul_ps(a, a), _mm256_set1_ps(-1.44269504088896341f)));
+  const __m256 erf_abs = _mm256_fnmadd_ps(p, e, one);                       // erf(|u|)
+  const __m256 erf_u = _mm256_or_ps(erf_abs, _mm256_and_ps(sign, u));       // sign of u
+  return _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5f), z), _mm256_add_ps(one, erf_u));
+}
+
 __attribute__((target("avx2,fma"))) inline float hmax(__m256 v) {
   __m128 m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
   m = _mm_max_ps(m, _mm_movehl_ps(m, m));

@@ -1,13 +1,13 @@
 # Type stub of the compiled core, generated with pybind11-stubgen (pip install pybind11-stubgen;
 # PYTHONPATH=. pybind11-stubgen sne._core -o /tmp/stubs). tests/test_core_stub.py checks it names every binding.
 """
-sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation, dipole interactions
+sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation, dipole interactions, model inference engine
 """
 from __future__ import annotations
 import numpy
 import numpy.typing
 import typing
-__all__: list[str] = ['KDTree', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'dipole_polish', 'dipole_segment_matrix', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_walls', 'patch_graph', 'segment_labels']
+__all__: list[str] = ['KDTree', 'ModelEngine', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'dipole_polish', 'dipole_segment_matrix', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_walls', 'patch_graph', 'segment_labels']
 class KDTree:
     """
     kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
@@ -54,6 +54,33 @@ class TriangleBVH:
         ...
     @property
     def n_triangles(self) -> int:
+        ...
+class ModelEngine:
+    """
+    SNEtransformer inference on the CPU, one patch per thread at a time (AVX2+FMA); weights packed at construction (see sne.nn.engine)
+    """
+    @staticmethod
+    def supported(dim: typing.SupportsInt | typing.SupportsIndex, heads: typing.SupportsInt | typing.SupportsIndex, hidden: typing.SupportsInt | typing.SupportsIndex) -> bool:
+        """
+        True when this CPU and these sizes can run the engine
+        """
+    def __init__(self, dim: typing.SupportsInt | typing.SupportsIndex, heads: typing.SupportsInt | typing.SupportsIndex, hidden: typing.SupportsInt | typing.SupportsIndex, layers: list, head: dict) -> None:
+        ...
+    def forward(self, local: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], graph: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], workers: typing.SupportsInt | typing.SupportsIndex = -1) -> numpy.typing.NDArray[numpy.float32]:
+        """
+        normals (B,P,3) float32 from local (B,P,3) float32 and graph (B,P,k) int64 in-patch kNN indices
+        """
+    @property
+    def dim(self) -> int:
+        ...
+    @property
+    def heads(self) -> int:
+        ...
+    @property
+    def hidden(self) -> int:
+        ...
+    @property
+    def layers(self) -> int:
         ...
 def attention_f32(qkv: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], scale: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex = -1, portable: bool = False, bias: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None) -> numpy.typing.NDArray[numpy.float32]:
     """

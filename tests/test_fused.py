@@ -93,6 +93,7 @@ def _patches(B, P, k, seed):
 
 @pytest.mark.parametrize("dim,heads,P", [(64, 4, 256), (32, 2, 50), (24, 3, 17)])
 def test_model_fused_path_matches_torch_path(dim, heads, P, monkeypatch):
+    monkeypatch.setenv("SNE_MODEL_ENGINE", "0")  # the op-by-op path; tests/test_engine.py covers the engine
     torch.manual_seed(dim)
     model = SNETransformer(ModelConfig(patch_size=P, k_graph=8, dim=dim, layers=3, heads=heads)).eval()
     for p in model.parameters():  # non-trivial biases and norm affines

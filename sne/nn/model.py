@@ -19,9 +19,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .._validate import resolve_workers
 from ..config import dataclass_from_dict
 from .attention import attention
 from .edgeconv import EdgeConv
+from .engine import engine_for
 from .fused import bias_gelu_, fused_ok, layer_norm
 
 
@@ -124,6 +126,11 @@ class SNETransformer(nn.Module):
         if graph.ndim != 3 or graph.shape[:2] != local.shape[:2]:
             raise ValueError(f"graph must have shape (B, P, k) matching local, got {tuple(graph.shape)}")
         fused = fused_ok(local, self)  # CPU inference: the one-pass ops of sne.nn.fused
+        engine = engine_for(self) if fused else None
+        if engine is not None:  # CPU inference, AVX2: whole patches in C++ (sne.nn.engine)
+            out = engine.forward(local.contiguous().numpy(), graph.to(torch.int64).contiguous().numpy(),
+                                 resolve_workers(-1))
+            return torch.from_numpy(out)
         f = local
         for i, (conv, norm, block) in enumerate(zip(self.convs, self.conv_norms, self.blocks)):
             c = conv(local, f, graph)
