@@ -39,7 +39,7 @@ def estimate_normals(
         `sne.tiles.estimate_normals_tiled` (PCA/jet results identical; options["progress"]
         then receives a `sne.tiles.TileReport` per tile).
     options: passed on to `sne.predict.predict_normals` ("sne": model, weights, mode,
-        query_indices, batch_size, threads, device, seed, progress, chunk_size, ...)
+        query_indices, batch_size, threads or workers, device, seed, progress, chunk_size, ...)
         or `sne.classical.classical_normals` ("pca"/"jet").
     Returns `(N, 3)` float32 (for "sne" with `query_indices`, `(M, 3)`). With
     `return_info=True` returns `(normals, info)` (info from the method, plus

@@ -49,7 +49,7 @@ import numpy as np
 from . import _core
 from . import patches as _patches
 from ._signals import import_torch
-from ._validate import as_cloud, check_int, resolve_workers
+from ._validate import as_cloud, check_int, check_workers, resolve_workers
 from .cover import IDENTITY, MIN_COVER_FRACTION, check_cover_fraction, cover, select_centers
 from .dedupe import dedupe
 from .knn import KDTree
@@ -282,6 +282,7 @@ def predict_normals(
     point_ids=None,
     batch_size: int = 16,
     threads: int | None = None,
+    workers: int | None = None,
     parallel: str = "batches",
     device: str | torch.device = "cpu",
     seed: int = 0,
@@ -319,6 +320,8 @@ def predict_normals(
         the result.
     threads: threads for this call; None = the CPUs this process may use (affinity,
         cgroup quota, and at most torch's thread count: `sne._validate.resolve_workers`).
+    workers: the same in the classical methods' spelling: -1 = the CPUs this process may
+        use, >= 1 = that many threads (give `threads` or `workers`, not both).
     parallel: "batches" (default on the CPU): each thread runs whole chunks of patches
         with every op single-threaded, so the threads never wait for each other and
         the run degrades gracefully when other processes share the cores.
@@ -379,6 +382,11 @@ def predict_normals(
     batch_size = check_int(batch_size, "batch_size")
     chunk_size = check_int(chunk_size, "chunk_size", allow_none=True)
     threads = check_int(threads, "threads", allow_none=True)
+    if workers is not None:
+        if threads is not None:
+            raise ValueError("give threads or workers, not both (they mean the same)")
+        workers = check_workers(workers)
+        threads = None if workers == -1 else workers
     if parallel not in ("batches", "intra-op"):
         raise ValueError(f"parallel must be 'batches' or 'intra-op', got {parallel!r}")
     if cover_passes not in (1, 2) or isinstance(cover_passes, bool):

@@ -383,6 +383,9 @@ def test_options_validated_and_restored():
         (dict(mode="dense"), "mode"),
         (dict(batch_size=0), "batch_size"),
         (dict(threads=0), "threads"),
+        (dict(workers=0), "workers"),
+        (dict(workers=-2), "workers"),
+        (dict(workers=1, threads=1), "not both"),
         (dict(chunk_size=-1), "chunk_size"),
         (dict(cover_fraction=0), "cover_fraction"),
         (dict(first_pass_fraction=1.5), "cover_fraction"),
@@ -402,6 +405,16 @@ def test_options_validated_and_restored():
             predict_normals(pts, model=m, device="cuda")
     with pytest.raises(FileNotFoundError):
         predict_normals(pts, weights="/nonexistent/w.pt")
+
+
+def test_workers_is_the_classical_spelling_of_threads():
+    pts = cloud(400)
+    m = tiny_model()
+    one = predict_normals(pts, model=m, threads=1)
+    np.testing.assert_array_equal(estimate_normals(pts, model=m, workers=1), one)
+    np.testing.assert_array_equal(predict_normals(pts, model=m, workers=-1), predict_normals(pts, model=m))
+    with pytest.raises(TypeError, match="workers"):
+        predict_normals(pts, model=m, workers=1.5)
 
 
 def test_seed_determinism():
