@@ -162,3 +162,12 @@ def test_engine_rejects_bad_input():
     layer = dict(zip(["a"], [0]))
     with pytest.raises(KeyError):
         _core.ModelEngine(32, 2, 64, [layer], {})
+
+
+@needs_engine
+def test_engine_takes_a_leaf_that_requires_grad_under_no_grad(monkeypatch):
+    model = _model(32, 2, 1)
+    local, graph = _patches(2, 20, 8, seed=7)
+    with torch.no_grad():
+        out = model(local.clone().requires_grad_(True), graph)
+    np.testing.assert_allclose(out.numpy(), _plain(model, local, graph, monkeypatch).numpy(), atol=5e-5)

@@ -128,7 +128,7 @@ class SNETransformer(nn.Module):
         fused = fused_ok(local, self)  # CPU inference: the one-pass ops of sne.nn.fused
         engine = engine_for(self) if fused else None
         if engine is not None:  # CPU inference, AVX2: whole patches in C++ (sne.nn.engine)
-            out = engine.forward(local.contiguous().numpy(), graph.to(torch.int64).contiguous().numpy(),
+            out = engine.forward(local.detach().contiguous().numpy(), graph.detach().to(torch.int64).contiguous().numpy(),
                                  resolve_workers(-1))
             return torch.from_numpy(out)
         f = local
