@@ -54,6 +54,7 @@ def _angles_deg(a, b):
     (24, 3, 2, 2.0, 3, 17, 5),     # head dim 8
     (48, 2, 1, 2.0, 1, 7, 7),      # head dim 24, fewer rows than one tile
     (64, 2, 1, 2.0, 2, 1, 1),      # one point per patch
+    (32, 2, 1, 2.0, 1, 700, 16),   # the paper's patch size
 ])
 def test_engine_matches_the_torch_path(dim, heads, layers, ffn_ratio, B, P, k, monkeypatch):
     model = _model(dim, heads, layers, ffn_ratio, seed=dim + P)
