@@ -39,6 +39,7 @@ accumulators are `(N, 6)` float64 plus `(N, 4)` for the best contribution.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -52,10 +53,9 @@ from ._signals import import_torch
 from ._validate import as_cloud, check_int, check_workers, resolve_workers
 from .cover import IDENTITY, MIN_COVER_FRACTION, check_cover_fraction, cover, select_centers
 from .dedupe import dedupe
+from .inference import DEFAULT_WEIGHTS, EngineModel, load_engine_model
 from .knn import KDTree
 from .merge import Merger, merge_normals, patch_weights
-
-torch = import_torch()  # Ctrl-C held back during torch's import: see sne._signals
 
 MODES = ("cover", "per-point")
 MIN_POINTS = 3
@@ -63,7 +63,21 @@ MIN_POINTS = 3
 __all__ = ["predict_normals", "select_centers", "merge_normals", "MODES", "MIN_POINTS", "MIN_COVER_FRACTION"]
 
 
-def _check_device(device) -> torch.device:
+class _CpuDevice:
+    """torch.device("cpu") where torch is not loaded: the torch-free path (sne.inference)."""
+
+    type = "cpu"
+    index = None
+
+    def __str__(self) -> str:
+        return "cpu"
+
+
+def _check_device(device):
+    """The device as a torch.device, or `_CpuDevice` for the string "cpu" (no torch import)."""
+    if isinstance(device, str) and device.strip() == "cpu":
+        return _CpuDevice()
+    torch = import_torch()  # Ctrl-C held back during torch's import: see sne._signals
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
@@ -81,25 +95,35 @@ def _check_device(device) -> torch.device:
     return dev
 
 
-def _resolve_model(model, weights, dev: torch.device):
+def _torch_device(dev):
+    return "cpu" if isinstance(dev, _CpuDevice) else dev
+
+
+def _resolve_model(model, weights, dev):
+    """The model to run: `model`, or the weights file (None: the shipped model) loaded on the
+    C++ engine without torch where it can (`sne.inference`), else as a torch module."""
     if model is not None and weights is not None:
         raise ValueError("pass either model= or weights=, not both")
     if model is None:
-        from .nn.checkpoint import DEFAULT_WEIGHTS, load_model
-
         if weights is None and not DEFAULT_WEIGHTS.exists():
             raise FileNotFoundError(
                 f"the shipped default model {DEFAULT_WEIGHTS} is missing from this install; "
                 "pass weights=PATH (CLI: --weights PATH) or use method='pca'/'jet'"
             )
-        model, _ = load_model(weights, device=dev)
+        fast = load_engine_model(weights) if dev.type == "cpu" else None
+        if fast is not None:
+            return fast
+        import_torch()
+        from .nn.checkpoint import load_model
+
+        model, _ = load_model(weights, device=_torch_device(dev))
     if not hasattr(model, "config") or not hasattr(model.config, "patch_size"):
         raise TypeError(f"model must be an sne SNETransformer (with a .config), got {type(model).__name__}")
     return model
 
 
 def _as_numpy(x) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
+    if type(x).__module__.startswith("torch"):
         return x.detach().cpu().numpy()
     return np.asarray(x)
 
@@ -116,7 +140,7 @@ class PatchBatch(NamedTuple):
 
 
 def _run_batches(model, tree: KDTree, ctr: np.ndarray, start: int, P: int, k: int, batch_size: int,
-                 dev: torch.device, kernel_workers: int) -> tuple[list[PatchBatch], float]:
+                 dev, kernel_workers: int) -> tuple[list[PatchBatch], float]:
     """One task of stage 4: the patches around `ctr` `(C,)` int64, run through `model`
     `batch_size` at a time. Returns the batches and the seconds spent in the model."""
     pt = _patches.extract_at(None, ctr, P, tree=tree, workers=kernel_workers)
@@ -125,18 +149,25 @@ def _run_batches(model, tree: KDTree, ctr: np.ndarray, start: int, P: int, k: in
     rot_chunk = _as_numpy(pt.rotations)
     rad_chunk = _as_numpy(pt.radii)
     out_batches, t_model = [], 0.0
-    # inference_mode is thread-local: each worker thread enters it itself.
-    with torch.inference_mode():
+    if isinstance(model, EngineModel):  # NumPy in and out, no torch (sne.inference)
+        def forward(local_b, g):
+            return model(local_b, np.ascontiguousarray(g, dtype=np.int64), kernel_workers)
+        context = contextlib.nullcontext()
+    else:
+        torch, tdev = import_torch(), _torch_device(dev)
+
+        def forward(local_b, g):
+            out = model(torch.from_numpy(local_b).to(tdev), torch.from_numpy(np.ascontiguousarray(g, dtype=np.int64)).to(tdev))
+            return out.float().cpu().numpy()
+        # inference_mode is thread-local: each worker thread enters it itself.
+        context = torch.inference_mode()
+    with context:
         for b0 in range(0, ctr.size, batch_size):
             b1 = min(ctr.size, b0 + batch_size)
             local_b = np.ascontiguousarray(local_chunk[b0:b1], dtype=np.float32)
             g = _as_numpy(_patches.graph(local_b, k, workers=kernel_workers))
             tm = time.perf_counter()
-            out = model(
-                torch.from_numpy(local_b).to(dev),
-                torch.from_numpy(np.ascontiguousarray(g, dtype=np.int64)).to(dev),
-            )
-            out = out.float().cpu().numpy()
+            out = forward(local_b, g)
             t_model += time.perf_counter() - tm
             out_batches.append(PatchBatch(start + b0, idx_chunk[b0:b1], local_b, rad_chunk[b0:b1],
                                           np.ascontiguousarray(rot_chunk[b0:b1], dtype=np.float32), out))
@@ -144,7 +175,7 @@ def _run_batches(model, tree: KDTree, ctr: np.ndarray, start: int, P: int, k: in
 
 
 def _patch_predictions(model, tree: KDTree, centres: np.ndarray, P: int, k: int, *, batch_size: int,
-                       chunk_size: int, dev: torch.device, workers: int, parallel: str,
+                       chunk_size: int, dev, workers: int, parallel: str,
                        timing: dict) -> Iterator[PatchBatch]:
     """Stage 4: patches around `centres` `(C,)` int64, `chunk_size` extracted at a time and
     run through `model` `batch_size` at a time, yielded in centre order. Adds the model's
@@ -284,7 +315,7 @@ def predict_normals(
     threads: int | None = None,
     workers: int | None = None,
     parallel: str = "batches",
-    device: str | torch.device = "cpu",
+    device="cpu",
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
     drop_invalid: bool = False,
@@ -435,16 +466,19 @@ def predict_normals(
     if chunk_size is None:
         chunk_size = max(64 * batch_size, 1024)
 
-    old_threads = torch.get_num_threads()
+    # The torch-free engine takes its thread count per call; a torch module needs torch's set.
+    torch = None if isinstance(model, EngineModel) else import_torch()
+    old_threads = torch.get_num_threads() if torch is not None else None
     was_training = model.training
     timing = {"model": 0.0}
     try:
-        if parallel == "batches":
-            torch.set_num_threads(1)
-        elif threads is not None:
-            torch.set_num_threads(threads)
-        model.eval()
-        model.to(dev)
+        if torch is not None:
+            if parallel == "batches":
+                torch.set_num_threads(1)
+            elif threads is not None:
+                torch.set_num_threads(threads)
+            model.eval()
+            model.to(_torch_device(dev))
         tree = KDTree._from_internal(pts_all, IDENTITY)
         # Stage 3: the centres (cover mode: of the first pass; the second follows its merge).
         t_cover = time.perf_counter()
@@ -521,9 +555,10 @@ def predict_normals(
             "seconds_model": timing["model"],
         }
     finally:
-        if torch.get_num_threads() != old_threads:
-            torch.set_num_threads(old_threads)
-        model.train(was_training)
+        if torch is not None:
+            if torch.get_num_threads() != old_threads:
+                torch.set_num_threads(old_threads)
+            model.train(was_training)
 
     # Stage 6: back onto the caller's rows (NaN for invalid points).
     if q is not None:

@@ -307,9 +307,13 @@ def main(args: argparse.Namespace) -> int:
     threads = cap_threads(args.threads, "--threads", "estimate")
     model = None
     if args.method == "sne" and args.weights is not None:
-        from ..nn.checkpoint import load_model
+        from ..inference import load_engine_model
 
-        model, _ = load_model(args.weights)   # a bad weights file fails here, before the cloud is read
+        model = load_engine_model(args.weights)  # the C++ engine, without torch, where it serves
+        if model is None:
+            from ..nn.checkpoint import load_model
+
+            model, _ = load_model(args.weights)   # a bad weights file fails here, before the cloud is read
 
     if _tiled_from_file(args, inp):
         return _main_tiled(args, inp, out, threads, model)

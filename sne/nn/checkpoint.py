@@ -18,10 +18,10 @@ from pathlib import Path
 import torch
 
 from .._atomic import atomic_write
+from ..inference import DEFAULT_WEIGHTS, FORMAT
 from .model import ModelConfig, SNETransformer
 
-FORMAT = "sne-checkpoint"
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "default.pt"
+__all__ = ["FORMAT", "DEFAULT_WEIGHTS", "save_checkpoint", "read_checkpoint", "load_model", "export_model"]
 
 
 def save_checkpoint(path: str | os.PathLike, model: SNETransformer, metadata: dict | None = None, **extra) -> None:
@@ -104,7 +104,10 @@ def load_model(path: str | os.PathLike | None = None, device: str | torch.device
     """
     ckpt = read_checkpoint(path)
     where = Path(path) if path is not None else DEFAULT_WEIGHTS
-    model = SNETransformer(ModelConfig.from_dict(ckpt["config"]))
+    try:
+        model = SNETransformer(ModelConfig.from_dict(ckpt["config"]))
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: damaged sne checkpoint (its model config is invalid: {exc})") from None
     try:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:

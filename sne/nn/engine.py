@@ -13,42 +13,19 @@ replaced or changed in place (a training step, `load_state_dict`).
 """
 from __future__ import annotations
 
-import os
 import weakref
 
 import torch
 from torch import nn
 
 from .. import _core
+from ..inference import build_engine, engine_enabled
 
 __all__ = ["engine_for", "engine_enabled"]
-
-# SNE_MODEL_ENGINE=0 turns the engine off (A/B timing, bisecting a numerical question).
-_ENV = "SNE_MODEL_ENGINE"
 
 # model -> (parameter key, engine); outside the module, so pickling, deepcopy and
 # state_dict never see the engine, and it goes away with its model.
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def engine_enabled() -> bool:
-    """False when the environment variable SNE_MODEL_ENGINE is set to 0."""
-    return os.environ.get(_ENV, "1") != "0"
-
-
-def _np(t: torch.Tensor):
-    return t.detach().to(torch.float32).contiguous().numpy()
-
-
-def _edge_weights(conv) -> tuple:
-    """The graph conv's linear decomposed into per-point terms `[a | centre]`: `(2C, 3 + F)`
-    and `(2C,)`, the same decomposition as `EdgeConv`'s fused path."""
-    W, b = conv.linear.weight.detach(), conv.linear.bias.detach()
-    F = conv.in_features
-    Wa, Wb, Wc = W[:, 0:3], W[:, 3:6], W[:, 6:9]
-    Wd, We = W[:, 9:9 + F], W[:, 9 + F:]
-    W2 = torch.cat([torch.cat([Wa + Wc, Wd + We], dim=1), torch.cat([Wb - Wa, -We], dim=1)], dim=0)
-    return _np(W2), _np(torch.cat([torch.zeros_like(b), b]))
 
 
 def _version_key(model: nn.Module) -> tuple:
@@ -57,25 +34,10 @@ def _version_key(model: nn.Module) -> tuple:
 
 
 def _build(model) -> _core.ModelEngine:
-    layers = []
-    for conv, norm, block in zip(model.convs, model.conv_norms, model.blocks):
-        ew, eb = _edge_weights(conv)
-        lin1, lin2 = block.ffn[0], block.ffn[2]
-        layers.append({
-            "edge_weight": ew, "edge_bias": eb, "slope": float(conv.negative_slope),
-            "conv_norm_weight": _np(norm.weight), "conv_norm_bias": _np(norm.bias), "conv_norm_eps": norm.eps,
-            "norm1_weight": _np(block.norm1.weight), "norm1_bias": _np(block.norm1.bias), "norm1_eps": block.norm1.eps,
-            "qkv_weight": _np(block.qkv.weight), "qkv_bias": _np(block.qkv.bias),
-            "proj_weight": _np(block.proj.weight), "proj_bias": _np(block.proj.bias),
-            "norm2_weight": _np(block.norm2.weight), "norm2_bias": _np(block.norm2.bias), "norm2_eps": block.norm2.eps,
-            "ffn1_weight": _np(lin1.weight), "ffn1_bias": _np(lin1.bias),
-            "ffn2_weight": _np(lin2.weight), "ffn2_bias": _np(lin2.bias),
-        })
-    h1, h2 = model.head[0], model.head[2]
-    head = {"head1_weight": _np(h1.weight), "head1_bias": _np(h1.bias),
-            "head2_weight": _np(h2.weight), "head2_bias": _np(h2.bias)}
-    cfg = model.config
-    return _core.ModelEngine(cfg.dim, cfg.heads, model.blocks[0].ffn[0].out_features, layers, head)
+    # The same mapping as the torch-free path (sne.inference), with this module's own slopes and eps.
+    state = {k: v.detach().to(torch.float32).contiguous().numpy() for k, v in model.state_dict().items()}
+    eps = {name: m.eps for name, m in model.named_modules() if isinstance(m, nn.LayerNorm)}
+    return build_engine(model.config, state, slopes=[c.negative_slope for c in model.convs], norm_eps=eps)
 
 
 def _layout_ok(model) -> bool:
