@@ -11,6 +11,8 @@ Stages, each its own module (in -> out):
    cover runs over the points whose predictions disagree (`spread`).
 4. `sne.patches` + the model (`_patch_predictions` here): for each batch of centres,
    the canonical patches and the model's per-point normals, back in the world frame.
+   On the CPU the shipped model (or a weights file) runs on the C++ engine without
+   torch (`sne.inference`); a torch module, a GPU or an unusual file takes torch.
 5. `sne.merge` (cover mode): every point's predictions merged into one normal; per-point
    mode keeps each patch centre's own prediction.
 6. Back onto the caller's rows (copies of duplicates, NaN for dropped rows).
