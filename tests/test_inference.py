@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import torch
 
+import sne
 from sne import _core, inference
 from sne.nn.checkpoint import load_model, read_checkpoint, save_checkpoint
 from sne.nn.model import ModelConfig, SNETransformer
 from sne.predict import predict_normals
 
-ROOT = Path(__file__).resolve().parents[1]
+SNE_HOME = str(Path(sne.__file__).resolve().parents[1])  # the sne under test: a checkout or an install
 needs_engine = pytest.mark.skipif(not _core.ModelEngine.supported(64, 4, 128),
                                   reason="the engine needs an AVX2+FMA CPU")
 
@@ -160,8 +161,8 @@ def test_estimate_normals_with_the_model_does_not_import_torch():
             "n = sne.estimate_normals(p / np.linalg.norm(p, axis=1, keepdims=True))\n"
             "assert np.isfinite(n).all()\n"
             "print('torch' in sys.modules)\n")
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": SNE_HOME}
     env.pop("SNE_MODEL_ENGINE", None)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
