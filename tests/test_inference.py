@@ -102,6 +102,9 @@ def test_predict_from_a_weights_file_is_the_torch_module_s_result(tmp_path):
     model, _ = load_model(path)
     np.testing.assert_array_equal(fast, predict_normals(pts, model=model))
     np.testing.assert_array_equal(predict_normals(pts, weights=path, parallel="intra-op"), fast)
+    q = np.arange(0, len(pts), 37)
+    for kw in (dict(mode="per-point", query_indices=q), dict(query_indices=q), dict(cover_passes=2)):
+        np.testing.assert_array_equal(predict_normals(pts, weights=path, **kw), predict_normals(pts, model=model, **kw))
 
 
 def _damaged_variants(tmp_path):
