@@ -26,6 +26,8 @@
 //    -n to the first empty voxel: a normal pointing outward finds exterior on its
 //    + side and enclosed space on its - side. Votes are counted per component;
 //    open or leaky surfaces give exterior on both sides and abstain.
+#include <pybind11/stl.h>
+
 #include <algorithm>
 #include <array>
 #include <cmath>
@@ -33,6 +35,7 @@
 #include <cstring>
 #include <limits>
 #include <mutex>
+#include <optional>
 #include <vector>
 
 #include "common.h"
@@ -365,9 +368,11 @@ py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float dis
 }
 
 py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers,
-                     bool thin_walls) {
+                     bool thin_walls, std::optional<farray> wall_hint) {
   check_cloud(pts, nrm);
   const size_t n = static_cast<size_t>(pts.shape(0));
+  if (wall_hint) require_shape(*wall_hint, "wall_hint", {static_cast<py::ssize_t>(n)});
+  const float* hint = wall_hint && thin_walls ? wall_hint->data() : nullptr;
   if (k < 1 || (n > 1 && k >= n)) throw std::invalid_argument("k must be in [1, n_points - 1], got " + std::to_string(k));
   if (!(distance_weight >= 0)) throw std::invalid_argument("distance_weight must be >= 0");
   require_coordinates(pts.data(), n, "points");
@@ -394,6 +399,9 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     Graph g;
     if (n > 1) {
       g = build_graph(P, N, n, k, distance_weight, nw, thin_walls);
+      if (hint)  // wall points found elsewhere (on a sample of a large cloud) where this test found none
+        for (size_t i = 0; i < n; ++i)
+          if (std::isnan(g.wall[i]) && std::isfinite(hint[i]) && hint[i] != 0.0f) g.wall[i] = hint[i];
       std::copy(g.inlier_lo, g.inlier_lo + 3, inlier_lo);
       std::copy(g.inlier_hi, g.inlier_hi + 3, inlier_hi);
     }
@@ -804,10 +812,12 @@ void register_orient(py::module_& m) {
         "each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)");
   m.def("orient_mst", &orient_mst, py::arg("points"), py::arg("normals"), py::arg("k"),
         py::arg("distance_weight"), py::arg("workers"), py::arg("thin_walls") = false,
+        py::arg("wall_hint") = py::none(),
         "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
         "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): "
         "Hoppe MST sign propagation per component; "
-        "thin_walls: wall points seed their components and wall-crossing edges flip the sign");
+        "thin_walls: wall points seed their components and wall-crossing edges flip the sign; "
+        "wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none");
   m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
         "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "
         "side of a thin wall from the other (the far side has its sign), NaN where the point is no wall "

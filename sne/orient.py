@@ -67,6 +67,11 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     check (which cannot see inside walls thinner than its cells). Other components are
     oriented exactly as without the option. Walls thinner than about 2-3 noise
     deviations are not told apart (measured in bench/RESULTS.md, Orientation).
+    A cloud of more than 2 x `WALL_SAMPLE` points is also tested on a random sample of
+    `WALL_SAMPLE` points with their own PCA normals: a wall a few of the cloud's spacings
+    thick is 1-2 of the sample's, where the test sees it and its other side, and each
+    cloud point takes the wall side of its nearest sample point (when their normals are
+    parallel and it lies on that point's side), where the cloud's own test found none.
 
 Guide (mst and auto, `guide=`)
     A sharp estimate (the learned model's, which keeps creases crisp) is a poor field to
@@ -112,6 +117,11 @@ _BOX_MARGIN = 0.25  # the outward grid spans the inlier box widened by this frac
 _MAX_MARCH_CELLS = 8
 # Guide transfer: below this |n . g| the guide's sign is not trusted and neighbours vote.
 _GUIDE_SURE = 0.8
+# Thin walls of a cloud larger than twice this are also looked for on a random sample of this
+# many points: a wall a few spacings thick at 100k points is 1-2 spacings thick there, where the
+# wall test sees it (box.STL low noise at 100k: 4.5 % wall points on the cloud, too few to seed).
+WALL_SAMPLE = 10_000
+_WALL_SAME_SIDE = 0.5  # a point takes its nearest sample wall point's side within this share of the wall
 _GUIDE_VOTE_PASSES = 3
 
 
@@ -214,6 +224,36 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     point_votes = np.zeros(n_all, dtype=np.int8)  # the strays outside the grid do not vote
     point_votes[inside] = decided_votes
     return flip, final, point_votes
+
+
+def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int) -> np.ndarray | None:
+    """(N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
+    `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point is a wall
+    point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
+    moves by the point's offset and turns with its normal's sign. None when the sample has no walls."""
+    from .classical import classical_normals
+
+    m = pts.shape[0]
+    pick = np.sort(np.random.default_rng(0).choice(m, WALL_SAMPLE, replace=False))
+    sp = np.ascontiguousarray(pts[pick])
+    # The sample's own PCA normals: fitted over the sample's wider neighbourhoods they are as
+    # smooth as the wall test expects at that spacing (with the cloud's k=30 normals of 100k
+    # points it found 432 wall points on box.STL low noise, with these 4851).
+    sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
+    sn = np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32)
+    th = core.orient_walls(sp, np.ascontiguousarray(sn), nthreads)
+    if not np.isfinite(th).any():
+        return None
+    _, near = core.KDTree(sp, 16).query(pts, 1, nthreads)
+    near = np.asarray(near, dtype=np.int64).reshape(-1)
+    t = th[near].astype(np.float64)
+    ns = sn[near].astype(np.float64)
+    cos = np.einsum("ij,ij->i", normals.astype(np.float64), ns)
+    off = np.einsum("ij,ij->i", pts.astype(np.float64) - pts[pick][near], ns)
+    ok = np.isfinite(t) & (np.abs(cos) >= 0.8) & (off * np.sign(t) < _WALL_SAME_SIDE * np.abs(t))
+    hint = np.full(m, np.nan, dtype=np.float32)
+    hint[ok] = (np.sign(cos[ok]) * (t[ok] - off[ok])).astype(np.float32)
+    return hint
 
 
 def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -406,8 +446,9 @@ def orient_normals(
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
         pts_m = np.take(pts, order, axis=0)
+        hint = _sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE else None
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
-            pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls))
+            pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls), hint)
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)

@@ -312,6 +312,35 @@ def test_thin_walls_orient_outward(shape):
         assert _outward_fraction(plain, truth) < 0.75
 
 
+def test_thin_walls_of_a_large_cloud_are_found_on_a_sample(monkeypatch):
+    # 60k points: the plate is ~3.5 of the cloud's spacings thick, with noise; the cloud's own
+    # test sees its other side nowhere (58 wall points), the 10k sample (1.1 spacings) does.
+    import sne.orient as orient_mod
+
+    p, truth = _thin_slab(60000, rng=40, half=(0.5, 0.4, 0.008))
+    p = p + np.random.default_rng(41).normal(0, 0.0008, p.shape).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert info["n_wall_points"] > 0.3 * len(p) and len(info["wall_components"]) == 1
+    assert _outward_fraction(out, truth) >= 0.97
+    monkeypatch.setattr(orient_mod, "WALL_SAMPLE", 10**9)  # no sample: what it fixes
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert info["n_wall_points"] < 0.01 * len(p) and _outward_fraction(out, truth) < 0.75
+
+
+@pytest.mark.parametrize("shape", ["sphere", "l_block", "box"])
+def test_the_wall_sample_leaves_other_large_clouds_unchanged(shape, monkeypatch):
+    import sne.orient as orient_mod
+
+    p, truth = sample_analytic(shape, 25000, rng=43)
+    p = p + np.random.default_rng(44).normal(0, 0.003, p.shape).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    a, info = sne.orient_normals(p, n, return_info=True)
+    assert len(info["wall_components"]) == 0
+    monkeypatch.setattr(orient_mod, "WALL_SAMPLE", 10**9)
+    np.testing.assert_array_equal(a, sne.orient_normals(p, n))
+
+
 @pytest.mark.parametrize("shape", ["sphere", "torus", "l_block", "steps", "box", "octahedron"])
 def test_thin_walls_leave_other_shapes_unchanged(shape):
     # Noise and curvature give a few stray wall points; too few to take a component over.
@@ -604,3 +633,23 @@ def test_estimate_sensor_fields_errors(tmp_path, capsys):
         assert main(["estimate", str(path), "-o", str(out), "--method", "pca", *extra]) == 2
         assert match in capsys.readouterr().err
         assert not out.exists()
+
+
+def test_wall_hint_is_checked_and_only_fills_gaps():
+    from sne import _core
+
+    p, truth = _thin_slab(20000, rng=30)
+    n = classical_normals(p, "pca", k=30).astype(np.float32)
+    with pytest.raises(ValueError, match="wall_hint"):
+        _core.orient_mst(p, n, 10, 0.0, 1, True, np.zeros(3, np.float32))
+    plain = _core.orient_mst(p, n, 10, 0.0, 1, True)
+    # An all-NaN hint changes nothing; a hint everywhere makes every point a wall point, the
+    # cloud's own ones keeping their thresholds (the orientation stays outward).
+    again = _core.orient_mst(p, n, 10, 0.0, 1, True, np.full(len(p), np.nan, np.float32))
+    np.testing.assert_array_equal(again[0], plain[0])
+    assert 0.1 * len(p) < plain[4]["n_wall_points"] < len(p)
+    walls = _core.orient_walls(p, n, 1)
+    hint = np.where(np.isfinite(walls), -walls, 1e-3).astype(np.float32)  # wrong where the test has its own
+    again = _core.orient_mst(p, n, 10, 0.0, 1, True, hint)
+    assert again[4]["n_wall_points"] == len(p)
+    np.testing.assert_array_equal(again[0][np.isfinite(walls)], plain[0][np.isfinite(walls)])
