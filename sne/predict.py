@@ -119,6 +119,9 @@ def _resolve_model(model, weights, dev):
         from .nn.checkpoint import load_model
 
         model, _ = load_model(weights, device=_torch_device(dev))
+    if isinstance(model, EngineModel) and dev.type != "cpu":
+        raise ValueError(f"device={str(dev)!r}: this model runs on the CPU engine only; pass weights=PATH "
+                         "(or a torch SNETransformer) to run on a GPU")
     if not hasattr(model, "config") or not hasattr(model.config, "patch_size"):
         raise TypeError(f"model must be an sne SNETransformer (with a .config), got {type(model).__name__}")
     return model

@@ -144,6 +144,24 @@ def test_anything_unusual_goes_to_the_torch_path_and_its_errors(tmp_path):
             predict_normals(pts, weights=path)
 
 
+@needs_engine
+def test_an_engine_model_refuses_a_gpu(tmp_path):
+    import sne.predict as predict_mod
+
+    path = tmp_path / "w.pt"
+    _random_checkpoint(path)
+    em = inference.load_engine_model(path)
+
+    class _Cuda:
+        type, index = "cuda", 0
+
+        def __str__(self):
+            return "cuda:0"
+
+    with pytest.raises(ValueError, match="CPU engine only"):
+        predict_mod._resolve_model(em, None, _Cuda())
+
+
 def test_engine_off_by_environment(monkeypatch):
     monkeypatch.setenv("SNE_MODEL_ENGINE", "0")
     assert inference.load_engine_model(None) is None

@@ -309,7 +309,8 @@ def main(args: argparse.Namespace) -> int:
     if args.method == "sne" and args.weights is not None:
         from ..inference import load_engine_model
 
-        model = load_engine_model(args.weights)  # the C++ engine, without torch, where it serves
+        # the C++ engine, without torch, where it serves (the CPU only)
+        model = load_engine_model(args.weights) if str(args.device).strip() == "cpu" else None
         if model is None:
             from ..nn.checkpoint import load_model
 
