@@ -35,8 +35,7 @@ namespace sne {
 // built for the baseline ISA, where the generic loop ran 8-wide at best; this keeps four
 // 8-wide running maxima in registers across the neighbours.
 __attribute__((target("avx2,fma"))) void gather_max_row_avx2(float* o, const float* a, const int64_t* g, int64_t K,
-                                                              int64_t P, int64_t C2, int64_t C, const float* cen,
-                                                              float slope) {
+                                                              int64_t C2, int64_t C, const float* cen, float slope) {
   const __m256 zero = _mm256_setzero_ps(), sl = _mm256_set1_ps(slope);
   for (int64_t q0 = 0; q0 < C; q0 += 32) {
     const int nv = static_cast<int>(std::min<int64_t>(4, (C - q0) / 8));
@@ -227,7 +226,7 @@ py::tuple gather_max(carray<T> ac, garray graph, double slope, int workers, bool
         if constexpr (std::is_same_v<T, float>) {
           if (avx2) {
             for (int64_t s = 0; s < K; ++s) checked(g[s], P);
-            gather_max_row_avx2(o, ap + b * P * C2, g, K, P, C2, C, cen, sl);
+            gather_max_row_avx2(o, ap + b * P * C2, g, K, C2, C, cen, sl);
             continue;
           }
         }

@@ -91,6 +91,14 @@ struct Layer {
 enum class Epilogue { Store, Add, Gelu };  // C = AB + b, C += AB + b, C = gelu(AB + b)
 
 #ifdef SNE_X86_SIMD
+// c0 += a * b0, c1 += a * b1 for one row's A value a: one step of a tile row.
+__attribute__((target("avx2,fma"), always_inline)) inline void fma_row(const float* a, __m256 b0, __m256 b1,
+                                                                        __m256& c0, __m256& c1) {
+  const __m256 av = _mm256_broadcast_ss(a);
+  c0 = _mm256_fmadd_ps(av, b0, c0);
+  c1 = _mm256_fmadd_ps(av, b1, c1);
+}
+
 // One R x 16 tile of C (R <= 6): 2R independent FMA chains over the whole K. The
 // accumulators are named variables, not an array: GCC kept an __m256 array in registers
 // but also stored it to the stack on every k step, at half the FMA rate.
@@ -109,34 +117,12 @@ __attribute__((target("avx2,fma"))) inline void gemm_tile(const float* A, int64_
   for (int64_t k = 0; k < K; ++k, Bp += 16) {
     const __m256 b0 = _mm256_loadu_ps(Bp);
     const __m256 b1 = _mm256_loadu_ps(Bp + 8);
-    __m256 av = _mm256_broadcast_ss(a0 + k);
-    c00 = _mm256_fmadd_ps(av, b0, c00);
-    c01 = _mm256_fmadd_ps(av, b1, c01);
-    if constexpr (R > 1) {
-      av = _mm256_broadcast_ss(a1 + k);
-      c10 = _mm256_fmadd_ps(av, b0, c10);
-      c11 = _mm256_fmadd_ps(av, b1, c11);
-    }
-    if constexpr (R > 2) {
-      av = _mm256_broadcast_ss(a2 + k);
-      c20 = _mm256_fmadd_ps(av, b0, c20);
-      c21 = _mm256_fmadd_ps(av, b1, c21);
-    }
-    if constexpr (R > 3) {
-      av = _mm256_broadcast_ss(a3 + k);
-      c30 = _mm256_fmadd_ps(av, b0, c30);
-      c31 = _mm256_fmadd_ps(av, b1, c31);
-    }
-    if constexpr (R > 4) {
-      av = _mm256_broadcast_ss(a4 + k);
-      c40 = _mm256_fmadd_ps(av, b0, c40);
-      c41 = _mm256_fmadd_ps(av, b1, c41);
-    }
-    if constexpr (R > 5) {
-      av = _mm256_broadcast_ss(a5 + k);
-      c50 = _mm256_fmadd_ps(av, b0, c50);
-      c51 = _mm256_fmadd_ps(av, b1, c51);
-    }
+    fma_row(a0 + k, b0, b1, c00, c01);
+    if constexpr (R > 1) fma_row(a1 + k, b0, b1, c10, c11);
+    if constexpr (R > 2) fma_row(a2 + k, b0, b1, c20, c21);
+    if constexpr (R > 3) fma_row(a3 + k, b0, b1, c30, c31);
+    if constexpr (R > 4) fma_row(a4 + k, b0, b1, c40, c41);
+    if constexpr (R > 5) fma_row(a5 + k, b0, b1, c50, c51);
   }
   const __m256 acc[6][2] = {{c00, c01}, {c10, c11}, {c20, c21}, {c30, c31}, {c40, c41}, {c50, c51}};
   const __m256 bias0 = _mm256_loadu_ps(bias), bias1 = _mm256_loadu_ps(bias + 8);
@@ -303,7 +289,7 @@ class ModelEngine {
       }
       gemm<Epilogue::Store>(x, ka, P, L.edge, wide, 2 * C);
       for (int64_t i = 0; i < P; ++i)
-        gather_max_row_avx2(a + i * C, wide, graph + i * K, K, P, 2 * C, C, wide + i * 2 * C + C, L.slope);
+        gather_max_row_avx2(a + i * C, wide, graph + i * K, K, 2 * C, C, wide + i * 2 * C + C, L.slope);
       // f = norm(conv) for the first layer, f += norm(conv) after it.
       for (int64_t i = 0; i < P; ++i)
         layer_norm_row_avx2(a + i * C, f + i * C, L.conv_norm.gamma.data(), L.conv_norm.beta.data(), C,

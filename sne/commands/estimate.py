@@ -307,14 +307,11 @@ def main(args: argparse.Namespace) -> int:
     threads = cap_threads(args.threads, "--threads", "estimate")
     model = None
     if args.method == "sne" and args.weights is not None:
-        from ..inference import load_engine_model
+        from ..predict import _check_device, _resolve_model
 
-        # the C++ engine, without torch, where it serves (the CPU only)
-        model = load_engine_model(args.weights) if str(args.device).strip() == "cpu" else None
-        if model is None:
-            from ..nn.checkpoint import load_model
-
-            model, _ = load_model(args.weights)   # a bad weights file fails here, before the cloud is read
+        # the C++ engine without torch where it serves, else the torch module on --device;
+        # a bad weights file fails here, before the cloud is read
+        model = _resolve_model(None, args.weights, _check_device(args.device))
 
     if _tiled_from_file(args, inp):
         return _main_tiled(args, inp, out, threads, model)
