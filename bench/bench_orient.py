@@ -83,6 +83,17 @@ def shape_source(source):
     return sampling.normalize_vertices(v), f
 
 
+def winding_consistent(src) -> bool:
+    """Whether a shape's face normals can judge an orientation: False for a mesh whose
+    faces' winding disagrees across shared edges (truck.obj: 70 % of its area; multibody.stl),
+    where even a perfect orientation cannot match every face normal's sign."""
+    if isinstance(src, str):
+        return True
+    import trimesh
+
+    return bool(trimesh.Trimesh(*src, process=True).is_winding_consistent)
+
+
 def variant_cloud(src, variant, n, rng):
     """One benchmark cloud: a PCPNet variant (`sampling.make_variant`) or, for "scan", the
     virtual scan. Returns points, true normals, the mask of points to score (a scan's

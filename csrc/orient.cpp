@@ -20,6 +20,10 @@
 //    In components with enough wall points, those are seeds of known sign (edges
 //    to a virtual root below every cost), crossing edges propagate with a flip,
 //    and edges no wall point vouches for cost 1 more, so the tree prefers them last.
+//    Their other points whose 10-neighbourhood centroid lies well off the tangent
+//    plane (rims, parts thin in two directions, where the normals are too poor for
+//    the wall test) then point away from that centroid, which a thin part's
+//    neighbourhood puts inside the material.
 //  * orient_outward_votes: a coarse ray-parity test for closed shapes. Points are
 //    voxelised, the occupancy dilated, and the empty space reachable from the grid
 //    border flood-filled as "exterior". From each point one marches along +n and
@@ -58,6 +62,9 @@ struct Graph {
   // its own side from the wall's other side (the far side has this sign); NaN if the
   // point is not a wall point.
   std::vector<float> wall;
+  // Thin walls: per point, (p - c) . n / d, c the centroid of the point and its
+  // kCentroidK nearest, d the distance to the last of them (0 where undefined), and d.
+  std::vector<float> centroid_side, centroid_radius;
 };
 
 constexpr float kInlierReach = 10.0f;
@@ -81,6 +88,20 @@ constexpr double kWallMinCluster = 0.2;
 constexpr float kWallParallel = 0.8;  // |n_i . n_j| of the far group's points, >= (37 deg)
 constexpr double kWallMinShare = 0.1;
 constexpr size_t kWallMinPoints = 8;
+// In walled components, a point that is not a wall point takes the sign that points away
+// from its kCentroidK-neighbourhood centroid when that lies more than kCentroidSide x the
+// neighbourhood radius off its tangent plane. A thin part's neighbourhood spans it, so its
+// centroid is inside the material (box.STL at 10k points: its rims and bars, whose PCA
+// normals are off by a median 37 deg, 90.8 -> 94.8 % consistent; bench/RESULTS.md). Only
+// in components whose walls are thin at that scale: the median over their wall points of
+// the wall threshold (about half the wall's thickness) over d is below kCentroidThin, so a
+// neighbourhood reaches the other side. It is 0.26-0.34 on the 10k-point box.STL and
+// round.stl clouds, 0.6-0.9 at 100k points (walls found on a sample), where a
+// neighbourhood sees one side only and its centroid is off by curvature instead (the rule
+// there: 2 of 8 walled clouds better, 6 worse).
+constexpr size_t kCentroidK = 10;
+constexpr float kCentroidSide = 0.15f;
+constexpr float kCentroidThin = 0.5f;
 
 // Whether an offset along a wall point's normal lies on the wall's other side of its
 // threshold (the far side has the threshold's sign).
@@ -216,17 +237,47 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
   return out;
 }
 
+// Graph::centroid_side from k-NN rows of width kr: (p - c) . n / d over each point and its
+// min(kCentroidK, kr) nearest.
+std::vector<float> centroid_sides(const float* p, const float* nr, size_t n, size_t kr,
+                                  const std::vector<uint32_t>& nb, int nw, std::vector<float>& radius) {
+  std::vector<float> side(n, 0.0f);
+  radius.assign(n, 0.0f);
+  const size_t kc = std::min(kCentroidK, kr);
+  if (kc == 0) return side;
+  parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
+    for (size_t i = lo; i < hi; ++i) {
+      const float* pi = p + 3 * i;
+      double c[3] = {0, 0, 0};  // relative to p_i, for precision
+      for (size_t t = 0; t < kc; ++t) {
+        const float* pj = p + 3 * size_t(nb[i * kr + t]);
+        for (int d = 0; d < 3; ++d) c[d] += double(pj[d]) - pi[d];
+      }
+      const float* pl = p + 3 * size_t(nb[i * kr + kc - 1]);
+      const double r = std::sqrt(double(pl[0] - pi[0]) * (pl[0] - pi[0]) + double(pl[1] - pi[1]) * (pl[1] - pi[1]) +
+                                 double(pl[2] - pi[2]) * (pl[2] - pi[2]));
+      radius[i] = static_cast<float>(r);
+      if (!(r > 0)) continue;
+      const float* ni = nr + 3 * i;
+      // p - c = -(sum of the offsets) / (kc + 1), the point itself at offset 0
+      side[i] = static_cast<float>(-(ni[0] * c[0] + ni[1] * c[1] + ni[2] * c[2]) / (double(kc + 1) * r));
+    }
+  });
+  return side;
+}
+
 // Symmetrised graph: edge {i, j} for j in knn(i), kept once -- by the smaller
 // index when the relation is mutual, else by the point that lists the other.
 // Edges come out in a deterministic order (by i, then neighbour rank).
 Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float distance_weight, int nw,
                   bool walls = false) {
   std::vector<uint32_t> nb;
-  std::vector<float> wall;
+  std::vector<float> wall, side, side_radius;
   if (walls) {  // the wall test looks at up to kWallFar neighbours (or k, if more); the graph at k
     const size_t kw = std::min(std::max(k, kWallFar), n - 1);
     std::vector<uint32_t> wide = knn_rows(p, n, kw, nw);
     wall = wall_thresholds(p, nr, n, kw, wide, nw);
+    side = centroid_sides(p, nr, n, kw, wide, nw, side_radius);
     nb.resize(n * k);
     for (size_t i = 0; i < n; ++i) std::copy_n(&wide[i * kw], k, &nb[i * k]);
   } else {
@@ -282,6 +333,8 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
     g.knn_sq = std::move(rk);
   }
   g.wall = std::move(wall);
+  g.centroid_side = std::move(side);
+  g.centroid_radius = std::move(side_radius);
   g.a.resize(E);
   g.b.resize(E);
   g.cost.resize(E);
@@ -389,6 +442,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   int64_t* lp = label.mutable_data();
   int64_t* pp = parent.mutable_data();
   size_t n_edges = 0, n_components = 0, n_tree = 0, n_wall = 0, n_anchors = 0, n_crossing = 0;
+  size_t n_centroid_flips = 0;
+  std::vector<int64_t> centroid_components;
   uint64_t find_steps = 0, bfs_visits = 0;
   double tree_cost = 0;
   float median_knn_radius = 0;
@@ -521,6 +576,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     n_tree = ta.size();
     const size_t nodes = n + 1;
     std::vector<float> wall = std::move(g.wall);
+    std::vector<float> side = std::move(g.centroid_side), side_radius = std::move(g.centroid_radius);
     g = Graph();  // free the graph before the traversal
     std::vector<uint32_t> start(nodes + 1, 0), adj(2 * n_tree);
     std::vector<uint8_t> aflip(2 * n_tree);
@@ -573,6 +629,34 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
         queue.push_back(v);
       }
       propagate();
+      // The centroid rule (kCentroidSide) for the other points of the walled components
+      // whose walls are thin at the centroid's scale. The tree's parent stays; the
+      // confidence becomes 2 x the centroid's offset ratio.
+      std::vector<std::vector<float>> thin(n_components);
+      for (size_t i = 0; i < n; ++i)
+        if (walled[size_t(lp[i])] && !std::isnan(wall[i]) && side_radius[i] > 0)
+          thin[size_t(lp[i])].push_back(std::fabs(wall[i]) / side_radius[i]);
+      std::vector<uint8_t> rule(n_components, 0);
+      for (size_t c = 0; c < n_components; ++c) {
+        auto& v = thin[c];
+        if (v.empty()) continue;
+        std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+        rule[c] = v[v.size() / 2] < kCentroidThin;
+        if (rule[c]) centroid_components.push_back(static_cast<int64_t>(c));
+      }
+      for (size_t i = 0; i < n; ++i) {
+        if (!rule[size_t(lp[i])] || !std::isnan(wall[i])) continue;
+        const float r = side[i];
+        if (!(std::fabs(r) > kCentroidSide)) continue;
+        const float* ni = N + 3 * i;
+        float* oi = op + 3 * i;
+        const bool along = oi[0] * ni[0] + oi[1] * ni[1] + oi[2] * ni[2] > 0;
+        if (along != (r > 0)) {  // r > 0: away from the centroid is +n
+          for (int d = 0; d < 3; ++d) oi[d] = -oi[d];
+          ++n_centroid_flips;
+        }
+        cp[i] = std::min(1.0f, 2.0f * std::fabs(r));
+      }
     }
     // Seed candidates: per component, argmin/argmax along x, y, z.
     std::vector<std::array<uint32_t, 6>> ext(n_components);
@@ -662,6 +746,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     info["n_wall_points"] = n_wall;
     info["n_wall_seeds"] = n_anchors;
     info["n_wall_crossings"] = n_crossing;
+    info["n_centroid_flips"] = n_centroid_flips;
+    info["n_centroid_components"] = centroid_components.size();
     py::array_t<int64_t> wc(static_cast<py::ssize_t>(wall_components.size()));
     if (!wall_components.empty())
       std::memcpy(wc.mutable_data(), wall_components.data(), wall_components.size() * sizeof(int64_t));

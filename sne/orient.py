@@ -67,6 +67,14 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     check (which cannot see inside walls thinner than its cells). Other components are
     oriented exactly as without the option. Walls thinner than about 2-3 noise
     deviations are not told apart (measured in bench/RESULTS.md, Orientation).
+    After the tree, where a walled component's walls are thinner than a 10-neighbourhood
+    (the median wall threshold, about half the wall's thickness, under the distance to
+    the 10th neighbour), its points that are not wall points but whose neighbourhood
+    centroid lies more than 0.15 of that distance off their tangent plane point away from
+    the centroid: such a neighbourhood spans the part, so its centroid is inside the
+    material. These are the rims and the parts thin in two directions, where the PCA
+    normals are too poor for the wall test (box.STL at 10k points: 90.8 -> 94.8 %).
+    Info: `n_centroid_components`, `n_centroid_flips`.
     A cloud of more than 2 x `WALL_SAMPLE` points is also tested on a random sample of
     `WALL_SAMPLE` points with their own PCA normals: a wall a few of the cloud's spacings
     thick is 1-2 of the sample's, where the test sees it and its other side, and each

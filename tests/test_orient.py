@@ -312,6 +312,41 @@ def test_thin_walls_orient_outward(shape):
         assert _outward_fraction(plain, truth) < 0.75
 
 
+def _centroid_sides_reference(p, nr, k=10):
+    """(N,) (p - c) . n / d: c the mean of each point and its k nearest (brute force), d the
+    distance to the k-th of them."""
+    pd = p.astype(np.float64)
+    d2 = ((pd[:, None, :] - pd[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, -1.0)  # the point itself first
+    nb = np.argsort(d2, axis=1, kind="stable")[:, : k + 1]
+    c = pd[nb].mean(axis=1)
+    radius = np.sqrt(d2[np.arange(len(p)), nb[:, -1]])
+    return np.einsum("ij,ij->i", pd - c, nr.astype(np.float64)) / radius
+
+
+def test_points_beside_thin_walls_point_away_from_their_centroid():
+    # A plate ~1 sample spacing thick: every 10-neighbourhood spans both faces, so its
+    # centroid lies inside the material. The walled component's points that are not wall
+    # points (rims, poor PCA normals) and whose centroid is off their tangent plane by more
+    # than 0.15 of the neighbourhood radius must point away from it.
+    from sne import _core
+
+    p, truth = _thin_slab(3000, rng=50, half=(0.5, 0.4, 0.015))
+    n = classical_normals(p, "pca", k=30).astype(np.float32)
+    out, _, labels, _, info = _core.orient_mst(p, n, 10, 0.0, 1, True)
+    assert len(info["wall_components"]) == 1 and info["n_centroid_components"] == 1
+    walls = np.isfinite(_core.orient_walls(p, n, 1))
+    side = _centroid_sides_reference(p, n)
+    ruled = ~walls & (np.abs(side) > 0.155)  # off the threshold by a margin for float32 rounding
+    assert ruled.sum() > 0.2 * len(p) and info["n_centroid_flips"] > 10
+    away = np.sign(np.einsum("ij,ij->i", out, n)) == np.sign(side)
+    assert away[ruled].all()
+    # ... which is right on a thin part (here 98.6 %), and the plate as a whole stays outward
+    assert _outward_fraction(out[ruled], truth[ruled]) >= 0.9
+    assert _outward_fraction(out, truth) >= 0.95
+    # Non-walled components are left alone (test_thin_walls_leave_other_shapes_unchanged).
+
+
 def test_thin_walls_of_a_large_cloud_are_found_on_a_sample(monkeypatch):
     # 60k points: the plate is ~3.5 of the cloud's spacings thick, with noise; the cloud's own
     # test sees its other side nowhere (58 wall points), the 10k sample (1.1 spacings) does.
