@@ -277,7 +277,10 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
     const size_t kw = std::min(std::max(k, kWallFar), n - 1);
     std::vector<uint32_t> wide = knn_rows(p, n, kw, nw);
     wall = wall_thresholds(p, nr, n, kw, wide, nw);
-    side = centroid_sides(p, nr, n, kw, wide, nw, side_radius);
+    // Only where the test found walls (the rule runs in walled components only); hints
+    // from a sample come later, and their components' walls are too thick for the rule.
+    if (std::any_of(wall.begin(), wall.end(), [](float t) { return !std::isnan(t); }))
+      side = centroid_sides(p, nr, n, kw, wide, nw, side_radius);
     nb.resize(n * k);
     for (size_t i = 0; i < n; ++i) std::copy_n(&wide[i * kw], k, &nb[i * k]);
   } else {
@@ -633,7 +636,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
       // whose walls are thin at the centroid's scale. The tree's parent stays; the
       // confidence becomes 2 x the centroid's offset ratio.
       std::vector<std::vector<float>> thin(n_components);
-      for (size_t i = 0; i < n; ++i)
+      for (size_t i = 0; i < n && !side.empty(); ++i)
         if (walled[size_t(lp[i])] && !std::isnan(wall[i]) && side_radius[i] > 0)
           thin[size_t(lp[i])].push_back(std::fabs(wall[i]) / side_radius[i]);
       std::vector<uint8_t> rule(n_components, 0);
