@@ -105,6 +105,26 @@ def test_sharp_normals_orient_over_a_pca_guide(shape):
         np.testing.assert_array_equal(np.abs(out), np.abs(n))  # only signs change
 
 
+def test_guide_transfer_votes_only_over_in_plane_neighbours():
+    # Where the normals and the oriented guide differ by more than ~37 deg, neighbours vote on
+    # the sign. On a plate ~1 spacing thick half of them lie on the other face, whose normals
+    # are opposite: counted, they flip 327 of these 1783 points; only the neighbours within
+    # the tangent plane (sne.dipole.CHORD) may vote.
+    from sne import _core
+    from sne.orient import _transfer_signs
+
+    p, truth = _thin_slab(20000, rng=30)
+    unit = truth.astype(np.float64)
+    guide = unit.copy()
+    patch = (np.abs(p[:, 2]) > 0.004) & (np.linalg.norm(p[:, :2], axis=1) < 0.15)
+    c, s = 0.5, np.sqrt(0.75)  # the guide turned by 60 deg about x there: |n . g| = 0.5
+    guide[patch] = np.column_stack([guide[patch, 0], c * guide[patch, 1] - s * guide[patch, 2],
+                                    s * guide[patch, 1] + c * guide[patch, 2]])
+    sign, _, n_unsure = _transfer_signs(_core, p, unit, guide, np.ones(len(p)), 10, 1)
+    assert n_unsure == patch.sum() > 1000
+    assert (sign > 0).all()
+
+
 def test_guide_is_not_used_with_a_viewpoint():
     p, truth = sample_analytic("sphere", 2000, rng=2)
     n = _random_signs(truth, seed=3)
