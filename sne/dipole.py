@@ -77,7 +77,7 @@ _DENSE_EIGH = 64
 _LANCZOS_STEPS = 40
 
 
-def chord_ok(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _chord_ok(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """`(E,)` bool: the chord of each edge (a, b) lies within `CHORD` (as |cos| to the normal)
     of both ends' tangent planes."""
     d = pts[b].astype(np.float64) - pts[a]
@@ -94,7 +94,7 @@ def tree_segments(core, parent: np.ndarray, confidence: np.ndarray, pts: np.ndar
     m = len(parent)
     child = np.flatnonzero((parent >= 0) & (confidence >= tau))
     if pts is not None:
-        child = child[chord_ok(pts, normals, child, parent[child])]
+        child = child[_chord_ok(pts, normals, child, parent[child])]
     edges = np.stack([child, parent[child]], axis=1).astype(np.int64)
     return core.segment_labels(m, edges)
 

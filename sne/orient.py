@@ -89,8 +89,9 @@ Guide (mst and auto, `guide=`)
     across creases) the tree and the outward check run on the guide; each normal then takes
     the sign that agrees with its oriented guide normal, and where the two differ by more
     than ~37 deg (``|n . g| < 0.8``, the transfer is unsure) a vote of its graph neighbours'
-    oriented normals decides (three passes), over the edges whose chord stays within ~30 deg
-    of both tangent planes (`sne.dipole.CHORD`: not across thin walls or creases). Measured in bench/RESULTS.md (Orientation).
+    oriented normals decides (three passes), over the edges whose chord stays near both
+    tangent planes (within ~30 deg, `sne.dipole.CHORD`, or twice the cloud's median chord
+    angle where noise makes that larger): not across thin walls. Measured in bench/RESULTS.md (Orientation).
 
 The C++ work (`sne._core.orient_mst`, `orient_outward_votes`) runs threaded, with the
 GIL released. Points cross the boundary once (`sne._validate.as_cloud`).
@@ -100,7 +101,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
-from .dipole import chord_ok, refine_signs
+from .dipole import CHORD, refine_signs
 
 __all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
@@ -314,9 +315,18 @@ def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.
     if n_unsure and len(pts) > 1:
         edges, _ = core.orient_graph(np.ascontiguousarray(pts), np.ascontiguousarray(unit, dtype=np.float32),
                                      k, 0.0, workers)
-        # Only neighbours in the tangent plane vote: across a thin wall or a crease (the
-        # chord leaves a tangent plane) parallel normals say nothing about the signs.
-        edges = edges[chord_ok(pts, unit, edges[:, 0], edges[:, 1])]
+        # Neighbours whose chord leaves the tangent planes do not vote: across a thin wall the
+        # other face's normals are opposite. "Leaves" is relative to the cloud's own chords,
+        # here the larger of ~30 deg (sne.dipole.CHORD) and twice their median: at high
+        # noise most chords leave the planes (median |n . d| / |d| ~0.55), and a fixed limit
+        # left too few voters (100k points: horse high noise 95.1 -> 93.1 %).
+        a, b = edges[:, 0], edges[:, 1]
+        d = pts[b].astype(np.float64) - pts[a]
+        length = np.linalg.norm(d, axis=1)
+        off = np.maximum(np.abs(np.einsum("ij,ij->i", unit[a], d)), np.abs(np.einsum("ij,ij->i", unit[b], d)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            chord = np.where(length > 0, off / length, 0.0)
+        edges = edges[chord <= max(CHORD, 2.0 * float(np.median(chord)))]
         a, b = edges[:, 0], edges[:, 1]
         cross = np.einsum("ij,ij->i", unit[a], unit[b])  # > 0: same side when the signs agree
         for _ in range(_GUIDE_VOTE_PASSES):

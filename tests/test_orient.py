@@ -108,8 +108,8 @@ def test_sharp_normals_orient_over_a_pca_guide(shape):
 def test_guide_transfer_votes_only_over_in_plane_neighbours():
     # Where the normals and the oriented guide differ by more than ~37 deg, neighbours vote on
     # the sign. On a plate ~1 spacing thick half of them lie on the other face, whose normals
-    # are opposite: counted, they flip 327 of these 1783 points; only the neighbours within
-    # the tangent plane (sne.dipole.CHORD) may vote.
+    # are opposite: counted, they flip 327 of these 1783 points; only the neighbours near the
+    # tangent plane (sne.dipole.CHORD here, the cloud's median chord being ~0) may vote.
     from sne import _core
     from sne.orient import _transfer_signs
 
