@@ -133,6 +133,7 @@ _GUIDE_SURE = 0.8
 WALL_SAMPLE = 10_000
 _WALL_SAME_SIDE = 0.5  # a point takes its nearest sample wall point's side within this share of the wall
 _GUIDE_VOTE_PASSES = 3
+_CHORD_SAMPLE = 200_000  # edges for the guide vote's median chord
 
 
 def _is_open3d(obj) -> bool:
@@ -303,6 +304,15 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
     return flip, votes
 
 
+def _chord_ratio(pts: np.ndarray, unit: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`(E,)` max(|n_a . d|, |n_b . d|) / |d| of the edges (a, b), d their chord (0 for coincident ends)."""
+    d = pts[b].astype(np.float64) - pts[a]
+    length = np.linalg.norm(d, axis=1)
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", unit[a], d)), np.abs(np.einsum("ij,ij->i", unit[b], d)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(length > 0, off / length, 0.0)
+
+
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
                     k: int, workers: int):
     """Signs `(M,)` for `unit` from the oriented guide, confidence `(M,)`, and the count of
@@ -320,14 +330,14 @@ def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.
         # here the larger of ~30 deg (sne.dipole.CHORD) and twice their median: at high
         # noise most chords leave the planes (median |n . d| / |d| ~0.55), and a fixed limit
         # left too few voters (100k points: horse high noise 95.1 -> 93.1 %).
+        # The median from at most ~_CHORD_SAMPLE edges (1M points have ~6M); the vote only needs
+        # the edges of unsure points (the others' signs never change).
+        sample = edges[:: max(1, len(edges) // _CHORD_SAMPLE)]
+        limit = max(CHORD, 2.0 * float(np.median(_chord_ratio(pts, unit, sample[:, 0], sample[:, 1]))))
+        edges = edges[unsure[edges[:, 0]] | unsure[edges[:, 1]]]
         a, b = edges[:, 0], edges[:, 1]
-        d = pts[b].astype(np.float64) - pts[a]
-        length = np.linalg.norm(d, axis=1)
-        off = np.maximum(np.abs(np.einsum("ij,ij->i", unit[a], d)), np.abs(np.einsum("ij,ij->i", unit[b], d)))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            chord = np.where(length > 0, off / length, 0.0)
-        edges = edges[chord <= max(CHORD, 2.0 * float(np.median(chord)))]
-        a, b = edges[:, 0], edges[:, 1]
+        keep = _chord_ratio(pts, unit, a, b) <= limit
+        a, b = a[keep], b[keep]
         cross = np.einsum("ij,ij->i", unit[a], unit[b])  # > 0: same side when the signs agree
         for _ in range(_GUIDE_VOTE_PASSES):
             rel = cross * sign[a] * sign[b]  # agreement of each edge under the current signs
