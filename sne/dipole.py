@@ -77,13 +77,19 @@ _DENSE_EIGH = 64
 _LANCZOS_STEPS = 40
 
 
-def _chord_ok(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """`(E,)` bool: the chord of each edge (a, b) lies within `CHORD` (as |cos| to the normal)
-    of both ends' tangent planes."""
+def chord_ratio(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`(E,)` ``max(|n_a . d|, |n_b . d|) / |d|`` of the edges (a, b), d their chord: how far it
+    leaves the two ends' tangent planes, as |cos| to the normal (0 for coincident ends)."""
     d = pts[b].astype(np.float64) - pts[a]
     length = np.linalg.norm(d, axis=1)
-    lim = CHORD * length
-    return (np.abs(np.einsum("ij,ij->i", normals[a], d)) <= lim) & (np.abs(np.einsum("ij,ij->i", normals[b], d)) <= lim)
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", normals[a], d)), np.abs(np.einsum("ij,ij->i", normals[b], d)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(length > 0, off / length, 0.0)
+
+
+def _chord_ok(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`(E,)` bool: the chord of each edge (a, b) lies within `CHORD` of both ends' tangent planes."""
+    return chord_ratio(pts, normals, a, b) <= CHORD
 
 
 def tree_segments(core, parent: np.ndarray, confidence: np.ndarray, pts: np.ndarray | None = None,

@@ -101,7 +101,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
-from .dipole import CHORD, refine_signs
+from .dipole import CHORD, chord_ratio, refine_signs
 
 __all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
@@ -304,15 +304,6 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
     return flip, votes
 
 
-def _chord_ratio(pts: np.ndarray, unit: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """`(E,)` max(|n_a . d|, |n_b . d|) / |d| of the edges (a, b), d their chord (0 for coincident ends)."""
-    d = pts[b].astype(np.float64) - pts[a]
-    length = np.linalg.norm(d, axis=1)
-    off = np.maximum(np.abs(np.einsum("ij,ij->i", unit[a], d)), np.abs(np.einsum("ij,ij->i", unit[b], d)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(length > 0, off / length, 0.0)
-
-
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
                     k: int, workers: int):
     """Signs `(M,)` for `unit` from the oriented guide, confidence `(M,)`, and the count of
@@ -333,10 +324,10 @@ def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.
         # The median from at most ~_CHORD_SAMPLE edges (1M points have ~6M); the vote only needs
         # the edges of unsure points (the others' signs never change).
         sample = edges[:: max(1, len(edges) // _CHORD_SAMPLE)]
-        limit = max(CHORD, 2.0 * float(np.median(_chord_ratio(pts, unit, sample[:, 0], sample[:, 1]))))
+        limit = max(CHORD, 2.0 * float(np.median(chord_ratio(pts, unit, sample[:, 0], sample[:, 1]))))
         edges = edges[unsure[edges[:, 0]] | unsure[edges[:, 1]]]
         a, b = edges[:, 0], edges[:, 1]
-        keep = _chord_ratio(pts, unit, a, b) <= limit
+        keep = chord_ratio(pts, unit, a, b) <= limit
         a, b = a[keep], b[keep]
         cross = np.einsum("ij,ij->i", unit[a], unit[b])  # > 0: same side when the signs agree
         for _ in range(_GUIDE_VOTE_PASSES):
