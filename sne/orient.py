@@ -75,6 +75,16 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     material. These are the rims and the parts thin in two directions, where the PCA
     normals are too poor for the wall test (box.STL at 10k points: 90.8 -> 94.8 %).
     Info: `n_centroid_components`, `n_centroid_flips`.
+    Double surfaces: two scans of one surface registered a spacing or two apart look like
+    a thin wall to the test, and the rules would turn one sheet inward; where the sheets
+    cross (along a shift or a rotation the gap shrinks to nothing) that sheet changes
+    sides, so coplanar neighbours with parallel normals come out opposite. A walled
+    component where more than 2 % of those edges (|n_i . n_j| >= 0.9, chord within 0.2 of
+    both tangent planes) are such seams is oriented as without the wall rules (thin walls
+    measured 0.05-1.6 %, double surfaces 2-12 %). Info: `wall_seam_rate` per walled
+    component, `double_surface_components`. Two sheets that never cross (a scan scaled
+    about the centre of a ball) stay indistinguishable from a hollow shell and keep the
+    wall rules.
     A cloud of more than 2 x `WALL_SAMPLE` points is also tested on a random sample of
     `WALL_SAMPLE` points with their own PCA normals: a wall a few of the cloud's spacings
     thick is 1-2 of the sample's, where the test sees it and its other side, and each
@@ -134,6 +144,16 @@ WALL_SAMPLE = 10_000
 _WALL_SAME_SIDE = 0.5  # a point takes its nearest sample wall point's side within this share of the wall
 _GUIDE_VOTE_PASSES = 3
 _CHORD_SAMPLE = 200_000  # edges for the guide vote's median chord
+# Double surfaces (two scans of one surface, registered a spacing or two apart): the wall
+# test takes the pair of sheets for a thin wall and turns one sheet inward, and where the
+# sheets cross (the gap shrinks to nothing along a shift) the one sheet changes sides, so
+# coplanar, parallel neighbours end up opposite ("seams"). A walled component whose
+# seam rate exceeds _SEAM_MAX is oriented as without the wall rules (bench/RESULTS.md,
+# Orientation, "Double surfaces"): thin walls measured 0.05-1.6 %, double surfaces 2-12 %.
+_SEAM_PARALLEL = 0.9  # |n_i . n_j| of an edge whose ends lie on one smooth sheet
+_SEAM_CHORD = 0.2  # and whose chord stays this close to both tangent planes (sne.dipole.chord_ratio)
+_SEAM_MAX = 0.02
+_SEAM_MIN_EDGES = 200  # fewer coplanar edges: no verdict, the walls stand
 
 
 def _is_open3d(obj) -> bool:
@@ -304,6 +324,28 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
     return flip, votes
 
 
+def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
+                walled: np.ndarray, k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per walled component (`walled` `(W,)` int64 labels): the seam rate `(W,)` float64, the
+    share of its coplanar, parallel k-NN edges whose oriented normals are opposite, and the
+    bool mask `(W,)` of the components whose rate marks a double surface, not a wall."""
+    edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
+    a, b = edges[:, 0], edges[:, 1]
+    in_wall = np.zeros(int(labels.max()) + 1, dtype=bool)
+    in_wall[walled] = True
+    sel = in_wall[labels[a]]
+    a, b = a[sel], b[sel]
+    coplanar = np.abs(np.einsum("ij,ij->i", unit[a], unit[b])) >= _SEAM_PARALLEL
+    a, b = a[coplanar], b[coplanar]
+    coplanar = chord_ratio(pts, unit, a, b) <= _SEAM_CHORD
+    a, b = a[coplanar], b[coplanar]
+    seam = np.einsum("ij,ij->i", oriented[a], oriented[b]) < 0
+    n_comp = len(in_wall)
+    count = np.bincount(labels[a], minlength=n_comp)[walled]
+    rate = np.bincount(labels[a], weights=seam, minlength=n_comp)[walled] / np.maximum(count, 1)
+    return rate, (count >= _SEAM_MIN_EDGES) & (rate > _SEAM_MAX)
+
+
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
                     k: int, workers: int):
     """Signs `(M,)` for `unit` from the oriented guide, confidence `(M,)`, and the count of
@@ -472,6 +514,21 @@ def orient_normals(
         hint = _sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE else None
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
             pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls), hint)
+        walled = mst_info.get("wall_components")
+        if walled is not None:
+            info.update(wall_seam_rate=np.zeros(0), double_surface_components=np.zeros(0, dtype=np.int64))
+        if walled is not None and len(walled):
+            rate, double = _wall_seams(_core, pts_m, unit32, oriented_m, labels_m, walled, kk, nthreads)
+            info.update(wall_seam_rate=rate, double_surface_components=walled[double])
+            if double.any():  # those components again without the wall rules (same graph, same labels)
+                plain_o, plain_c, plain_l, plain_p, _ = _core.orient_mst(
+                    pts_m, unit32, kk, float(distance_weight), nthreads, False, None)
+                if not np.array_equal(plain_l, labels_m):  # pragma: no cover - the graph is the same
+                    raise RuntimeError("orient_mst: components differ between runs over one graph")
+                redo = np.isin(labels_m, walled[double])
+                oriented_m[redo], conf_m[redo], parent_m[redo] = plain_o[redo], plain_c[redo], plain_p[redo]
+                walled = walled[~double]
+                mst_info["wall_components"] = walled
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)
@@ -481,7 +538,6 @@ def orient_normals(
         if method == "auto":
             # Walled components are outward already (their wall points know their side), and
             # the grid, coarser than the walls, cannot see inside them.
-            walled = mst_info.get("wall_components")
 
             def outward_check(normals_now):
                 return _outward_flips(_core, pts, normals_now, labels, int(mst_info["n_components"]),

@@ -332,6 +332,66 @@ def test_thin_walls_orient_outward(shape):
         assert _outward_fraction(plain, truth) < 0.75
 
 
+def _seam_rates_reference(p, nr, oriented, labels, walled, k=10):
+    """Per walled component: opposite oriented normals over the symmetrised k-NN edges whose
+    normals are parallel (|cos| >= 0.9) and whose chord is within 0.2 (|cos| to either normal)
+    of both tangent planes; with scipy's tree."""
+    _, idx = cKDTree(p).query(p, k=k + 1)
+    pairs = {(min(i, j), max(i, j)) for i in range(len(p)) for j in idx[i, 1:] if i != j}
+    a, b = np.array(sorted(pairs)).T
+    u = nr / np.linalg.norm(nr, axis=1, keepdims=True)
+    d = (p[b] - p[a]).astype(np.float64)
+    ratio = np.maximum(np.abs(np.sum(u[a] * d, 1)), np.abs(np.sum(u[b] * d, 1))) / np.linalg.norm(d, axis=1)
+    coplanar = (np.abs(np.sum(u[a] * u[b], 1)) >= 0.9) & (ratio <= 0.2)
+    seam = coplanar & (np.sum(oriented[a] * oriented[b], 1) < 0)
+    return np.array([seam[labels[a] == c].sum() / coplanar[labels[a] == c].sum() for c in walled])
+
+
+@pytest.mark.parametrize("shift", ["translation", "rotation"])
+def test_double_surfaces_are_not_taken_for_thin_walls(shift, monkeypatch):
+    # Two scans of one sphere registered ~1.5 sample spacings apart (both outward): the wall
+    # test sees two parallel sheets, as on a thin wall, and turning one of them inward left
+    # ~50 % outward. Where the sheets cross, one sheet changes sides, so coplanar neighbours
+    # come out opposite: the component's seam rate gives the double surface away.
+    import sne.orient as orient_mod
+
+    rng = np.random.default_rng(60)
+    p1, t1 = sample_analytic("sphere", 6000, rng)
+    p2, t2 = sample_analytic("sphere", 6000, rng)
+    spacing = np.sqrt(4 * np.pi / 12000)
+    if shift == "translation":
+        p2 = p2 + 1.5 * spacing * np.array([0.36, 0.48, 0.8])
+    else:  # about an axis off the centre: the gap grows from 0 on one side to ~2.5 spacings
+        angle = 2.5 * spacing / 2.0
+        c, s = np.cos(angle), np.sin(angle)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        pivot = np.array([1.0, 0.0, 0.0])
+        p2, t2 = (p2 - pivot) @ rot.T + pivot, t2 @ rot.T
+    p = np.vstack([p1, p2]).astype(np.float32)
+    truth = np.vstack([t1, t2]).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert info["n_wall_points"] > 0.1 * len(p) and len(info["double_surface_components"]) == 1
+    assert len(info["wall_components"]) == 0 and _outward_fraction(out, truth) >= 0.99
+    np.testing.assert_array_equal(out, sne.orient_normals(p, n, thin_walls=False))
+    # The rate against NumPy, on the orientation the wall rules gave.
+    monkeypatch.setattr(orient_mod, "_SEAM_MAX", np.inf)
+    walled_out, walled_info = sne.orient_normals(p, n, method="mst", return_info=True)
+    assert len(walled_info["wall_components"]) == 1 and _outward_fraction(walled_out, truth) < 0.8
+    ref = _seam_rates_reference(p, n, walled_out, walled_info["components"], walled_info["wall_components"])
+    np.testing.assert_allclose(walled_info["wall_seam_rate"], ref, rtol=0, atol=1e-9)
+    assert ref[0] > 0.02
+
+
+def test_thin_walls_have_few_seams():
+    # The other side of the same test: a real thin plate and a hollow ball keep their walls.
+    for p, _ in (_thin_slab(20000, rng=30), _thin_shell(20000, rng=31)):
+        n = classical_normals(p, "pca", k=30)
+        _, info = sne.orient_normals(p, n, method="mst", return_info=True)
+        assert len(info["wall_components"]) == 1 and len(info["double_surface_components"]) == 0
+        assert info["wall_seam_rate"][0] < 0.01
+
+
 def _centroid_sides_reference(p, nr, k=10):
     """(N,) (p - c) . n / d: c the mean of each point and its k nearest (brute force), d the
     distance to the k-th of them."""
