@@ -330,19 +330,24 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
     share of its coplanar, parallel k-NN edges whose oriented normals are opposite, and the
     bool mask `(W,)` of the components whose rate marks a double surface, not a wall."""
     edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
-    a, b = edges[:, 0], edges[:, 1]
     in_wall = np.zeros(int(labels.max()) + 1, dtype=bool)
     in_wall[walled] = True
-    sel = in_wall[labels[a]]
-    a, b = a[sel], b[sel]
-    coplanar = np.abs(np.einsum("ij,ij->i", unit[a], unit[b])) >= _SEAM_PARALLEL
-    a, b = a[coplanar], b[coplanar]
-    coplanar = chord_ratio(pts, unit, a, b) <= _SEAM_CHORD
-    a, b = a[coplanar], b[coplanar]
-    seam = np.einsum("ij,ij->i", oriented[a], oriented[b]) < 0
+    if not in_wall[labels].all():
+        edges = edges[in_wall[np.take(labels, edges[:, 0])]]
+    a, b = edges[:, 0], edges[:, 1]
+    # np.take, not fancy indexing (3-4x faster on random rows); the cheap test first
+    ua, ub = np.take(unit, a, axis=0), np.take(unit, b, axis=0)
+    keep = np.abs(np.einsum("ij,ij->i", ua, ub)) >= _SEAM_PARALLEL
+    a, b, ua, ub = a[keep], b[keep], ua[keep], ub[keep]
+    d = np.take(pts, b, axis=0) - np.take(pts, a, axis=0)
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", ua, d)), np.abs(np.einsum("ij,ij->i", ub, d)))
+    keep = off <= _SEAM_CHORD * np.linalg.norm(d, axis=1)  # sne.dipole.chord_ratio <= _SEAM_CHORD
+    a, b = a[keep], b[keep]
+    seam = np.einsum("ij,ij->i", np.take(oriented, a, axis=0), np.take(oriented, b, axis=0)) < 0
+    lab = np.take(labels, a)
     n_comp = len(in_wall)
-    count = np.bincount(labels[a], minlength=n_comp)[walled]
-    rate = np.bincount(labels[a], weights=seam, minlength=n_comp)[walled] / np.maximum(count, 1)
+    count = np.bincount(lab, minlength=n_comp)[walled]
+    rate = np.bincount(lab, weights=seam, minlength=n_comp)[walled] / np.maximum(count, 1)
     return rate, (count >= _SEAM_MIN_EDGES) & (rate > _SEAM_MAX)
 
 
