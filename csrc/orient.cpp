@@ -452,14 +452,25 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   float median_knn_radius = 0;
   float inlier_lo[3] = {P[0], P[1], P[2]}, inlier_hi[3] = {P[0], P[1], P[2]};
   std::vector<int64_t> wall_components;
+  // Per point: 0 no wall point, 1 found by this test, 2 taken from wall_hint.
+  py::array_t<uint8_t> wall_source(thin_walls ? static_cast<py::ssize_t>(n) : py::ssize_t(0));
+  uint8_t* ws = wall_source.mutable_data();
+  if (thin_walls) std::fill(ws, ws + n, uint8_t(0));
   {
     py::gil_scoped_release release;
     Graph g;
     if (n > 1) {
       g = build_graph(P, N, n, k, distance_weight, nw, thin_walls);
-      if (hint)  // wall points found elsewhere (on a sample of a large cloud) where this test found none
-        for (size_t i = 0; i < n; ++i)
-          if (std::isnan(g.wall[i]) && std::isfinite(hint[i]) && hint[i] != 0.0f) g.wall[i] = hint[i];
+      if (thin_walls) {
+        for (size_t i = 0; i < n; ++i) {
+          ws[i] = std::isnan(g.wall[i]) ? 0 : 1;
+          // wall points found elsewhere (on a sample of a large cloud) where this test found none
+          if (hint && !ws[i] && std::isfinite(hint[i]) && hint[i] != 0.0f) {
+            g.wall[i] = hint[i];
+            ws[i] = 2;
+          }
+        }
+      }
       std::copy(g.inlier_lo, g.inlier_lo + 3, inlier_lo);
       std::copy(g.inlier_hi, g.inlier_hi + 3, inlier_hi);
     }
@@ -755,6 +766,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     if (!wall_components.empty())
       std::memcpy(wc.mutable_data(), wall_components.data(), wall_components.size() * sizeof(int64_t));
     info["wall_components"] = wc;
+    info["wall_source"] = wall_source;
   }
   return py::make_tuple(out, conf, label, parent, info);
 }
@@ -906,7 +918,8 @@ void register_orient(py::module_& m) {
         "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): "
         "Hoppe MST sign propagation per component; "
         "thin_walls: wall points seed their components and wall-crossing edges flip the sign; "
-        "wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none");
+        "wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none "
+        "(info wall_source (N,) uint8: 0 no wall point, 1 found by this test, 2 from wall_hint)");
   m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
         "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "
         "side of a thin wall from the other (the far side has its sign), NaN where the point is no wall "

@@ -257,15 +257,21 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     return flip, final, point_votes
 
 
-def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int) -> np.ndarray | None:
-    """(N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
+def _wall_sample(m: int) -> np.ndarray:
+    """`(WALL_SAMPLE,)` int64 sorted indices of the random sample the walls of a large cloud are found on."""
+    return np.sort(np.random.default_rng(0).choice(m, WALL_SAMPLE, replace=False))
+
+
+def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int):
+    """`(hint, sample normals)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
     `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point is a wall
     point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
-    moves by the point's offset and turns with its normal's sign. None when the sample has no walls."""
+    moves by the point's offset and turns with its normal's sign, or None when the sample has no
+    walls; the sample's normals `(WALL_SAMPLE, 3)` float32 (over `_wall_sample`'s points)."""
     from .classical import classical_normals
 
     m = pts.shape[0]
-    pick = np.sort(np.random.default_rng(0).choice(m, WALL_SAMPLE, replace=False))
+    pick = _wall_sample(m)
     sp = np.ascontiguousarray(pts[pick])
     # The sample's own PCA normals: fitted over the sample's wider neighbourhoods they are as
     # smooth as the wall test expects at that spacing (with the cloud's k=30 normals of 100k
@@ -274,7 +280,7 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int)
     sn = np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32)
     th = core.orient_walls(sp, np.ascontiguousarray(sn), nthreads)
     if not np.isfinite(th).any():
-        return None
+        return None, sn
     _, near = core.KDTree(sp, 16).query(pts, 1, nthreads)
     near = np.asarray(near, dtype=np.int64).reshape(-1)
     t = th[near].astype(np.float64)
@@ -284,7 +290,7 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int)
     ok = np.isfinite(t) & (np.abs(cos) >= 0.8) & (off * np.sign(t) < _WALL_SAME_SIDE * np.abs(t))
     hint = np.full(m, np.nan, dtype=np.float32)
     hint[ok] = (np.sign(cos[ok]) * (t[ok] - off[ok])).astype(np.float32)
-    return hint
+    return hint, sn
 
 
 def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -325,12 +331,12 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
 
 
 def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
-                walled: np.ndarray, k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
+                walled: np.ndarray, n_comp: int, k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
     """Per walled component (`walled` `(W,)` int64 labels): the seam rate `(W,)` float64, the
     share of its coplanar, parallel k-NN edges whose oriented normals are opposite, and the
     bool mask `(W,)` of the components whose rate marks a double surface, not a wall."""
     edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
-    in_wall = np.zeros(int(labels.max()) + 1, dtype=bool)
+    in_wall = np.zeros(n_comp, dtype=bool)
     in_wall[walled] = True
     if not in_wall[labels].all():
         edges = edges[in_wall[np.take(labels, edges[:, 0])]]
@@ -345,10 +351,40 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
     a, b = a[keep], b[keep]
     seam = np.einsum("ij,ij->i", np.take(oriented, a, axis=0), np.take(oriented, b, axis=0)) < 0
     lab = np.take(labels, a)
-    n_comp = len(in_wall)
     count = np.bincount(lab, minlength=n_comp)[walled]
     rate = np.bincount(lab, weights=seam, minlength=n_comp)[walled] / np.maximum(count, 1)
     return rate, (count >= _SEAM_MIN_EDGES) & (rate > _SEAM_MAX)
+
+
+def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
+                     walled: np.ndarray, n_comp: int, source: np.ndarray, sample_normals: np.ndarray | None,
+                     k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """`_wall_seams` at the scale the walls were found at. A component whose wall points came
+    mostly from the sample (`source` 2: walls a few of the cloud's spacings thick) is judged on
+    the sample (`_wall_sample`), with the sample's own normals `sample_normals` signed by the
+    cloud's orientation there: the 10k-point spacing and the smoother normals the seam limit
+    was measured with. The seams of two scans that cross are a line, so over the cloud's
+    denser graph their share falls with the density (a 300k-point double ball with an
+    8-spacing gap: 1.2 %, 6.9 % on the sample)."""
+    rate = np.zeros(len(walled))
+    double = np.zeros(len(walled), dtype=bool)
+    by_sample = np.zeros(len(walled), dtype=bool)
+    if sample_normals is not None:
+        own = np.bincount(labels, weights=source == 1, minlength=n_comp)[walled]
+        by_sample = np.bincount(labels, weights=source == 2, minlength=n_comp)[walled] > own
+    if by_sample.any():
+        pick = _wall_sample(len(pts))
+        along = np.einsum("ij,ij->i", oriented[pick], sample_normals)
+        sure = np.abs(along) >= _GUIDE_SURE  # where the two normals agree, the sign carries over
+        pick, sn = pick[sure], sample_normals[sure]
+        signed = (sn * np.where(along[sure] < 0, -1.0, 1.0)[:, None]).astype(np.float32)
+        r, d = _wall_seams(core, np.ascontiguousarray(pts[pick]), np.ascontiguousarray(sn), signed, labels[pick],
+                           walled, n_comp, k, workers)
+        rate[by_sample], double[by_sample] = r[by_sample], d[by_sample]
+    if not by_sample.all():
+        r, d = _wall_seams(core, pts, unit, oriented, labels, walled, n_comp, k, workers)
+        rate[~by_sample], double[~by_sample] = r[~by_sample], d[~by_sample]
+    return rate, double
 
 
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
@@ -516,14 +552,18 @@ def orient_normals(
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
         pts_m = np.take(pts, order, axis=0)
-        hint = _sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE else None
+        hint, sample_n = (_sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE
+                          else (None, None))
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
             pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls), hint)
         walled = mst_info.get("wall_components")
+        source = mst_info.pop("wall_source", None)
         if walled is not None:
             info.update(wall_seam_rate=np.zeros(0), double_surface_components=np.zeros(0, dtype=np.int64))
         if walled is not None and len(walled):
-            rate, double = _wall_seams(_core, pts_m, unit32, oriented_m, labels_m, walled, kk, nthreads)
+            rate, double = _double_surfaces(_core, pts_m, unit32, oriented_m, labels_m, walled,
+                                            int(mst_info["n_components"]), source,
+                                            sample_n if hint is not None else None, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
                 plain_o, plain_c, plain_l, plain_p, _ = _core.orient_mst(

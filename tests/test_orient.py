@@ -383,6 +383,26 @@ def test_double_surfaces_are_not_taken_for_thin_walls(shift, monkeypatch):
     assert ref[0] > 0.02
 
 
+def test_double_surfaces_of_a_large_cloud_are_judged_on_the_wall_sample(monkeypatch):
+    # 60k points, the two scans 4 of the cloud's spacings apart: the walls come from the 10k
+    # sample (~1.6 of its spacings), which judges the seams too (3.2 % there).
+    import sne.orient as orient_mod
+
+    rng = np.random.default_rng(61)
+    p1, t1 = sample_analytic("sphere", 30000, rng)
+    p2, t2 = sample_analytic("sphere", 30000, rng)
+    p2 = p2 + 4.0 * np.sqrt(4 * np.pi / 60000) * np.array([0.36, 0.48, 0.8])
+    p = np.vstack([p1, p2]).astype(np.float32)
+    truth = np.vstack([t1, t2]).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert len(info["double_surface_components"]) == 1 and _outward_fraction(out, truth) >= 0.99
+    monkeypatch.setattr(orient_mod, "_SEAM_MAX", np.inf)
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert len(info["wall_components"]) == 1 and _outward_fraction(out, truth) < 0.8
+    assert info["wall_seam_rate"][0] > 0.025
+
+
 def test_thin_walls_have_few_seams():
     # The other side of the same test: a real thin plate and a hollow ball keep their walls.
     for p, _ in (_thin_slab(20000, rng=30), _thin_shell(20000, rng=31)):
