@@ -63,9 +63,12 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     (away from the other side, i.e. from the material) and which of its edges cross the
     wall. In a component where at least 10 % of the points are wall points, these seed
     the tree with their signs, crossing edges propagate the sign flipped, and edges no
-    wall point vouches for are taken last; such a component is outward without the grid
-    check (which cannot see inside walls thinner than its cells). Other components are
-    oriented exactly as without the option. Walls thinner than about 2-3 noise
+    wall point vouches for are taken last, so such a component comes out pointing away
+    from its walls' material. The outward grid check still runs on it, for a thin air gap
+    between two objects (stacked boxes) passes the wall test too and the rules turn both
+    objects inward; on a closed hollow part the outer and inner sides vote against each
+    other and the grid abstains. Other components are oriented exactly as without the
+    option. Walls thinner than about 2-3 noise
     deviations are not told apart (measured in bench/RESULTS.md, Orientation).
     After the tree, where a walled component's walls are thinner than a 10-neighbourhood
     (the median wall threshold, about half the wall's thickness, under the distance to
@@ -198,16 +201,14 @@ def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.
 
 
 def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
-                   radius: float, workers: int, inlier_box=None, settled=None):
+                   radius: float, workers: int, inlier_box=None):
     """Per component: -1 to flip, +1 to keep (`(C,)`), the deciding votes `(C, 2)`
     (outward, inward; zeros where no grid decided), and each point's vote on the grid that
     decided its component `(N,)` int8 (+1 out, -1 in, 0 none or undecided). `inlier_box`:
     `(lo, hi)` of the points that are not isolated (orient_mst's info): the grid spans it
     plus a margin, and points beyond (stray scanner returns far off the surface) take no
     part. Without that, a few outliers stretched a 10k-point scan's grid to 3M voxels, 8x
-    the median time a point. `settled`: component indices whose sign is known already
-    (walled ones): they stay in the grid (their points occupy voxels) but are not decided
-    or retried."""
+    the median time a point."""
     n_all = len(pts)
     inside = None
     if inlier_box is not None:
@@ -234,8 +235,6 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     decided_votes = np.zeros(len(pts), dtype=np.int8)
     sizes = np.bincount(labels, minlength=n_comp)
     undecided = np.ones(n_comp, dtype=bool)
-    if settled is not None:
-        undecided[settled] = False
     # Sparse regions leak (the flood fill gets inside and everything abstains): retry
     # the undecided components on coarser grids, down to ~12 cells across.
     while undecided.any():
@@ -301,7 +300,7 @@ def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
 
 
 def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.ndarray, dsign: np.ndarray,
-                         labels: np.ndarray, walled, rerun):
+                         labels: np.ndarray, rerun):
     """The outward decision again after the dipole flips `dsign` `(M,)`: a component's largest
     segment (which kept its sign) need not be its majority. A flip negates a point's vote on
     the same grid, so the decided components are recounted from `point_votes` (relative to
@@ -323,8 +322,6 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
         flip2, votes, _ = rerun()
         flip = flip * flip2
     undecided = votes.sum(axis=1) == 0
-    if walled is not None and len(walled):
-        undecided[np.asarray(walled, dtype=np.int64)] = False
     turned = np.bincount(labels, weights=dsign < 0, minlength=n_comp)
     flip[undecided & (turned > 0.5 * sizes)] *= -1.0  # flip is a new array on both branches
     return flip, votes
@@ -581,13 +578,12 @@ def orient_normals(
         knn_sq_m = mst_info.pop("knn_sq_radius")  # Morton order, for the dipole areas
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
-            # Walled components are outward already (their wall points know their side), and
-            # the grid, coarser than the walls, cannot see inside them.
-
+            # Walled components too: a thin air gap between two objects (stacked boxes) passes
+            # the wall test as well, and the rules turn both objects inward; a closed hollow
+            # part's outer and inner sides vote against each other, so the grid abstains there.
             def outward_check(normals_now):
                 return _outward_flips(_core, pts, normals_now, labels, int(mst_info["n_components"]),
-                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"),
-                                      settled=walled)
+                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"))
 
             flip, votes, point_votes = outward_check(oriented)
             if dipole:
@@ -599,7 +595,7 @@ def orient_normals(
                 if dinfo["dipole_flipped_points"]:
                     dsign = np.take(dsign_m, inverse)
                     sign = sign * dsign
-                    flip, votes = _outward_after_flips(flip, votes, point_votes, dsign, labels, walled,
+                    flip, votes = _outward_after_flips(flip, votes, point_votes, dsign, labels,
                                                        lambda: outward_check(oriented * (flip[labels] * dsign)
                                                                              .astype(np.float32)[:, None]))
             sign = sign * flip[labels]

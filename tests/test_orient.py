@@ -403,6 +403,27 @@ def test_double_surfaces_of_a_large_cloud_are_judged_on_the_wall_sample(monkeypa
     assert info["wall_seam_rate"][0] > 0.025
 
 
+def test_a_thin_air_gap_between_two_objects_comes_out_outward():
+    # Two boxes stacked one spacing apart: the box top and the box bottom facing it pass the
+    # wall test (two parallel sheets), and the rules point them away from each other, into
+    # the boxes, and the whole component inward with them (11 % outward before the outward
+    # check ran on walled components). The grid sees two closed boxes and turns it round.
+    rng = np.random.default_rng(70)
+    p1, t1 = sample_analytic("box", 5000, rng)
+    p2, t2 = sample_analytic("box", 5000, rng)
+    spacing = np.median(cKDTree(p1).query(p1[:1000], k=7)[0][:, 6]) / np.sqrt(6 / np.pi)
+    p2 = p2 + np.array([0.0, 0.0, np.ptp(p1[:, 2]) + spacing])
+    p = np.vstack([p1, p2]).astype(np.float32)
+    p += rng.normal(0, 0.05 * spacing, p.shape).astype(np.float32)
+    truth = np.vstack([t1, t2]).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert info["n_components"] == 1 and len(info["wall_components"]) == 1
+    assert _outward_fraction(out, truth) >= 0.85 and list(info["flipped_components"]) == [0]
+    mst = sne.orient_normals(p, n, method="mst")  # the tree alone, no grid
+    assert _outward_fraction(mst, truth) < 0.2
+
+
 def test_thin_walls_have_few_seams():
     # The other side of the same test: a real thin plate and a hollow ball keep their walls.
     for p, _ in (_thin_slab(20000, rng=30), _thin_shell(20000, rng=31)):
