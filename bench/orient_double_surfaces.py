@@ -8,14 +8,17 @@ Two kinds of clouds per catalogue shape (`sampling.shape_catalog(meshes, seed=0)
   the thin-wall rules may apply (box.STL, round.stl, 1002_tray_bottom.STL have real thin walls);
 - double: the shape sampled twice (half the points each), the second copy moved by a rigid
   misregistration (a shift of `gap` sample spacings in a random direction and a 0.2 deg random
-  rotation about its centre) with 0.05 % noise: two scans of one surface, both outward.
+  rotation about its centre) with 0.05 % noise: two scans of one surface, both outward;
+- pair (with --pairs): two copies of the shape stacked along z with an air gap of `gap` sample
+  spacings between them (objects side by side in a scene), 0.05 % noise, both outward.
 
 Every cloud gets sne PCA normals (k=30) and is oriented four ways: sne auto (the default,
 with the seam check), sne auto with the check off (`_SEAM_MAX` = inf: the wall rules as before),
-sne auto without the wall rules, and, for the double clouds, Open3D's
+sne auto without the wall rules, and, for the double and pair clouds, Open3D's
 `orient_normals_consistent_tangent_plane(10)` (bench_orient.open3d_orient). Scored as consistent %
-(one flip allowed per cloud). Only clouds where the wall rules found a walled component are
-listed; the others are identical by construction. Shapes whose face winding is inconsistent
+(one flip allowed per cloud; pairs as outward %, where a flip per object is what goes wrong).
+Only clouds where the wall rules found a walled component are listed (pairs: all); the others
+are identical by construction. Shapes whose face winding is inconsistent
 (truck.obj, multibody.stl; bench_orient.winding_consistent) are listed but not counted.
 """
 from __future__ import annotations
@@ -59,6 +62,24 @@ def double_surface(src, n, gap, rng, noise=0.0005, degrees=0.2):
     return pts.astype(np.float32), np.vstack([t1, rot.apply(t2)]).astype(np.float32)
 
 
+def stacked_pair(src, n, gap, rng, noise=0.0005):
+    """`(points (n, 3), truth (n, 3))`: two samples of `src`, the second above the first
+    with `gap` sample spacings of air between their extents along z."""
+    f = sampling._source_fn(src)
+    p1, t1 = (np.asarray(a, dtype=np.float64) for a in f(n // 2, rng))
+    p2, t2 = (np.asarray(a, dtype=np.float64) for a in f(n - n // 2, rng))
+    dist, _ = cKDTree(p1).query(p1[:2000], k=7)
+    spacing = np.median(dist[:, 6]) / np.sqrt(6 / np.pi)
+    p2[:, 2] += p1[:, 2].max() - p2[:, 2].min() + gap * spacing
+    pts = np.vstack([p1, p2])
+    pts += rng.normal(size=pts.shape) * noise * np.linalg.norm(p1.max(0) - p1.min(0))
+    return pts.astype(np.float32), np.vstack([t1, t2]).astype(np.float32)
+
+
+def outward(oriented, truth, mask):
+    return float(np.mean(np.einsum("ij,ij->i", oriented[mask], truth[mask]) > 0))
+
+
 def consistent(oriented, truth, mask):
     agree = np.einsum("ij,ij->i", oriented[mask], truth[mask]) > 0
     return float(max(agree.mean(), 1.0 - agree.mean()))
@@ -83,6 +104,7 @@ def main():
     ap.add_argument("--seeds", default="0,300000")
     ap.add_argument("--split", default="test,val,train")
     ap.add_argument("--o3d-timeout", type=float, default=15.0)
+    ap.add_argument("--pairs", action="store_true", help="also the stacked pairs")
     args = ap.parse_args()
     cat = sampling.shape_catalog(args.meshes, seed=0)
     gaps = [float(g) for g in args.gaps.split(",")]
@@ -102,31 +124,37 @@ def main():
                 for gap in gaps:
                     p, t = double_surface(src, args.points, gap, np.random.default_rng(seed + 77 + 1000 * si + int(gap)))
                     clouds.append((f"double{gap:g}", p, t, np.ones(len(p), dtype=bool)))
+                    if args.pairs:
+                        p, t = stacked_pair(src, args.points, gap, np.random.default_rng(seed + 88 + 1000 * si + int(gap)))
+                        clouds.append((f"pair{gap:g}", p, t, np.ones(len(p), dtype=bool)))
                 for cloud, p, t, mask in clouds:
                     n = classical_normals(p, "pca", k=30).astype(np.float32)
                     auto, unchecked, plain, info = orient_ways(p, n)
-                    if not len(info["wall_seam_rate"]):
+                    kind = "pair" if cloud.startswith("pair") else "double" if cloud.startswith("double") else "ordinary"
+                    if not len(info["wall_seam_rate"]) and kind != "pair":
                         continue  # no walled component: all three are the plain tree
-                    double = cloud.startswith("double")
-                    o3 = open3d_orient(p, n, 10, args.o3d_timeout)[0] if double else None
-                    r = dict(split=split, shape=name, cloud=cloud, double=double, judge=judge,
-                             seam=100 * float(np.max(info["wall_seam_rate"])),
-                             auto=consistent(auto, t, mask), unchecked=consistent(unchecked, t, mask),
-                             plain=consistent(plain, t, mask), o3d=None if o3 is None else consistent(o3, t, mask))
+                    o3 = open3d_orient(p, n, 10, args.o3d_timeout)[0] if kind != "ordinary" else None
+                    score = outward if kind == "pair" else consistent
+                    r = dict(split=split, shape=name, cloud=cloud, kind=kind, judge=judge,
+                             seam=100 * float(np.max(info["wall_seam_rate"], initial=0.0)),
+                             auto=score(auto, t, mask), unchecked=score(unchecked, t, mask),
+                             plain=score(plain, t, mask), o3d=None if o3 is None else score(o3, t, mask))
                     rows.append(r)
                     o3s = f"{100 * r['o3d']:6.2f}" if r["o3d"] is not None else f"{'-':>6s}"
                     print(f"{split:5s} {name:20s} {cloud:19s} {seed:6d} {judge!s:5s} {r['seam']:7.2f} "
                           f"{100 * r['auto']:6.2f} {100 * r['unchecked']:9.2f} {100 * r['plain']:8.2f} {o3s}", flush=True)
     print()
-    for double, label in ((False, "ordinary clouds with walls"), (True, "double surfaces")):
-        sel = [r for r in rows if r["double"] == double and r["judge"]]
+    for kind, label in (("ordinary", "ordinary clouds with walls"), ("double", "double surfaces"),
+                        ("pair", "stacked pairs (outward %)")):
+        sel = [r for r in rows if r["kind"] == kind and r["judge"]]
         if not sel:
             continue
         a = np.array([r["auto"] for r in sel])
         u = np.array([r["unchecked"] for r in sel])
         print(f"{label}: {len(sel)} clouds; auto against unchecked: better {(a > u + 1e-9).sum()}, "
-              f"worse {(a < u - 1e-9).sum()}; mean consistent {100 * u.mean():.2f} -> {100 * a.mean():.2f} %; "
-              f"below 90 %: {(u < 0.9).sum()} -> {(a < 0.9).sum()}")
+              f"worse {(a < u - 1e-9).sum()}; mean {100 * u.mean():.2f} -> {100 * a.mean():.2f} %; "
+              f"below 90 %: {(u < 0.9).sum()} -> {(a < 0.9).sum()}; without the wall rules "
+              f"{100 * np.mean([r['plain'] for r in sel]):.2f} %")
         worse = [(r["shape"], r["cloud"], round(100 * r["unchecked"], 2), round(100 * r["auto"], 2))
                  for r in sel if r["auto"] < r["unchecked"] - 1e-9]
         print(f"  worse: {worse}")
