@@ -46,6 +46,12 @@ Methods
         CAD parts): horse_quad med noise 95.2 -> 99.1 %, a CAD pocket 83.5 -> 97.6 %
         (bench/RESULTS.md, Orientation).
         The outward decision is then recounted with the new signs.
+        Last, components the grid left undecided because their parts voted against each
+        other (at least 20 % of the points each way: two closed objects a spacing apart,
+        joined in one graph component, where the tree turned the second one inward) are
+        cut into the tree's pieces, and each piece of 20 points or more whose own points
+        vote inward decisively is turned (info `n_split_flips`). The dipole energy cannot
+        do it: a closed object's sign does not change its own energy.
 
 Thin walls (mst and auto, `thin_walls=True`, the default)
     Where a part is thinner than a k-neighbourhood (sheet metal, a shell, a thin plate),
@@ -114,7 +120,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
-from .dipole import CHORD, chord_ratio, refine_signs
+from .dipole import CHORD, chord_ratio, refine_signs, tree_segments
 
 __all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
@@ -156,7 +162,10 @@ _CHORD_SAMPLE = 200_000  # edges for the guide vote's median chord
 _SEAM_PARALLEL = 0.9  # |n_i . n_j| of an edge whose ends lie on one smooth sheet
 _SEAM_CHORD = 0.2  # and whose chord stays this close to both tangent planes (sne.dipole.chord_ratio)
 _SEAM_MAX = 0.02
-_SEAM_MIN_EDGES = 200  # fewer coplanar edges: no verdict, the walls stand
+_SEAM_MIN_EDGES = 200
+# Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
+_SPLIT_SHARE = 0.2
+_SPLIT_MIN_PIECE = 20  # fewer coplanar edges: no verdict, the walls stand
 
 
 def _is_open3d(obj) -> bool:
@@ -201,14 +210,15 @@ def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.
 
 
 def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
-                   radius: float, workers: int, inlier_box=None):
+                   radius: float, workers: int, inlier_box=None, return_fine: bool = False):
     """Per component: -1 to flip, +1 to keep (`(C,)`), the deciding votes `(C, 2)`
     (outward, inward; zeros where no grid decided), and each point's vote on the grid that
     decided its component `(N,)` int8 (+1 out, -1 in, 0 none or undecided). `inlier_box`:
     `(lo, hi)` of the points that are not isolated (orient_mst's info): the grid spans it
     plus a margin, and points beyond (stray scanner returns far off the surface) take no
     part. Without that, a few outliers stretched a 10k-point scan's grid to 3M voxels, 8x
-    the median time a point."""
+    the median time a point. `return_fine`: also every point's vote `(N,)` int8 on the
+    finest grid, whether or not it decided its component."""
     n_all = len(pts)
     inside = None
     if inlier_box is not None:
@@ -231,15 +241,19 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     flip = np.ones(n_comp)
     final = np.zeros((n_comp, 2), dtype=np.int64)
     if not cell > 0:  # a single location: nothing to decide
-        return flip, final, np.zeros(n_all, dtype=np.int8)
+        none = np.zeros(n_all, dtype=np.int8)
+        return (flip, final, none, none) if return_fine else (flip, final, none)
     decided_votes = np.zeros(len(pts), dtype=np.int8)
     sizes = np.bincount(labels, minlength=n_comp)
     undecided = np.ones(n_comp, dtype=bool)
+    fine = None
     # Sparse regions leak (the flood fill gets inside and everything abstains): retry
     # the undecided components on coarser grids, down to ~12 cells across.
     while undecided.any():
         votes, level_votes = core.orient_outward_votes(pts, oriented, labels, n_comp, cell, _DILATE,
                                                        _MAX_MARCH_CELLS, workers)
+        if fine is None:
+            fine = level_votes
         decided = undecided & _decisive(votes, sizes)
         flip[decided & (votes[:, 1] > votes[:, 0])] = -1.0
         final[decided] = votes[decided]
@@ -249,11 +263,47 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
         cell *= 2.0
         if cell > extent / _MIN_CELLS_PER_AXIS:
             break
-    if inside is None:
-        return flip, final, decided_votes
-    point_votes = np.zeros(n_all, dtype=np.int8)  # the strays outside the grid do not vote
-    point_votes[inside] = decided_votes
-    return flip, final, point_votes
+    if inside is not None:  # the strays outside the grid do not vote
+        decided_votes, fine = (_scatter_votes(v, inside) for v in (decided_votes, fine))
+    return (flip, final, decided_votes, fine) if return_fine else (flip, final, decided_votes)
+
+
+def _scatter_votes(votes: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(inside), dtype=np.int8)
+    out[inside] = votes
+    return out
+
+
+def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, conf: np.ndarray,
+                   labels: np.ndarray, n_comp: int, votes: np.ndarray, fine: np.ndarray) -> np.ndarray:
+    """Signs `(M,)` (+1 keep, -1 flip) for the pieces of components the outward check left
+    undecided because their parts voted against each other: two closed objects a spacing
+    apart join into one graph component, the tree crosses between them with Hoppe's rule
+    and turns the second one inward, and the component's vote splits ~50/50. Such a
+    component (at least `_SPLIT_SHARE` of its points voting each way on the finest grid)
+    is cut into the tree's pieces (`sne.dipole.tree_segments`); a piece of at least
+    `_SPLIT_MIN_PIECE` points (and 5 % of its component) whose own points vote inward by
+    the usual turnout and majority (`_decisive`) is flipped. All arrays in one (Morton)
+    order; `votes` `(C, 2)` the deciding votes (zeros: undecided), `fine` `(M,)` the finest
+    grid's point votes."""
+    sign = np.ones(len(pts))
+    sizes = np.bincount(labels, minlength=n_comp)
+    out_c = np.bincount(labels, weights=fine > 0, minlength=n_comp)
+    in_c = np.bincount(labels, weights=fine < 0, minlength=n_comp)
+    split = (votes.sum(axis=1) == 0) & (out_c >= _SPLIT_SHARE * sizes) & (in_c >= _SPLIT_SHARE * sizes)
+    if not split.any():
+        return sign
+    seg = tree_segments(core, parent, conf, pts, unit)
+    n_seg = int(seg.max()) + 1
+    comp = np.zeros(n_seg, dtype=np.int64)
+    comp[seg] = labels
+    size = np.bincount(seg, minlength=n_seg)
+    seg_votes = np.stack([np.bincount(seg, weights=fine > 0, minlength=n_seg),
+                          np.bincount(seg, weights=fine < 0, minlength=n_seg)], axis=1)
+    turn = split[comp] & (size >= _SPLIT_MIN_PIECE) \
+        & _decisive(seg_votes, size) & (seg_votes[:, 1] > seg_votes[:, 0])
+    sign[turn[seg]] = -1.0
+    return sign
 
 
 def _wall_sample(m: int) -> np.ndarray:
@@ -581,11 +631,12 @@ def orient_normals(
             # Walled components too: a thin air gap between two objects (stacked boxes) passes
             # the wall test as well, and the rules turn both objects inward; a closed hollow
             # part's outer and inner sides vote against each other, so the grid abstains there.
-            def outward_check(normals_now):
+            def outward_check(normals_now, return_fine=False):
                 return _outward_flips(_core, pts, normals_now, labels, int(mst_info["n_components"]),
-                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"))
+                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"),
+                                      return_fine)
 
-            flip, votes, point_votes = outward_check(oriented)
+            flip, votes, point_votes, fine = outward_check(oriented, True)
             if dipole:
                 # In Morton order, where the tree lives.
                 oriented_m *= np.take(flip[labels], order).astype(np.float32)[:, None]
@@ -598,7 +649,15 @@ def orient_normals(
                     flip, votes = _outward_after_flips(flip, votes, point_votes, dsign, labels,
                                                        lambda: outward_check(oriented * (flip[labels] * dsign)
                                                                              .astype(np.float32)[:, None]))
+                    fine = fine * dsign.astype(np.int8)  # the votes of the points it turned turn too
             sign = sign * flip[labels]
+            # After the dipole step, whose energy cannot see a closed object's sign and near a
+            # contact prefers the two sides aligned: it turned such flips back.
+            split = _segment_flips(_core, pts_m, unit32, parent_m, conf_m, labels_m, int(mst_info["n_components"]),
+                                   votes, np.take(fine * flip[labels].astype(np.int8), order))
+            info["n_split_flips"] = int(np.count_nonzero(split < 0))
+            if info["n_split_flips"]:
+                sign = sign * np.take(split, inverse)
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
             sign, conf, n_unsure = _transfer_signs(_core, pts, unit, field * sign[:, None], conf, kk, nthreads)

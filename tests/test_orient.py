@@ -424,6 +424,29 @@ def test_a_thin_air_gap_between_two_objects_comes_out_outward():
     assert _outward_fraction(mst, truth) < 0.2
 
 
+def test_two_touching_balls_are_each_outward(monkeypatch):
+    # Two spheres one spacing apart make one graph component; the tree crosses between them
+    # with Hoppe's rule and turns the second inward, so the component's outward vote splits
+    # ~50/50 and decides nothing. The tree's pieces whose own points vote inward are turned.
+    import sne.orient as orient_mod
+
+    rng = np.random.default_rng(80)
+    p1, t1 = sample_analytic("sphere", 5000, rng)
+    p2, t2 = sample_analytic("sphere", 5000, rng)
+    radius = 0.5 * np.ptp(p1[:, 2])
+    p2 = p2 + np.array([0.0, 0.0, 2 * radius + np.sqrt(4 * np.pi * radius**2 / 5000)])  # a spacing apart
+    p = np.vstack([p1, p2]).astype(np.float32)
+    truth = np.vstack([t1, t2]).astype(np.float32)
+    n = classical_normals(p, "pca", k=30)
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert info["n_components"] == 1 and info["n_split_flips"] > 0.3 * len(p)
+    assert _outward_fraction(out[:5000], truth[:5000]) >= 0.95
+    assert _outward_fraction(out[5000:], truth[5000:]) >= 0.95
+    monkeypatch.setattr(orient_mod, "_SPLIT_SHARE", np.inf)  # without the rule: one ball inward
+    out, info = sne.orient_normals(p, n, return_info=True)
+    assert info["n_split_flips"] == 0 and abs(_outward_fraction(out, truth) - 0.5) < 0.05
+
+
 def test_thin_walls_have_few_seams():
     # The other side of the same test: a real thin plate and a hollow ball keep their walls.
     for p, _ in (_thin_slab(20000, rng=30), _thin_shell(20000, rng=31)):
