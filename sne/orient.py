@@ -48,7 +48,8 @@ Methods
         The outward decision is then recounted with the new signs.
         Last, components the grid left undecided because their parts voted against each
         other (at least 20 % of the points each way: two closed objects a spacing apart,
-        joined in one graph component, where the tree turned the second one inward) are
+        joined in one graph component, where the tree turned the second one inward; not
+        walled components, whose hollow parts vote that way by design) are
         cut into the tree's pieces, and each piece of 20 points or more whose own points
         vote inward decisively is turned (info `n_split_flips`). The dipole energy cannot
         do it: a closed object's sign does not change its own energy.
@@ -275,7 +276,8 @@ def _scatter_votes(votes: np.ndarray, inside: np.ndarray) -> np.ndarray:
 
 
 def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, conf: np.ndarray,
-                   labels: np.ndarray, n_comp: int, votes: np.ndarray, fine: np.ndarray) -> np.ndarray:
+                   labels: np.ndarray, n_comp: int, votes: np.ndarray, fine: np.ndarray, current: np.ndarray,
+                   walled, k: int, workers: int) -> np.ndarray:
     """Signs `(M,)` (+1 keep, -1 flip) for the pieces of components the outward check left
     undecided because their parts voted against each other: two closed objects a spacing
     apart join into one graph component, the tree crosses between them with Hoppe's rule
@@ -285,12 +287,18 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
     `_SPLIT_MIN_PIECE` points (and 5 % of its component) whose own points vote inward by
     the usual turnout and majority (`_decisive`) is flipped. All arrays in one (Morton)
     order; `votes` `(C, 2)` the deciding votes (zeros: undecided), `fine` `(M,)` the finest
-    grid's point votes."""
+    grid's point votes. The pieces whose own votes decide nothing (the small ones near the
+    contact) then take the side their neighbours across smooth edges (parallel normals, the
+    chord within `CHORD` of both planes) agree with, over three passes; `current` `(M,)` is
+    each point's sign on `unit` so far. Walled components are left alone: a hollow part's
+    outer and inner sides are meant to vote against each other."""
     sign = np.ones(len(pts))
     sizes = np.bincount(labels, minlength=n_comp)
     out_c = np.bincount(labels, weights=fine > 0, minlength=n_comp)
     in_c = np.bincount(labels, weights=fine < 0, minlength=n_comp)
     split = (votes.sum(axis=1) == 0) & (out_c >= _SPLIT_SHARE * sizes) & (in_c >= _SPLIT_SHARE * sizes)
+    if walled is not None and len(walled):
+        split[np.asarray(walled, dtype=np.int64)] = False
     if not split.any():
         return sign
     seg = tree_segments(core, parent, conf, pts, unit)
@@ -300,9 +308,28 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
     size = np.bincount(seg, minlength=n_seg)
     seg_votes = np.stack([np.bincount(seg, weights=fine > 0, minlength=n_seg),
                           np.bincount(seg, weights=fine < 0, minlength=n_seg)], axis=1)
-    turn = split[comp] & (size >= _SPLIT_MIN_PIECE) \
-        & _decisive(seg_votes, size) & (seg_votes[:, 1] > seg_votes[:, 0])
-    sign[turn[seg]] = -1.0
+    decided = split[comp] & (size >= _SPLIT_MIN_PIECE) & _decisive(seg_votes, size)
+    turn = decided & (seg_votes[:, 1] > seg_votes[:, 0])
+    piece_sign = np.where(turn, -1.0, 1.0)
+    open_piece = split[comp] & ~decided
+    if open_piece.any():
+        edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
+        a, b = edges[:, 0], edges[:, 1]
+        keep = split[labels[a]] & (seg[a] != seg[b]) & (open_piece[seg[a]] | open_piece[seg[b]])
+        a, b = a[keep], b[keep]
+        cos = np.einsum("ij,ij->i", unit[a], unit[b])
+        keep = (np.abs(cos) >= _SEAM_PARALLEL) & (chord_ratio(pts, unit, a, b) <= CHORD)
+        a, b, cos = a[keep], b[keep], cos[keep]
+        base = np.sign(cos) * current[a] * current[b]  # > 0: the two agree under the current signs
+        sa, sb = seg[a], seg[b]
+        for _ in range(3):
+            rel = base * piece_sign[sa] * piece_sign[sb]
+            agree = np.bincount(sa, weights=rel, minlength=n_seg) + np.bincount(sb, weights=rel, minlength=n_seg)
+            turn_now = open_piece & (agree < 0)
+            if not turn_now.any():
+                break
+            piece_sign[turn_now] *= -1.0
+    sign = piece_sign[seg]
     return sign
 
 
@@ -654,7 +681,8 @@ def orient_normals(
             # After the dipole step, whose energy cannot see a closed object's sign and near a
             # contact prefers the two sides aligned: it turned such flips back.
             split = _segment_flips(_core, pts_m, unit32, parent_m, conf_m, labels_m, int(mst_info["n_components"]),
-                                   votes, np.take(fine * flip[labels].astype(np.int8), order))
+                                   votes, np.take(fine * flip[labels].astype(np.int8), order), np.take(sign, order),
+                                   walled, kk, nthreads)
             info["n_split_flips"] = int(np.count_nonzero(split < 0))
             if info["n_split_flips"]:
                 sign = sign * np.take(split, inverse)
