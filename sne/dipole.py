@@ -80,9 +80,11 @@ _LANCZOS_STEPS = 40
 def chord_ratio(pts: np.ndarray, normals: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """`(E,)` ``max(|n_a . d|, |n_b . d|) / |d|`` of the edges (a, b), d their chord: how far it
     leaves the two ends' tangent planes, as |cos| to the normal (0 for coincident ends)."""
-    d = pts[b].astype(np.float64) - pts[a]
+    # np.take, not fancy indexing: 3-4x faster on random rows of large clouds
+    d = np.take(pts, b, axis=0).astype(np.float64) - np.take(pts, a, axis=0)
     length = np.linalg.norm(d, axis=1)
-    off = np.maximum(np.abs(np.einsum("ij,ij->i", normals[a], d)), np.abs(np.einsum("ij,ij->i", normals[b], d)))
+    off = np.maximum(np.abs(np.einsum("ij,ij->i", np.take(normals, a, axis=0), d)),
+                     np.abs(np.einsum("ij,ij->i", np.take(normals, b, axis=0), d)))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(length > 0, off / length, 0.0)
 

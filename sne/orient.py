@@ -211,15 +211,15 @@ def _towards_viewpoint(points_user: np.ndarray, unit: np.ndarray, viewpoint: np.
 
 
 def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, n_comp: int,
-                   radius: float, workers: int, inlier_box=None, return_fine: bool = False):
+                   radius: float, workers: int, inlier_box=None):
     """Per component: -1 to flip, +1 to keep (`(C,)`), the deciding votes `(C, 2)`
     (outward, inward; zeros where no grid decided), and each point's vote on the grid that
     decided its component `(N,)` int8 (+1 out, -1 in, 0 none or undecided). `inlier_box`:
     `(lo, hi)` of the points that are not isolated (orient_mst's info): the grid spans it
     plus a margin, and points beyond (stray scanner returns far off the surface) take no
     part. Without that, a few outliers stretched a 10k-point scan's grid to 3M voxels, 8x
-    the median time a point. `return_fine`: also every point's vote `(N,)` int8 on the
-    finest grid, whether or not it decided its component."""
+    the median time a point. Last, every point's vote `(N,)` int8 on the finest grid,
+    whether or not it decided its component."""
     n_all = len(pts)
     inside = None
     if inlier_box is not None:
@@ -243,7 +243,7 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
     final = np.zeros((n_comp, 2), dtype=np.int64)
     if not cell > 0:  # a single location: nothing to decide
         none = np.zeros(n_all, dtype=np.int8)
-        return (flip, final, none, none) if return_fine else (flip, final, none)
+        return flip, final, none, none
     decided_votes = np.zeros(len(pts), dtype=np.int8)
     sizes = np.bincount(labels, minlength=n_comp)
     undecided = np.ones(n_comp, dtype=bool)
@@ -266,7 +266,7 @@ def _outward_flips(core, pts: np.ndarray, oriented: np.ndarray, labels: np.ndarr
             break
     if inside is not None:  # the strays outside the grid do not vote
         decided_votes, fine = (_scatter_votes(v, inside) for v in (decided_votes, fine))
-    return (flip, final, decided_votes, fine) if return_fine else (flip, final, decided_votes)
+    return flip, final, decided_votes, fine
 
 
 def _scatter_votes(votes: np.ndarray, inside: np.ndarray) -> np.ndarray:
@@ -275,32 +275,33 @@ def _scatter_votes(votes: np.ndarray, inside: np.ndarray) -> np.ndarray:
     return out
 
 
-def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, conf: np.ndarray,
-                   labels: np.ndarray, n_comp: int, votes: np.ndarray, fine: np.ndarray, current: np.ndarray,
-                   walled, k: int, workers: int) -> np.ndarray:
-    """Signs `(M,)` (+1 keep, -1 flip) for the pieces of components the outward check left
-    undecided because their parts voted against each other: two closed objects a spacing
-    apart join into one graph component, the tree crosses between them with Hoppe's rule
-    and turns the second one inward, and the component's vote splits ~50/50. Such a
-    component (at least `_SPLIT_SHARE` of its points voting each way on the finest grid)
-    is cut into the tree's pieces (`sne.dipole.tree_segments`); a piece of at least
-    `_SPLIT_MIN_PIECE` points (and 5 % of its component) whose own points vote inward by
-    the usual turnout and majority (`_decisive`) is flipped. All arrays in one (Morton)
-    order; `votes` `(C, 2)` the deciding votes (zeros: undecided), `fine` `(M,)` the finest
-    grid's point votes. The pieces whose own votes decide nothing (the small ones near the
-    contact) then take the side their neighbours across smooth edges (parallel normals, the
-    chord within `CHORD` of both planes) agree with, over three passes; `current` `(M,)` is
-    each point's sign on `unit` so far. Walled components are left alone: a hollow part's
+def _split_components(labels: np.ndarray, n_comp: int, votes: np.ndarray, fine: np.ndarray, walled) -> np.ndarray:
+    """`(C,)` bool: the components the outward check left undecided (`votes` `(C, 2)` zeros)
+    because their parts voted against each other, at least `_SPLIT_SHARE` of the points each
+    way on the finest grid (`fine` `(N,)`). Two closed objects a spacing apart join into one
+    graph component, the tree crosses between them with Hoppe's rule and turns the second
+    one inward, and the vote splits ~50/50. Walled components are left out: a hollow part's
     outer and inner sides are meant to vote against each other."""
-    sign = np.ones(len(pts))
     sizes = np.bincount(labels, minlength=n_comp)
     out_c = np.bincount(labels, weights=fine > 0, minlength=n_comp)
     in_c = np.bincount(labels, weights=fine < 0, minlength=n_comp)
     split = (votes.sum(axis=1) == 0) & (out_c >= _SPLIT_SHARE * sizes) & (in_c >= _SPLIT_SHARE * sizes)
     if walled is not None and len(walled):
         split[np.asarray(walled, dtype=np.int64)] = False
-    if not split.any():
-        return sign
+    return split
+
+
+def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, conf: np.ndarray,
+                   labels: np.ndarray, split: np.ndarray, fine: np.ndarray, current: np.ndarray,
+                   k: int, workers: int) -> np.ndarray:
+    """Signs `(M,)` (+1 keep, -1 flip) for the pieces of the `split` components
+    (`_split_components`): each is cut into the tree's pieces (`sne.dipole.tree_segments`),
+    and a piece of at least `_SPLIT_MIN_PIECE` points whose own points vote inward by the
+    usual turnout and majority (`_decisive`) is flipped. The pieces whose own votes decide
+    nothing (the small ones near the contact) then take the side their neighbours across
+    smooth edges (parallel normals, the chord within `CHORD` of both planes) agree with,
+    over three passes. All arrays in one (Morton) order: `fine` `(M,)` the finest grid's
+    point votes, `current` `(M,)` each point's sign on `unit` so far."""
     seg = tree_segments(core, parent, conf, pts, unit)
     n_seg = int(seg.max()) + 1
     comp = np.zeros(n_seg, dtype=np.int64)
@@ -309,8 +310,7 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
     seg_votes = np.stack([np.bincount(seg, weights=fine > 0, minlength=n_seg),
                           np.bincount(seg, weights=fine < 0, minlength=n_seg)], axis=1)
     decided = split[comp] & (size >= _SPLIT_MIN_PIECE) & _decisive(seg_votes, size)
-    turn = decided & (seg_votes[:, 1] > seg_votes[:, 0])
-    piece_sign = np.where(turn, -1.0, 1.0)
+    piece_sign = np.where(decided & (seg_votes[:, 1] > seg_votes[:, 0]), -1.0, 1.0)
     open_piece = split[comp] & ~decided
     if open_piece.any():
         edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
@@ -329,8 +329,7 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
             if not turn_now.any():
                 break
             piece_sign[turn_now] *= -1.0
-    sign = piece_sign[seg]
-    return sign
+    return piece_sign[seg]
 
 
 def _wall_sample(m: int) -> np.ndarray:
@@ -342,8 +341,9 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int)
     """`(hint, sample normals)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
     `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point is a wall
     point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
-    moves by the point's offset and turns with its normal's sign, or None when the sample has no
-    walls; the sample's normals `(WALL_SAMPLE, 3)` float32 (over `_wall_sample`'s points)."""
+    moves by the point's offset and turns with its normal's sign; the sample's normals
+    `(WALL_SAMPLE, 3)` float32 (over `_wall_sample`'s points). `(None, None)` when the sample
+    has no walls."""
     from .classical import classical_normals
 
     m = pts.shape[0]
@@ -356,7 +356,7 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int)
     sn = np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32)
     th = core.orient_walls(sp, np.ascontiguousarray(sn), nthreads)
     if not np.isfinite(th).any():
-        return None, sn
+        return None, None
     _, near = core.KDTree(sp, 16).query(pts, 1, nthreads)
     near = np.asarray(near, dtype=np.int64).reshape(-1)
     t = th[near].astype(np.float64)
@@ -396,7 +396,7 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
         flip = np.where(was, np.where(recount[:, 1] > recount[:, 0], -1.0, 1.0), flip)
         votes = np.where(was[:, None], recount, votes)
     else:
-        flip2, votes, _ = rerun()
+        flip2, votes, _, _ = rerun()
         flip = flip * flip2
     undecided = votes.sum(axis=1) == 0
     turned = np.bincount(labels, weights=dsign < 0, minlength=n_comp)
@@ -415,13 +415,10 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
     if not in_wall[labels].all():
         edges = edges[in_wall[np.take(labels, edges[:, 0])]]
     a, b = edges[:, 0], edges[:, 1]
-    # np.take, not fancy indexing (3-4x faster on random rows); the cheap test first
-    ua, ub = np.take(unit, a, axis=0), np.take(unit, b, axis=0)
-    keep = np.abs(np.einsum("ij,ij->i", ua, ub)) >= _SEAM_PARALLEL
-    a, b, ua, ub = a[keep], b[keep], ua[keep], ub[keep]
-    d = np.take(pts, b, axis=0) - np.take(pts, a, axis=0)
-    off = np.maximum(np.abs(np.einsum("ij,ij->i", ua, d)), np.abs(np.einsum("ij,ij->i", ub, d)))
-    keep = off <= _SEAM_CHORD * np.linalg.norm(d, axis=1)  # sne.dipole.chord_ratio <= _SEAM_CHORD
+    # the cheap test first, then the chords of the parallel edges only
+    keep = np.abs(np.einsum("ij,ij->i", np.take(unit, a, axis=0), np.take(unit, b, axis=0))) >= _SEAM_PARALLEL
+    a, b = a[keep], b[keep]
+    keep = chord_ratio(pts, unit, a, b) <= _SEAM_CHORD
     a, b = a[keep], b[keep]
     seam = np.einsum("ij,ij->i", np.take(oriented, a, axis=0), np.take(oriented, b, axis=0)) < 0
     lab = np.take(labels, a)
@@ -636,8 +633,7 @@ def orient_normals(
             info.update(wall_seam_rate=np.zeros(0), double_surface_components=np.zeros(0, dtype=np.int64))
         if walled is not None and len(walled):
             rate, double = _double_surfaces(_core, pts_m, unit32, oriented_m, labels_m, walled,
-                                            int(mst_info["n_components"]), source,
-                                            sample_n if hint is not None else None, kk, nthreads)
+                                            int(mst_info["n_components"]), source, sample_n, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
                 plain_o, plain_c, plain_l, plain_p, _ = _core.orient_mst(
@@ -658,12 +654,11 @@ def orient_normals(
             # Walled components too: a thin air gap between two objects (stacked boxes) passes
             # the wall test as well, and the rules turn both objects inward; a closed hollow
             # part's outer and inner sides vote against each other, so the grid abstains there.
-            def outward_check(normals_now, return_fine=False):
+            def outward_check(normals_now):
                 return _outward_flips(_core, pts, normals_now, labels, int(mst_info["n_components"]),
-                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"),
-                                      return_fine)
+                                      float(mst_info["median_knn_radius"]), nthreads, mst_info.get("inlier_box"))
 
-            flip, votes, point_votes, fine = outward_check(oriented, True)
+            flip, votes, point_votes, fine = outward_check(oriented)
             if dipole:
                 # In Morton order, where the tree lives.
                 oriented_m *= np.take(flip[labels], order).astype(np.float32)[:, None]
@@ -680,12 +675,14 @@ def orient_normals(
             sign = sign * flip[labels]
             # After the dipole step, whose energy cannot see a closed object's sign and near a
             # contact prefers the two sides aligned: it turned such flips back.
-            split = _segment_flips(_core, pts_m, unit32, parent_m, conf_m, labels_m, int(mst_info["n_components"]),
-                                   votes, np.take(fine * flip[labels].astype(np.int8), order), np.take(sign, order),
-                                   walled, kk, nthreads)
-            info["n_split_flips"] = int(np.count_nonzero(split < 0))
-            if info["n_split_flips"]:
-                sign = sign * np.take(split, inverse)
+            fine = fine * flip[labels].astype(np.int8)
+            split = _split_components(labels, int(mst_info["n_components"]), votes, fine, walled)
+            info["n_split_flips"] = 0
+            if split.any():
+                turn = _segment_flips(_core, pts_m, unit32, parent_m, conf_m, labels_m, split, np.take(fine, order),
+                                      np.take(sign, order), kk, nthreads)
+                info["n_split_flips"] = int(np.count_nonzero(turn < 0))
+                sign = sign * np.take(turn, inverse)
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
             sign, conf, n_unsure = _transfer_signs(_core, pts, unit, field * sign[:, None], conf, kk, nthreads)

@@ -160,11 +160,11 @@ def test_outward_check_flips_inward_closed_shapes_and_abstains_on_open_ones():
         radius = float(np.median(cKDTree(cloud.points).query(cloud.points, k=11)[0][:, -1]))
         for sign in (1.0, -1.0):
             nr = np.ascontiguousarray(sign * truth, dtype=np.float32)
-            flip, votes, point_votes = _outward_flips(_core, cloud.points, nr, labels, 1, radius, 1)
+            flip, votes, point_votes, _ = _outward_flips(_core, cloud.points, nr, labels, 1, radius, 1)
             # each point's vote adds up to its component's counts; a flipped normal votes the other way
             assert [np.count_nonzero(point_votes > 0), np.count_nonzero(point_votes < 0)] == votes[0].tolist()
             if votes.sum():
-                _, votes_flipped, pv_flipped = _outward_flips(_core, cloud.points, -nr, labels, 1, radius, 1)
+                _, votes_flipped, pv_flipped, _ = _outward_flips(_core, cloud.points, -nr, labels, 1, radius, 1)
                 np.testing.assert_array_equal(pv_flipped, -point_votes)
             if closed:
                 assert flip[0] == sign, shape
@@ -209,7 +209,7 @@ def test_stray_points_far_away_do_not_coarsen_the_outward_grid():
     cloud = sne._validate.as_cloud(pts)
     inward = np.ascontiguousarray(-n, dtype=np.float32)
     labels = np.zeros(len(pts), dtype=np.int64)
-    flip, votes, point_votes = _outward_flips(_core, cloud.points, inward, labels, 1,
+    flip, votes, point_votes, _ = _outward_flips(_core, cloud.points, inward, labels, 1,
                                               float(info["median_knn_radius"]), 1, info["inlier_box"])
     assert flip[0] == -1.0 and votes[0, 1] > 0.4 * 6000
     assert not point_votes[6000:].any()  # the strays took no part
