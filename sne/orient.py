@@ -167,6 +167,7 @@ _SEAM_MIN_EDGES = 200
 # Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
 _SPLIT_SHARE = 0.2
 _SPLIT_MIN_PIECE = 20  # fewer coplanar edges: no verdict, the walls stand
+_SPLIT_VOTE_PASSES = 3  # the undecided pieces' neighbour vote
 
 
 def _is_open3d(obj) -> bool:
@@ -316,13 +317,10 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
         edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
         a, b = edges[:, 0], edges[:, 1]
         keep = split[labels[a]] & (seg[a] != seg[b]) & (open_piece[seg[a]] | open_piece[seg[b]])
-        a, b = a[keep], b[keep]
-        cos = np.einsum("ij,ij->i", unit[a], unit[b])
-        keep = (np.abs(cos) >= _SEAM_PARALLEL) & (chord_ratio(pts, unit, a, b) <= CHORD)
-        a, b, cos = a[keep], b[keep], cos[keep]
+        a, b, cos = _coplanar_edges(pts, unit, a[keep], b[keep], CHORD)
         base = np.sign(cos) * current[a] * current[b]  # > 0: the two agree under the current signs
         sa, sb = seg[a], seg[b]
-        for _ in range(3):
+        for _ in range(_SPLIT_VOTE_PASSES):
             rel = base * piece_sign[sa] * piece_sign[sb]
             agree = np.bincount(sa, weights=rel, minlength=n_seg) + np.bincount(sb, weights=rel, minlength=n_seg)
             turn_now = open_piece & (agree < 0)
@@ -332,22 +330,17 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
     return piece_sign[seg]
 
 
-def _wall_sample(m: int) -> np.ndarray:
-    """`(WALL_SAMPLE,)` int64 sorted indices of the random sample the walls of a large cloud are found on."""
-    return np.sort(np.random.default_rng(0).choice(m, WALL_SAMPLE, replace=False))
-
-
 def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int):
-    """`(hint, sample normals)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
+    """`(hint, sample)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
     `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point is a wall
     point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
-    moves by the point's offset and turns with its normal's sign; the sample's normals
-    `(WALL_SAMPLE, 3)` float32 (over `_wall_sample`'s points). `(None, None)` when the sample
-    has no walls."""
+    moves by the point's offset and turns with its normal's sign; sample: `(indices
+    (WALL_SAMPLE,) int64 sorted, their normals (WALL_SAMPLE, 3) float32)`. `(None, None)` when
+    the sample has no walls."""
     from .classical import classical_normals
 
     m = pts.shape[0]
-    pick = _wall_sample(m)
+    pick = np.sort(np.random.default_rng(0).choice(m, WALL_SAMPLE, replace=False))
     sp = np.ascontiguousarray(pts[pick])
     # The sample's own PCA normals: fitted over the sample's wider neighbourhoods they are as
     # smooth as the wall test expects at that spacing (with the cloud's k=30 normals of 100k
@@ -366,7 +359,7 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int)
     ok = np.isfinite(t) & (np.abs(cos) >= 0.8) & (off * np.sign(t) < _WALL_SAME_SIDE * np.abs(t))
     hint = np.full(m, np.nan, dtype=np.float32)
     hint[ok] = (np.sign(cos[ok]) * (t[ok] - off[ok])).astype(np.float32)
-    return hint, sn
+    return hint, (pick, sn)
 
 
 def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -404,6 +397,18 @@ def _outward_after_flips(flip: np.ndarray, votes: np.ndarray, point_votes: np.nd
     return flip, votes
 
 
+def _coplanar_edges(pts: np.ndarray, unit: np.ndarray, a: np.ndarray, b: np.ndarray, chord: float):
+    """The edges (a, b) `(E,)` whose ends lie on one smooth sheet: parallel normals
+    (|n_a . n_b| >= `_SEAM_PARALLEL`) and a chord within `chord` of both tangent planes
+    (`sne.dipole.chord_ratio`). Returns the kept `(a, b, n_a . n_b)`."""
+    cos = np.einsum("ij,ij->i", np.take(unit, a, axis=0), np.take(unit, b, axis=0))
+    # the cheap test first, then the chords of the parallel edges only
+    keep = np.abs(cos) >= _SEAM_PARALLEL
+    a, b, cos = a[keep], b[keep], cos[keep]
+    keep = chord_ratio(pts, unit, a, b) <= chord
+    return a[keep], b[keep], cos[keep]
+
+
 def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
                 walled: np.ndarray, n_comp: int, k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
     """Per walled component (`walled` `(W,)` int64 labels): the seam rate `(W,)` float64, the
@@ -414,12 +419,7 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
     in_wall[walled] = True
     if not in_wall[labels].all():
         edges = edges[in_wall[np.take(labels, edges[:, 0])]]
-    a, b = edges[:, 0], edges[:, 1]
-    # the cheap test first, then the chords of the parallel edges only
-    keep = np.abs(np.einsum("ij,ij->i", np.take(unit, a, axis=0), np.take(unit, b, axis=0))) >= _SEAM_PARALLEL
-    a, b = a[keep], b[keep]
-    keep = chord_ratio(pts, unit, a, b) <= _SEAM_CHORD
-    a, b = a[keep], b[keep]
+    a, b, _ = _coplanar_edges(pts, unit, edges[:, 0], edges[:, 1], _SEAM_CHORD)
     seam = np.einsum("ij,ij->i", np.take(oriented, a, axis=0), np.take(oriented, b, axis=0)) < 0
     lab = np.take(labels, a)
     count = np.bincount(lab, minlength=n_comp)[walled]
@@ -428,11 +428,11 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
 
 
 def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
-                     walled: np.ndarray, n_comp: int, source: np.ndarray, sample_normals: np.ndarray | None,
+                     walled: np.ndarray, n_comp: int, source: np.ndarray, sample,
                      k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
     """`_wall_seams` at the scale the walls were found at. A component whose wall points came
     mostly from the sample (`source` 2: walls a few of the cloud's spacings thick) is judged on
-    the sample (`_wall_sample`), with the sample's own normals `sample_normals` signed by the
+    the sample (`_sample_wall_hint`'s `(indices, normals)` or None), with its own normals signed by the
     cloud's orientation there: the 10k-point spacing and the smoother normals the seam limit
     was measured with. The seams of two scans that cross are a line, so over the cloud's
     denser graph their share falls with the density (a 300k-point double ball with an
@@ -440,11 +440,11 @@ def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarr
     rate = np.zeros(len(walled))
     double = np.zeros(len(walled), dtype=bool)
     by_sample = np.zeros(len(walled), dtype=bool)
-    if sample_normals is not None:
+    if sample is not None:
         own = np.bincount(labels, weights=source == 1, minlength=n_comp)[walled]
         by_sample = np.bincount(labels, weights=source == 2, minlength=n_comp)[walled] > own
     if by_sample.any():
-        pick = _wall_sample(len(pts))
+        pick, sample_normals = sample
         along = np.einsum("ij,ij->i", oriented[pick], sample_normals)
         sure = np.abs(along) >= _GUIDE_SURE  # where the two normals agree, the sign carries over
         pick, sn = pick[sure], sample_normals[sure]
@@ -623,7 +623,7 @@ def orient_normals(
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
         pts_m = np.take(pts, order, axis=0)
-        hint, sample_n = (_sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE
+        hint, wall_sample = (_sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE
                           else (None, None))
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
             pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls), hint)
@@ -633,7 +633,7 @@ def orient_normals(
             info.update(wall_seam_rate=np.zeros(0), double_surface_components=np.zeros(0, dtype=np.int64))
         if walled is not None and len(walled):
             rate, double = _double_surfaces(_core, pts_m, unit32, oriented_m, labels_m, walled,
-                                            int(mst_info["n_components"]), source, sample_n, kk, nthreads)
+                                            int(mst_info["n_components"]), source, wall_sample, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
                 plain_o, plain_c, plain_l, plain_p, _ = _core.orient_mst(
