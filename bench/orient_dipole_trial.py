@@ -58,7 +58,7 @@ def tree_and_auto(p, n, k=10):
     inv = np.empty_like(order)
     inv[order] = np.arange(len(order))
     _, cm, _, par, minfo = _core.orient_mst(np.take(pts, order, axis=0), np.take(unit.astype(np.float32), order, axis=0),
-                                            k, 0.0, 1, True)
+                                            k, [0.0], 1, True)
     parent = np.where(par >= 0, order[np.maximum(par, 0)], -1)[inv]
     return pts, o_auto, parent, np.take(cm, inv), info, minfo
 

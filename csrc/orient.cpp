@@ -8,6 +8,9 @@
 //    the one whose normal is most aligned with its axis (a closed surface's
 //    normal at its +x extreme points along +x). No dense structure anywhere, so
 //    large flat faces (all costs ~0, ties everywhere) cost the same as a sphere.
+//    Given several distance weights, one forest per weight over the same graph;
+//    each component keeps the orientation that contradicts the fewest graph edges
+//    (the sum of |o_a . o_b| over its edges whose oriented normals point apart).
 //  * thin walls (orient_mst with thin_walls): where a plate is thinner than the
 //    k-neighbourhood, both of its sides share neighbours with parallel normals,
 //    1 - |n_i . n_j| is ~0 across the wall and the tree joins the sides with the
@@ -52,7 +55,9 @@ namespace {
 
 struct Graph {
   std::vector<uint32_t> a, b;  // edge endpoints, a < b not implied
-  std::vector<float> cost;
+  std::vector<float> cost;      // 1 - |n_a . n_b|
+  std::vector<float> length;    // |p_a - p_b|
+  double mean_length = 0;
   float median_knn_radius = 0;  // median distance to the k-th neighbour (a sampling scale)
   std::vector<float> knn_sq;    // per point, the squared distance to its k-th neighbour
   // Bounding box of the points whose k-th neighbour lies within kInlierReach median radii:
@@ -269,8 +274,7 @@ std::vector<float> centroid_sides(const float* p, const float* nr, size_t n, siz
 // Symmetrised graph: edge {i, j} for j in knn(i), kept once -- by the smaller
 // index when the relation is mutual, else by the point that lists the other.
 // Edges come out in a deterministic order (by i, then neighbour rank).
-Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float distance_weight, int nw,
-                  bool walls = false) {
+Graph build_graph(const float* p, const float* nr, size_t n, size_t k, int nw, bool walls = false) {
   std::vector<uint32_t> nb;
   std::vector<float> wall, side, side_radius;
   if (walls) {  // the wall test looks at up to kWallFar neighbours (or k, if more); the graph at k
@@ -341,7 +345,7 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
   g.a.resize(E);
   g.b.resize(E);
   g.cost.resize(E);
-  std::vector<float> dist(E);
+  g.length.resize(E);
   parallel_for(n, nw, 2048, [&](size_t lo, size_t hi) {
     for (size_t i = lo; i < hi; ++i) {
       size_t e = count[i];
@@ -355,21 +359,25 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, float dis
         g.a[e] = static_cast<uint32_t>(i);
         g.b[e] = j;
         g.cost[e] = std::max(0.0f, 1.0f - std::fabs(dot));
-        dist[e] = std::sqrt(dx * dx + dy * dy + dz * dz);
+        g.length[e] = std::sqrt(dx * dx + dy * dy + dz * dz);
         ++e;
       }
     }
   });
-  if (distance_weight > 0 && E > 0) {
-    double sum = 0;
-    for (float d : dist) sum += d;
-    const double mean = sum / static_cast<double>(E);
-    if (mean > 0) {
-      const float f = static_cast<float>(distance_weight / mean);
-      for (size_t e = 0; e < E; ++e) g.cost[e] += f * dist[e];
-    }
-  }
+  double sum = 0;
+  for (float d : g.length) sum += d;
+  g.mean_length = E > 0 ? sum / static_cast<double>(E) : 0.0;
   return g;
+}
+
+// The edge costs 1 - |n_a . n_b| + distance_weight * length / mean(length).
+std::vector<float> blended_costs(const Graph& g, float distance_weight) {
+  std::vector<float> cost(g.cost);
+  if (distance_weight > 0 && g.mean_length > 0) {
+    const float f = static_cast<float>(distance_weight / g.mean_length);
+    for (size_t e = 0; e < cost.size(); ++e) cost[e] += f * g.length[e];
+  }
+  return cost;
 }
 
 // Edge indices sorted by cost ascending, ties by edge index: LSD radix sort on
@@ -409,7 +417,8 @@ py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float dis
   Graph g;
   {
     py::gil_scoped_release release;
-    g = build_graph(pts.data(), nrm.data(), n, k, distance_weight, nw);
+    g = build_graph(pts.data(), nrm.data(), n, k, nw);
+    g.cost = blended_costs(g, distance_weight);
   }
   const size_t E = g.cost.size();
   py::array_t<int64_t> edges({static_cast<py::ssize_t>(E), py::ssize_t(2)});
@@ -423,14 +432,33 @@ py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float dis
   return py::make_tuple(edges, cost);
 }
 
-py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers,
-                     bool thin_walls, std::optional<farray> wall_hint) {
+// Per component, the sum over its graph edges whose oriented normals disagree
+// (o_a . o_b < 0) of |o_a . o_b|: how much of the k-NN graph an orientation contradicts.
+// A component's global sign does not change it. Edges across a thin wall (`skip`, may be
+// empty) are left out: there the two sides' normals should point apart.
+void disagreement(const Graph& g, const float* o, const int64_t* label, const std::vector<uint8_t>& skip,
+                  double* out, size_t n_components) {
+  std::fill(out, out + n_components, 0.0);
+  for (size_t e = 0; e < g.a.size(); ++e) {
+    if (!skip.empty() && skip[e]) continue;
+    const float* oa = o + 3 * size_t(g.a[e]);
+    const float* ob = o + 3 * size_t(g.b[e]);
+    const float d = oa[0] * ob[0] + oa[1] * ob[1] + oa[2] * ob[2];
+    if (d < 0) out[size_t(label[g.a[e]])] -= d;
+  }
+}
+
+py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::vector<float>& distance_weights,
+                     int workers, bool thin_walls, std::optional<farray> wall_hint) {
   check_cloud(pts, nrm);
   const size_t n = static_cast<size_t>(pts.shape(0));
   if (wall_hint) require_shape(*wall_hint, "wall_hint", {static_cast<py::ssize_t>(n)});
   const float* hint = wall_hint && thin_walls ? wall_hint->data() : nullptr;
   if (k < 1 || (n > 1 && k >= n)) throw std::invalid_argument("k must be in [1, n_points - 1], got " + std::to_string(k));
-  if (!(distance_weight >= 0)) throw std::invalid_argument("distance_weight must be >= 0");
+  if (distance_weights.empty()) throw std::invalid_argument("distance_weights must not be empty");
+  for (const float w : distance_weights)
+    if (!(w >= 0) || !std::isfinite(w)) throw std::invalid_argument("distance_weights must be finite and >= 0");
+  const size_t W = distance_weights.size();
   require_coordinates(pts.data(), n, "points");
   const int nw = resolve_workers(workers);
   const float* P = pts.data();
@@ -452,6 +480,9 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   float median_knn_radius = 0;
   float inlier_lo[3] = {P[0], P[1], P[2]}, inlier_hi[3] = {P[0], P[1], P[2]};
   std::vector<int64_t> wall_components;
+  std::vector<int64_t> choice;    // per component, the index of the weight whose tree it kept
+  std::vector<double> contradiction;  // (W, C) disagreement() of each weight's orientation
+  std::vector<float> first;  // the first weight's orientation, kept where walled components chose another
   // Per point: 0 no wall point, 1 found by this test, 2 taken from wall_hint.
   py::array_t<uint8_t> wall_source(thin_walls ? static_cast<py::ssize_t>(n) : py::ssize_t(0));
   uint8_t* ws = wall_source.mutable_data();
@@ -460,7 +491,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     py::gil_scoped_release release;
     Graph g;
     if (n > 1) {
-      g = build_graph(P, N, n, k, distance_weight, nw, thin_walls);
+      g = build_graph(P, N, n, k, nw, thin_walls);
       if (thin_walls) {
         for (size_t i = 0; i < n; ++i) {
           ws[i] = std::isnan(g.wall[i]) ? 0 : 1;
@@ -478,39 +509,19 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
     median_knn_radius = g.median_knn_radius;
     if (n > 1) std::copy(g.knn_sq.begin(), g.knn_sq.end(), knn_sq.mutable_data());
     else if (n == 1) knn_sq.mutable_data()[0] = 0.0f;
-    // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
-    // Node n is the virtual root of the wall points (wall mode only).
-    std::vector<uint32_t> ta, tb;
-    std::vector<uint8_t> tflip;  // tree edge crosses a wall: the signs propagate flipped
-    ta.reserve(n);
-    tb.reserve(n);
-    tflip.reserve(n);
-    UnionFind uf(n);
-    std::vector<uint32_t> tedge;  // graph edge of each tree edge
-    tedge.reserve(n);
+    // Components of the graph (each weight's forest spans the same ones), labelled in
+    // order of their lowest point index.
     {
-      const std::vector<uint32_t> order = sort_edges(g.cost);
-      for (size_t r = 0; r < order.size() && ta.size() + 1 < n; ++r) {
-        const uint32_t e = order[r];
-        if (uf.unite(g.a[e], g.b[e])) {
-          ta.push_back(g.a[e]);
-          tb.push_back(g.b[e]);
-          tedge.push_back(e);
-          tree_cost += g.cost[e];
-        }
-      }
-    }
-    tflip.assign(ta.size(), 0);
-    // Components labelled in order of their lowest point index.
-    {
+      UnionFind uf(n);
+      for (size_t e = 0; e < n_edges; ++e) uf.unite(g.a[e], g.b[e]);
       std::vector<int64_t> comp_of_root(n, -1);
       for (size_t i = 0; i < n; ++i) {
         const uint32_t r = uf.find(static_cast<uint32_t>(i));
         if (comp_of_root[r] < 0) comp_of_root[r] = static_cast<int64_t>(n_components++);
         lp[i] = comp_of_root[r];
       }
+      find_steps = uf.steps;
     }
-    find_steps = uf.steps;
     // Wall mode, per component: the rules apply where enough points are wall points.
     std::vector<uint8_t> walled(n_components, 0);
     if (thin_walls && n > 1) {
@@ -527,130 +538,60 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
         }
       }
     }
+    // The walled components' trees are built from their own edges: crossing (a wall point
+    // sees the other end on its far side) and vouched for (a wall point at either end, the
+    // two not contradicting); unvouched edges cost 1 more, contradicted ones 3 more. The
+    // other components' trees from theirs, at the plain cost.
+    std::vector<uint32_t> sub, plain;  // edges of walled / other components
+    std::vector<float> penalty;
+    std::vector<uint8_t> crossing, across;  // per walled edge / per graph edge (walled only)
+    size_t plain_points = 0, plain_components = 0;
     if (!wall_components.empty()) {
-      // The walled components' trees again, from their own edges: crossing (a wall point
-      // sees the other end on its far side) and vouched for (a wall point at either end,
-      // the two not contradicting); unvouched edges cost 1 more, contradicted ones 3 more.
-      // The other components keep the tree just built.
-      std::vector<uint32_t> sub;  // edges of walled components
-      for (size_t e = 0; e < g.cost.size(); ++e)
-        if (walled[size_t(lp[g.a[e]])]) sub.push_back(static_cast<uint32_t>(e));
-      std::vector<float> cost(sub.size());
-      std::vector<uint8_t> crossing(sub.size(), 0);
-      const std::vector<float>& W = g.wall;
+      for (size_t e = 0; e < n_edges; ++e)
+        (walled[size_t(lp[g.a[e]])] ? sub : plain).push_back(static_cast<uint32_t>(e));
+      penalty.assign(sub.size(), 0.0f);
+      crossing.assign(sub.size(), 0);
+      const std::vector<float>& Wt = g.wall;
       parallel_for(sub.size(), nw, 4096, [&](size_t lo, size_t hi) {
         for (size_t s = lo; s < hi; ++s) {
           const uint32_t e = sub[s], a = g.a[e], b = g.b[e];
           const float *pa = P + 3 * size_t(a), *pb = P + 3 * size_t(b);
           const float *na = N + 3 * size_t(a), *nb = N + 3 * size_t(b);
           const float d[3] = {pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]};
-          const bool wa = !std::isnan(W[a]), wb = !std::isnan(W[b]);
+          const bool wa = !std::isnan(Wt[a]), wb = !std::isnan(Wt[b]);
           // b seen from a, and a seen from b
-          const bool far_a = wa && beyond(na[0] * d[0] + na[1] * d[1] + na[2] * d[2], W[a]);
-          const bool far_b = wb && beyond(-(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]), W[b]);
-          cost[s] = g.cost[e];
-          if (wa && wb && far_a != far_b) cost[s] += 3.0f;
-          else if (!(wa || wb)) cost[s] += 1.0f;
+          const bool far_a = wa && beyond(na[0] * d[0] + na[1] * d[1] + na[2] * d[2], Wt[a]);
+          const bool far_b = wb && beyond(-(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]), Wt[b]);
+          if (wa && wb && far_a != far_b) penalty[s] = 3.0f;
+          else if (!(wa || wb)) penalty[s] = 1.0f;
           else crossing[s] = far_a || far_b;
         }
       });
       for (uint8_t c : crossing) n_crossing += c;
-      size_t kept = 0;  // the plain components' tree edges stay
-      tree_cost = 0;
-      for (size_t t = 0; t < ta.size(); ++t)
-        if (!walled[size_t(lp[ta[t]])]) {
-          ta[kept] = ta[t];
-          tb[kept] = tb[t];
-          tree_cost += g.cost[tedge[t]];
-          ++kept;
+      across.assign(n_edges, 0);
+      for (size_t r = 0; r < sub.size(); ++r) across[sub[r]] = crossing[r];
+      for (size_t i = 0; i < n; ++i)
+        if (walled[size_t(lp[i])]) {
+          if (!std::isnan(g.wall[i])) ++n_anchors;
+        } else {
+          ++plain_points;
         }
-      ta.resize(kept);
-      tb.resize(kept);
-      tflip.assign(kept, 0);
-      UnionFind uf2(n + 1);
-      for (size_t i = 0; i < n; ++i)  // the wall points hang from the root first
-        if (walled[size_t(lp[i])] && !std::isnan(W[i])) {
-          uf2.unite(static_cast<uint32_t>(n), static_cast<uint32_t>(i));
-          ta.push_back(static_cast<uint32_t>(n));
-          tb.push_back(static_cast<uint32_t>(i));
-          tflip.push_back(0);
-          ++n_anchors;
-        }
-      for (const uint32_t r : sort_edges(cost)) {
-        const uint32_t e = sub[r];
-        if (uf2.unite(g.a[e], g.b[e])) {
-          ta.push_back(g.a[e]);
-          tb.push_back(g.b[e]);
-          tflip.push_back(crossing[r]);
-          tree_cost += g.cost[e];
-        }
-      }
-      find_steps += uf2.steps;
+      for (size_t c = 0; c < n_components; ++c) plain_components += !walled[c];
+    } else {
+      plain_points = n;
+      plain_components = n_components;
     }
-    n_tree = ta.size();
-    const size_t nodes = n + 1;
-    std::vector<float> wall = std::move(g.wall);
-    std::vector<float> side = std::move(g.centroid_side), side_radius = std::move(g.centroid_radius);
-    g = Graph();  // free the graph before the traversal
-    std::vector<uint32_t> start(nodes + 1, 0), adj(2 * n_tree);
-    std::vector<uint8_t> aflip(2 * n_tree);
-    for (size_t t = 0; t < n_tree; ++t) {
-      ++start[ta[t] + 1];
-      ++start[tb[t] + 1];
-    }
-    for (size_t i = 0; i < nodes; ++i) start[i + 1] += start[i];
-    {
-      std::vector<uint32_t> fill(start.begin(), start.end() - 1);
-      for (size_t t = 0; t < n_tree; ++t) {
-        aflip[fill[ta[t]]] = tflip[t];
-        adj[fill[ta[t]]++] = tb[t];
-        aflip[fill[tb[t]]] = tflip[t];
-        adj[fill[tb[t]]++] = ta[t];
-      }
-    }
-    std::vector<uint8_t> done(n, 0);
-    std::vector<uint32_t> queue;
-    queue.reserve(n);
-    // Breadth-first from the queue's head; each sign from the parent's (flipped across a wall).
-    auto propagate = [&]() {
-      for (size_t h = 0; h < queue.size(); ++h) {
-        const uint32_t u = queue[h];
-        ++bfs_visits;
-        const float* nu = op + 3 * size_t(u);
-        for (uint32_t t = start[u]; t < start[u + 1]; ++t) {
-          const uint32_t v = adj[t];
-          if (v >= n || done[v]) continue;
-          done[v] = 1;
-          const float* nv = N + 3 * size_t(v);
-          const float dot = nu[0] * nv[0] + nu[1] * nv[1] + nu[2] * nv[2];
-          const float s = (dot < 0) != (aflip[t] != 0) ? -1.0f : 1.0f;
-          for (int d = 0; d < 3; ++d) op[3 * size_t(v) + d] = s * nv[d];
-          cp[v] = std::fabs(dot);
-          pp[v] = u;
-          queue.push_back(v);
-        }
-      }
-    };
-    if (n_anchors > 0) {  // walled components: the wall points' signs are known
-      queue.clear();
-      for (uint32_t t = start[n]; t < start[n + 1]; ++t) {
-        const uint32_t v = adj[t];
-        const float s = wall[v] > 0 ? -1.0f : 1.0f;  // outward: away from the wall's other side
-        for (int d = 0; d < 3; ++d) op[3 * size_t(v) + d] = s * N[3 * size_t(v) + d];
-        cp[v] = 1.0f;
-        pp[v] = -1;
-        done[v] = 1;
-        queue.push_back(v);
-      }
-      propagate();
-      // The centroid rule (kCentroidSide) for the other points of the walled components
-      // whose walls are thin at the centroid's scale. The tree's parent stays; the
-      // confidence becomes 2 x the centroid's offset ratio.
+    const std::vector<float>& wall = g.wall;
+    const std::vector<float>& side = g.centroid_side;
+    const std::vector<float>& side_radius = g.centroid_radius;
+    // The centroid rule (kCentroidSide), per walled component whose walls are thin at the
+    // centroid's scale.
+    std::vector<uint8_t> rule(n_components, 0);
+    if (n_anchors > 0 && !side.empty()) {
       std::vector<std::vector<float>> thin(n_components);
-      for (size_t i = 0; i < n && !side.empty(); ++i)
+      for (size_t i = 0; i < n; ++i)
         if (walled[size_t(lp[i])] && !std::isnan(wall[i]) && side_radius[i] > 0)
           thin[size_t(lp[i])].push_back(std::fabs(wall[i]) / side_radius[i]);
-      std::vector<uint8_t> rule(n_components, 0);
       for (size_t c = 0; c < n_components; ++c) {
         auto& v = thin[c];
         if (v.empty()) continue;
@@ -658,61 +599,25 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
         rule[c] = v[v.size() / 2] < kCentroidThin;
         if (rule[c]) centroid_components.push_back(static_cast<int64_t>(c));
       }
-      for (size_t i = 0; i < n; ++i) {
-        if (!rule[size_t(lp[i])] || !std::isnan(wall[i])) continue;
-        const float r = side[i];
-        if (!(std::fabs(r) > kCentroidSide)) continue;
-        const float* ni = N + 3 * i;
-        float* oi = op + 3 * i;
-        const bool along = oi[0] * ni[0] + oi[1] * ni[1] + oi[2] * ni[2] > 0;
-        if (along != (r > 0)) {  // r > 0: away from the centroid is +n
-          for (int d = 0; d < 3; ++d) oi[d] = -oi[d];
-          ++n_centroid_flips;
-        }
-        cp[i] = std::min(1.0f, 2.0f * std::fabs(r));
-      }
     }
     // Seed candidates: per component, argmin/argmax along x, y, z.
     std::vector<std::array<uint32_t, 6>> ext(n_components);
-    std::vector<uint8_t> seen(n_components, 0);
-    for (size_t i = 0; i < n; ++i) {
-      const size_t c = static_cast<size_t>(lp[i]);
-      auto& e = ext[c];
-      if (!seen[c]) {
-        seen[c] = 1;
-        e.fill(static_cast<uint32_t>(i));
-        continue;
-      }
-      for (int d = 0; d < 3; ++d) {
-        if (P[3 * i + d] < P[3 * size_t(e[2 * d]) + d]) e[2 * d] = static_cast<uint32_t>(i);
-        if (P[3 * i + d] > P[3 * size_t(e[2 * d + 1]) + d]) e[2 * d + 1] = static_cast<uint32_t>(i);
-      }
-    }
-    for (size_t c = 0; c < n_components; ++c) {
-      if (walled[c]) continue;
-      uint32_t seed = ext[c][0];
-      float best = -1, sign = 1;
-      for (int s = 0; s < 6; ++s) {
-        const uint32_t i = ext[c][s];
-        const float v = N[3 * size_t(i) + s / 2] * ((s & 1) ? 1.0f : -1.0f);  // n . outward axis
-        if (std::fabs(v) > best) {
-          best = std::fabs(v);
-          seed = i;
-          sign = v < 0 ? -1.0f : 1.0f;
+    {
+      std::vector<uint8_t> seen(n_components, 0);
+      for (size_t i = 0; i < n; ++i) {
+        const size_t c = static_cast<size_t>(lp[i]);
+        auto& e = ext[c];
+        if (!seen[c]) {
+          seen[c] = 1;
+          e.fill(static_cast<uint32_t>(i));
+          continue;
+        }
+        for (int d = 0; d < 3; ++d) {
+          if (P[3 * i + d] < P[3 * size_t(e[2 * d]) + d]) e[2 * d] = static_cast<uint32_t>(i);
+          if (P[3 * i + d] > P[3 * size_t(e[2 * d + 1]) + d]) e[2 * d + 1] = static_cast<uint32_t>(i);
         }
       }
-      for (int d = 0; d < 3; ++d) op[3 * size_t(seed) + d] = sign * N[3 * size_t(seed) + d];
-      cp[seed] = best;
-      pp[seed] = -1;
-      done[seed] = 1;
-      queue.clear();
-      queue.push_back(seed);
-      propagate();
     }
-    // The component's sign: a vote of its most extreme points (2 % per axis direction,
-    // each weighted by |n . axis|) rather than the seed alone, so a few outliers (the
-    // extremes of a scan) cannot flip a whole component. Walled components keep the
-    // sign their wall points gave.
     std::vector<size_t> cstart(n_components + 1, 0);
     for (size_t i = 0; i < n; ++i) ++cstart[size_t(lp[i]) + 1];
     for (size_t c = 0; c < n_components; ++c) cstart[c + 1] += cstart[c];
@@ -721,28 +626,229 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
       std::vector<size_t> fill(cstart.begin(), cstart.end() - 1);
       for (size_t i = 0; i < n; ++i) members[fill[size_t(lp[i])]++] = static_cast<uint32_t>(i);
     }
-    for (size_t c = 0; c < n_components; ++c) {
-      if (walled[c]) continue;
-      uint32_t* b = members.data() + cstart[c];
-      const size_t nc = cstart[c + 1] - cstart[c];
-      const size_t m = std::max<size_t>(1, nc / 50);
-      double vote = 0;
-      for (int s = 0; s < 6; ++s) {
-        const int d = s / 2;
-        const float dir = (s & 1) ? 1.0f : -1.0f;
-        // the m points with the largest dir * coordinate
-        std::nth_element(b, b + (m - 1), b + nc, [&](uint32_t x, uint32_t y) {
-          const float px = dir * P[3 * size_t(x) + d], py = dir * P[3 * size_t(y) + d];
-          return px > py || (px == py && x < y);
-        });
-        for (size_t t = 0; t < m; ++t) {
-          const float v = dir * op[3 * size_t(b[t]) + d];
-          vote += v * std::fabs(v);
+
+    // One weight's forest and its signs, into (o, cf, par); per component, the tree's
+    // cost and the centroid rule's flips.
+    auto orient_at = [&](float weight, float* o, float* cf, int64_t* par, std::vector<double>& comp_cost,
+                         std::vector<size_t>& comp_flips) {
+      const std::vector<float> cost = blended_costs(g, weight);
+      std::fill(comp_cost.begin(), comp_cost.end(), 0.0);
+      std::fill(comp_flips.begin(), comp_flips.end(), size_t(0));
+      // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
+      // Node n is the virtual root of the wall points (wall mode only).
+      std::vector<uint32_t> ta, tb;
+      std::vector<uint8_t> tflip;  // tree edge crosses a wall: the signs propagate flipped
+      ta.reserve(n);
+      tb.reserve(n);
+      tflip.reserve(n);
+      {
+        const size_t target = plain_points - plain_components;
+        std::vector<float> pc;
+        if (!wall_components.empty()) {
+          pc.resize(plain.size());
+          for (size_t r = 0; r < plain.size(); ++r) pc[r] = cost[plain[r]];
+        }
+        const std::vector<uint32_t> order = sort_edges(wall_components.empty() ? cost : pc);
+        UnionFind uf(n);
+        for (size_t r = 0; r < order.size() && ta.size() < target; ++r) {
+          const uint32_t e = wall_components.empty() ? order[r] : plain[order[r]];
+          if (uf.unite(g.a[e], g.b[e])) {
+            ta.push_back(g.a[e]);
+            tb.push_back(g.b[e]);
+            comp_cost[size_t(lp[g.a[e]])] += cost[e];
+          }
+        }
+        find_steps += uf.steps;
+      }
+      tflip.assign(ta.size(), 0);
+      if (!wall_components.empty()) {
+        UnionFind uf2(n + 1);
+        for (size_t i = 0; i < n; ++i)  // the wall points hang from the root first
+          if (walled[size_t(lp[i])] && !std::isnan(wall[i])) {
+            uf2.unite(static_cast<uint32_t>(n), static_cast<uint32_t>(i));
+            ta.push_back(static_cast<uint32_t>(n));
+            tb.push_back(static_cast<uint32_t>(i));
+            tflip.push_back(0);
+          }
+        std::vector<float> sc(sub.size());
+        for (size_t s = 0; s < sub.size(); ++s) sc[s] = cost[sub[s]] + penalty[s];
+        for (const uint32_t r : sort_edges(sc)) {
+          const uint32_t e = sub[r];
+          if (uf2.unite(g.a[e], g.b[e])) {
+            ta.push_back(g.a[e]);
+            tb.push_back(g.b[e]);
+            tflip.push_back(crossing[r]);
+            comp_cost[size_t(lp[g.a[e]])] += cost[e];
+          }
+        }
+        find_steps += uf2.steps;
+      }
+      n_tree = ta.size();
+      const size_t nodes = n + 1;
+      std::vector<uint32_t> start(nodes + 1, 0), adj(2 * n_tree);
+      std::vector<uint8_t> aflip(2 * n_tree);
+      for (size_t t = 0; t < n_tree; ++t) {
+        ++start[ta[t] + 1];
+        ++start[tb[t] + 1];
+      }
+      for (size_t i = 0; i < nodes; ++i) start[i + 1] += start[i];
+      {
+        std::vector<uint32_t> fill(start.begin(), start.end() - 1);
+        for (size_t t = 0; t < n_tree; ++t) {
+          aflip[fill[ta[t]]] = tflip[t];
+          adj[fill[ta[t]]++] = tb[t];
+          aflip[fill[tb[t]]] = tflip[t];
+          adj[fill[tb[t]]++] = ta[t];
         }
       }
-      if (vote < 0)
-        for (size_t t = 0; t < nc; ++t)
-          for (int d = 0; d < 3; ++d) op[3 * size_t(b[t]) + d] = -op[3 * size_t(b[t]) + d];
+      std::vector<uint8_t> done(n, 0);
+      std::vector<uint32_t> queue;
+      queue.reserve(n);
+      // Breadth-first from the queue's head; each sign from the parent's (flipped across a wall).
+      auto propagate = [&]() {
+        for (size_t h = 0; h < queue.size(); ++h) {
+          const uint32_t u = queue[h];
+          ++bfs_visits;
+          const float* nu = o + 3 * size_t(u);
+          for (uint32_t t = start[u]; t < start[u + 1]; ++t) {
+            const uint32_t v = adj[t];
+            if (v >= n || done[v]) continue;
+            done[v] = 1;
+            const float* nv = N + 3 * size_t(v);
+            const float dot = nu[0] * nv[0] + nu[1] * nv[1] + nu[2] * nv[2];
+            const float s = (dot < 0) != (aflip[t] != 0) ? -1.0f : 1.0f;
+            for (int d = 0; d < 3; ++d) o[3 * size_t(v) + d] = s * nv[d];
+            cf[v] = std::fabs(dot);
+            par[v] = u;
+            queue.push_back(v);
+          }
+        }
+      };
+      if (n_anchors > 0) {  // walled components: the wall points' signs are known
+        queue.clear();
+        for (uint32_t t = start[n]; t < start[n + 1]; ++t) {
+          const uint32_t v = adj[t];
+          const float s = wall[v] > 0 ? -1.0f : 1.0f;  // outward: away from the wall's other side
+          for (int d = 0; d < 3; ++d) o[3 * size_t(v) + d] = s * N[3 * size_t(v) + d];
+          cf[v] = 1.0f;
+          par[v] = -1;
+          done[v] = 1;
+          queue.push_back(v);
+        }
+        propagate();
+        // The centroid rule for the other points of those components: the tree's parent
+        // stays; the confidence becomes 2 x the centroid's offset ratio.
+        for (size_t i = 0; i < n; ++i) {
+          if (!rule[size_t(lp[i])] || !std::isnan(wall[i])) continue;
+          const float r = side[i];
+          if (!(std::fabs(r) > kCentroidSide)) continue;
+          const float* ni = N + 3 * i;
+          float* oi = o + 3 * i;
+          const bool along = oi[0] * ni[0] + oi[1] * ni[1] + oi[2] * ni[2] > 0;
+          if (along != (r > 0)) {  // r > 0: away from the centroid is +n
+            for (int d = 0; d < 3; ++d) oi[d] = -oi[d];
+            ++comp_flips[size_t(lp[i])];
+          }
+          cf[i] = std::min(1.0f, 2.0f * std::fabs(r));
+        }
+      }
+      for (size_t c = 0; c < n_components; ++c) {
+        if (walled[c]) continue;
+        uint32_t seed = ext[c][0];
+        float best = -1, sign = 1;
+        for (int s = 0; s < 6; ++s) {
+          const uint32_t i = ext[c][s];
+          const float v = N[3 * size_t(i) + s / 2] * ((s & 1) ? 1.0f : -1.0f);  // n . outward axis
+          if (std::fabs(v) > best) {
+            best = std::fabs(v);
+            seed = i;
+            sign = v < 0 ? -1.0f : 1.0f;
+          }
+        }
+        for (int d = 0; d < 3; ++d) o[3 * size_t(seed) + d] = sign * N[3 * size_t(seed) + d];
+        cf[seed] = best;
+        par[seed] = -1;
+        done[seed] = 1;
+        queue.clear();
+        queue.push_back(seed);
+        propagate();
+      }
+      // The component's sign: a vote of its most extreme points (2 % per axis direction,
+      // each weighted by |n . axis|) rather than the seed alone, so a few outliers (the
+      // extremes of a scan) cannot flip a whole component. Walled components keep the
+      // sign their wall points gave.
+      for (size_t c = 0; c < n_components; ++c) {
+        if (walled[c]) continue;
+        uint32_t* b = members.data() + cstart[c];
+        const size_t nc = cstart[c + 1] - cstart[c];
+        const size_t m = std::max<size_t>(1, nc / 50);
+        double vote = 0;
+        for (int s = 0; s < 6; ++s) {
+          const int d = s / 2;
+          const float dir = (s & 1) ? 1.0f : -1.0f;
+          // the m points with the largest dir * coordinate
+          std::nth_element(b, b + (m - 1), b + nc, [&](uint32_t x, uint32_t y) {
+            const float px = dir * P[3 * size_t(x) + d], py = dir * P[3 * size_t(y) + d];
+            return px > py || (px == py && x < y);
+          });
+          for (size_t t = 0; t < m; ++t) {
+            const float v = dir * o[3 * size_t(b[t]) + d];
+            vote += v * std::fabs(v);
+          }
+        }
+        if (vote < 0)
+          for (size_t t = 0; t < nc; ++t)
+            for (int d = 0; d < 3; ++d) o[3 * size_t(b[t]) + d] = -o[3 * size_t(b[t]) + d];
+      }
+    };
+
+    // Each weight's forest in turn; per component, the orientation that contradicts the
+    // fewest graph edges (ties: the earlier weight). Normal agreement alone (weight 0)
+    // wins on noisy shapes; a scan whose views meet at grazing angles, or a part whose
+    // PCA normals turn slowly over thin features, orient better when short edges are
+    // preferred, and contradict their graph less there (bench/RESULTS.md, Orientation).
+    std::vector<double> comp_cost(n_components), best_cost(n_components);
+    std::vector<size_t> comp_flips(n_components), best_flips(n_components);
+    choice.assign(n_components, 0);
+    contradiction.assign(W * n_components, 0.0);
+    if (n > 0) {
+      orient_at(distance_weights[0], op, cp, pp, best_cost, best_flips);
+      disagreement(g, op, lp, across, contradiction.data(), n_components);
+    }
+    if (W > 1 && n > 1) {
+      // The double-surface check (sne/orient.py) was calibrated on the first weight's wall
+      // trees: a distance term keeps a tree on one sheet longer, and so hides seams.
+      if (!wall_components.empty()) first.assign(op, op + 3 * n);
+      std::vector<float> o2(3 * n), c2(n);
+      std::vector<int64_t> p2(n);
+      std::vector<uint8_t> better(n_components);
+      for (size_t w = 1; w < W; ++w) {
+        orient_at(distance_weights[w], o2.data(), c2.data(), p2.data(), comp_cost, comp_flips);
+        double* row = contradiction.data() + w * n_components;
+        disagreement(g, o2.data(), lp, across, row, n_components);
+        bool any = false;
+        for (size_t c = 0; c < n_components; ++c) {
+          const double best = contradiction[size_t(choice[c]) * n_components + c];
+          better[c] = row[c] < best;
+          if (better[c]) {
+            choice[c] = static_cast<int64_t>(w);
+            best_cost[c] = comp_cost[c];
+            best_flips[c] = comp_flips[c];
+            any = true;
+          }
+        }
+        if (!any) continue;
+        for (size_t i = 0; i < n; ++i)
+          if (better[size_t(lp[i])]) {
+            std::copy_n(&o2[3 * i], 3, op + 3 * i);
+            cp[i] = c2[i];
+            pp[i] = p2[i];
+          }
+      }
+    }
+    for (size_t c = 0; c < n_components; ++c) {
+      tree_cost += best_cost[c];
+      n_centroid_flips += best_flips[c];
     }
   }
   py::dict info;
@@ -756,6 +862,12 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
   info["knn_sq_radius"] = knn_sq;
   info["inlier_box"] = py::make_tuple(py::make_tuple(inlier_lo[0], inlier_lo[1], inlier_lo[2]),
                                       py::make_tuple(inlier_hi[0], inlier_hi[1], inlier_hi[2]));
+  py::array_t<int64_t> ch(static_cast<py::ssize_t>(choice.size()));
+  if (!choice.empty()) std::memcpy(ch.mutable_data(), choice.data(), choice.size() * sizeof(int64_t));
+  info["distance_weight_choice"] = ch;
+  py::array_t<double> con({static_cast<py::ssize_t>(W), static_cast<py::ssize_t>(n_components)});
+  if (!contradiction.empty()) std::memcpy(con.mutable_data(), contradiction.data(), contradiction.size() * sizeof(double));
+  info["disagreement"] = con;
   if (thin_walls) {
     info["n_wall_points"] = n_wall;
     info["n_wall_seeds"] = n_anchors;
@@ -767,6 +879,13 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, float dista
       std::memcpy(wc.mutable_data(), wall_components.data(), wall_components.size() * sizeof(int64_t));
     info["wall_components"] = wc;
     info["wall_source"] = wall_source;
+    bool other = false;
+    for (const int64_t c : wall_components) other = other || choice[size_t(c)] != 0;
+    if (other) {
+      py::array_t<float> fo({static_cast<py::ssize_t>(n), py::ssize_t(3)});
+      std::memcpy(fo.mutable_data(), first.data(), 3 * n * sizeof(float));
+      info["wall_first_oriented"] = fo;
+    }
   }
   return py::make_tuple(out, conf, label, parent, info);
 }
@@ -912,14 +1031,19 @@ void register_orient(py::module_& m) {
         "(N,3), (N,3) -> (edges (E,2) int64, cost (E,) float32): the symmetrised k-NN graph, "
         "each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)");
   m.def("orient_mst", &orient_mst, py::arg("points"), py::arg("normals"), py::arg("k"),
-        py::arg("distance_weight"), py::arg("workers"), py::arg("thin_walls") = false,
+        py::arg("distance_weights"), py::arg("workers"), py::arg("thin_walls") = false,
         py::arg("wall_hint") = py::none(),
         "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
         "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): "
-        "Hoppe MST sign propagation per component; "
+        "Hoppe MST sign propagation per component, one forest per distance weight (edge cost "
+        "1 - |n_i.n_j| + w * d / mean(d)), each component keeping the orientation that contradicts the "
+        "fewest of its graph edges (info distance_weight_choice (C,) int64: the index of the weight kept; "
+        "disagreement (W, C) float64: per weight and component, sum of |o_a.o_b| over edges with o_a.o_b < 0); "
         "thin_walls: wall points seed their components and wall-crossing edges flip the sign; "
         "wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none "
-        "(info wall_source (N,) uint8: 0 no wall point, 1 found by this test, 2 from wall_hint)");
+        "(info wall_source (N,) uint8: 0 no wall point, 1 found by this test, 2 from wall_hint; "
+        "wall_first_oriented (N,3) float32: the first weight's orientation, present where a walled component "
+        "kept another weight's)");
   m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
         "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "
         "side of a thin wall from the other (the far side has its sign), NaN where the point is no wall "

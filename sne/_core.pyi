@@ -4,6 +4,7 @@
 sne compiled core (private): kd-tree kNN, patches, graphs, edge op, classical normals, attention, pointwise layer ops, merge, ray casting, orientation, dipole interactions, model inference engine
 """
 from __future__ import annotations
+import collections.abc
 import numpy
 import numpy.typing
 import typing
@@ -170,9 +171,9 @@ def orient_graph(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32]
     """
     (N,3), (N,3) -> (edges (E,2) int64, cost (E,) float32): the symmetrised k-NN graph, each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)
     """
-def orient_mst(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weight: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex, thin_walls: bool = False, wall_hint: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None) -> tuple:
+def orient_mst(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], k: typing.SupportsInt | typing.SupportsIndex, distance_weights: collections.abc.Sequence[typing.SupportsFloat | typing.SupportsIndex], workers: typing.SupportsInt | typing.SupportsIndex, thin_walls: bool = False, wall_hint: typing.Annotated[numpy.typing.ArrayLike, numpy.float32] | None = None) -> tuple:
     """
-    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): Hoppe MST sign propagation per component; thin_walls: wall points seed their components and wall-crossing edges flip the sign; wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none (info wall_source (N,) uint8: 0 no wall point, 1 found by this test, 2 from wall_hint)
+    (N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): Hoppe MST sign propagation per component, one forest per distance weight (edge cost 1 - |n_i.n_j| + w * d / mean(d)), each component keeping the orientation that contradicts the fewest of its graph edges (info distance_weight_choice (C,) int64: the index of the weight kept; disagreement (W, C) float64: per weight and component, sum of |o_a.o_b| over edges with o_a.o_b < 0); thin_walls: wall points seed their components and wall-crossing edges flip the sign; wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none (info wall_source (N,) uint8: 0 no wall point, 1 found by this test, 2 from wall_hint)
     """
 def orient_outward_votes(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], labels: typing.Annotated[numpy.typing.ArrayLike, numpy.int64], n_components: typing.SupportsInt | typing.SupportsIndex, cell: typing.SupportsFloat | typing.SupportsIndex, dilate: typing.SupportsInt | typing.SupportsIndex, max_steps: typing.SupportsInt | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
     """

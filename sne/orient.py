@@ -6,8 +6,8 @@ with their signs chosen, `(N, 3)` float32, and on request a per-point confidence
 
 Methods
     mst (Hoppe et al. 1992)
-        The symmetrised k-NN graph with edge cost ``1 - |n_i . n_j|`` (plus
-        ``distance_weight`` x the edge length over the mean edge length), its minimum
+        The symmetrised k-NN graph with edge cost ``1 - |n_i . n_j|`` (plus a distance
+        weight x the edge length over the mean edge length), its minimum
         spanning forest (Kruskal: radix-sorted costs and union-find, O(E) after the
         kd-tree; no dense structure, so large flat faces cost what a sphere does), then
         signs propagated breadth-first over each tree. Every connected component of the
@@ -18,6 +18,15 @@ Methods
         each axis direction (so a few outliers at the extremes cannot flip it).
         Confidence: ``|n_i . n_parent|`` over the tree edge that set the sign (the
         seed's: ``|n . axis|``); low values mark the points a wrong flip is likeliest at.
+        With several distance weights (`distance_weight`, default 0 and 0.1), one forest
+        per weight over the same graph, and each component keeps the orientation that
+        contradicts the fewest of its graph edges: the least sum of ``|n_i . n_j|`` over
+        the edges whose oriented normals point apart. Normal agreement alone wins on noisy
+        shapes, where short edges would cut across thin parts; short edges win where the
+        normals turn slowly across a gap, as where a scan's views meet at grazing angles or
+        over a thin part's rim (100k points: a chair scan 82.3 -> 96.2 %, box.STL scan 96.2
+        -> 97.8 %; bench/RESULTS.md, Orientation). Info `distance_weight`: per component,
+        the weight it kept.
     viewpoint
         Each normal is flipped towards the sensor: a position `(3,)`, or one per point
         `(N, 3)` for merged scans. Confidence: ``|cos|`` of the angle between the normal
@@ -123,14 +132,18 @@ import numpy as np
 from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
 from .dipole import CHORD, chord_ratio, refine_signs, tree_segments
 
-__all__ = ["DEFAULT_DISTANCE_WEIGHT", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
+__all__ = ["DEFAULT_DISTANCE_WEIGHTS", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
 METHODS = ("auto", "mst", "viewpoint")
 DEFAULT_K = 10
 #: Neighbours of the PCA normals of guide="pca".
 GUIDE_K = 30
-#: Weight of the edge length (over the mean edge length) added to 1 - |n_i . n_j|.
-DEFAULT_DISTANCE_WEIGHT = 0.0
+#: Weights of the edge length (over the mean edge length) added to 1 - |n_i . n_j|: one
+#: tree per weight, and each component keeps the orientation that contradicts the fewest
+#: of its graph edges (see the module doc).
+DEFAULT_DISTANCE_WEIGHTS = (0.0, 0.1)
+#: At most this many weights (each is a spanning forest and a propagation).
+MAX_DISTANCE_WEIGHTS = 8
 # Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
 # the cloud's extent, so the grid stays small), doubled while components abstain; a
 # component decides only when at least this fraction of its points (and 8) voted, by at
@@ -187,6 +200,23 @@ def _bad_rows(bad: np.ndarray, what: str, name: str, hint: str) -> None:
     count = int(np.count_nonzero(bad))
     if count:
         raise ValueError(f"{name} has {count} row(s) {what} (first at row {int(np.argmax(bad))}); {hint}")
+
+
+def _check_distance_weights(distance_weight) -> list[float]:
+    """One weight or a sequence of them -> a list of finite floats >= 0."""
+    def number(x):
+        return not isinstance(x, (bool, np.bool_)) and isinstance(x, (int, float, np.floating, np.integer))
+
+    values = [distance_weight] if number(distance_weight) else distance_weight
+    try:
+        values = list(values)
+    except TypeError:
+        values = None
+    if not values or len(values) > MAX_DISTANCE_WEIGHTS or not all(number(v) and np.isfinite(v) and v >= 0
+                                                                     for v in values):
+        raise ValueError(f"distance_weight: expected a finite number >= 0 or a sequence of 1 to "
+                         f"{MAX_DISTANCE_WEIGHTS} of them, got {distance_weight!r}")
+    return [float(v) for v in values]
 
 
 def _check_viewpoint(viewpoint, n: int) -> np.ndarray:
@@ -502,7 +532,7 @@ def orient_normals(
     k: int | None = None,
     viewpoint=None,
     *,
-    distance_weight: float = DEFAULT_DISTANCE_WEIGHT,
+    distance_weight=DEFAULT_DISTANCE_WEIGHTS,
     guide=None,
     thin_walls: bool = True,
     dipole: bool = True,
@@ -521,7 +551,10 @@ def orient_normals(
     k: neighbours per point in the mst graph (default 10; capped at N - 1).
     viewpoint: sensor position `(3,)`, or `(N, 3)` one per point, in the points'
         coordinates. Required by "viewpoint", used by "auto", refused by "mst".
-    distance_weight: mst edge cost ``1 - |n_i . n_j| + distance_weight * d_ij / mean(d)``.
+    distance_weight: mst edge cost ``1 - |n_i . n_j| + w * d_ij / mean(d)``, for one weight
+        w >= 0 or a sequence of them (default (0, 0.1)): with several, a tree per weight, and
+        each component keeps the orientation whose signs contradict the fewest of its graph
+        edges (info `distance_weight`: the weight each component kept).
     guide: `(N, 3)` unoriented normals to propagate over instead (mst/auto; see the module
         doc), or "pca" for PCA normals (k=30) of the points, computed here: meant for the
         model's and jet's sharp normals. Not used with a viewpoint.
@@ -545,9 +578,7 @@ def orient_normals(
         raise ValueError("method 'viewpoint' needs viewpoint= (the sensor position, (3,) or (N, 3))")
     if method == "mst" and viewpoint is not None:
         raise ValueError("viewpoint is not used by method 'mst' (use method='viewpoint' or 'auto')")
-    if isinstance(distance_weight, bool) or not isinstance(distance_weight, (int, float, np.floating, np.integer)) \
-            or not np.isfinite(distance_weight) or distance_weight < 0:
-        raise ValueError(f"distance_weight: expected a finite number >= 0, got {distance_weight!r}")
+    weights = _check_distance_weights(distance_weight)
     for flag, value in (("thin_walls", thin_walls), ("dipole", dipole)):
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"{flag}: expected True or False, got {value!r}")
@@ -626,22 +657,26 @@ def orient_normals(
         hint, wall_sample = (_sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE
                           else (None, None))
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
-            pts_m, unit32, kk, float(distance_weight), nthreads, bool(thin_walls), hint)
+            pts_m, unit32, kk, weights, nthreads, bool(thin_walls), hint)
         walled = mst_info.get("wall_components")
         source = mst_info.pop("wall_source", None)
+        # The seam limit was measured on the plain-cost wall trees; a distance term hides seams.
+        seam_oriented = mst_info.pop("wall_first_oriented", oriented_m)
         if walled is not None:
             info.update(wall_seam_rate=np.zeros(0), double_surface_components=np.zeros(0, dtype=np.int64))
         if walled is not None and len(walled):
-            rate, double = _double_surfaces(_core, pts_m, unit32, oriented_m, labels_m, walled,
+            rate, double = _double_surfaces(_core, pts_m, unit32, seam_oriented, labels_m, walled,
                                             int(mst_info["n_components"]), source, wall_sample, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
-                plain_o, plain_c, plain_l, plain_p, _ = _core.orient_mst(
-                    pts_m, unit32, kk, float(distance_weight), nthreads, False, None)
+                plain_o, plain_c, plain_l, plain_p, plain_info = _core.orient_mst(
+                    pts_m, unit32, kk, weights, nthreads, False, None)
                 if not np.array_equal(plain_l, labels_m):  # pragma: no cover - the graph is the same
                     raise RuntimeError("orient_mst: components differ between runs over one graph")
                 redo = np.isin(labels_m, walled[double])
                 oriented_m[redo], conf_m[redo], parent_m[redo] = plain_o[redo], plain_c[redo], plain_p[redo]
+                for key in ("distance_weight_choice", "disagreement"):
+                    mst_info[key][..., walled[double]] = plain_info[key][..., walled[double]]
                 walled = walled[~double]
                 mst_info["wall_components"] = walled
         oriented = np.take(oriented_m, inverse, axis=0)
@@ -649,6 +684,7 @@ def orient_normals(
         labels = np.take(labels_m, inverse)
         sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), field) < 0, -1.0, 1.0)
         knn_sq_m = mst_info.pop("knn_sq_radius")  # Morton order, for the dipole areas
+        mst_info["distance_weight"] = np.asarray(weights, dtype=np.float64)[mst_info.pop("distance_weight_choice")]
         info.update(method="mst", k=kk, components=labels, **mst_info)
         if method == "auto":
             # Walled components too: a thin air gap between two objects (stacked boxes) passes

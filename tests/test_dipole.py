@@ -147,7 +147,7 @@ def _tree_cut_at(p, given, region):
     """The mst tree over `given` (parent, confidence), cut where it crosses the rim of the
     flipped `region`, as a tree built on noisy normals would: a weak edge there."""
     _, conf, _, parent, _ = _core.orient_mst(np.ascontiguousarray(p, dtype=np.float32), given.astype(np.float32),
-                                             10, 0.0, 2)
+                                             10, [0.0], 2)
     conf = np.where(region != region[np.maximum(parent, 0)], 0.0, conf).astype(np.float32)
     return parent, conf
 

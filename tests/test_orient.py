@@ -374,13 +374,16 @@ def test_double_surfaces_are_not_taken_for_thin_walls(shift, monkeypatch):
     assert info["n_wall_points"] > 0.1 * len(p) and len(info["double_surface_components"]) == 1
     assert len(info["wall_components"]) == 0 and _outward_fraction(out, truth) >= 0.99
     np.testing.assert_array_equal(out, sne.orient_normals(p, n, thin_walls=False))
-    # The rate against NumPy, on the orientation the wall rules gave.
+    # The rate against NumPy, on the orientation the wall rules gave with the plain cost (the
+    # one the limit was measured on), whatever distance weights the trees may keep.
     monkeypatch.setattr(orient_mod, "_SEAM_MAX", np.inf)
-    walled_out, walled_info = sne.orient_normals(p, n, method="mst", return_info=True)
+    walled_out, walled_info = sne.orient_normals(p, n, method="mst", distance_weight=0.0, return_info=True)
     assert len(walled_info["wall_components"]) == 1 and _outward_fraction(walled_out, truth) < 0.8
     ref = _seam_rates_reference(p, n, walled_out, walled_info["components"], walled_info["wall_components"])
     np.testing.assert_allclose(walled_info["wall_seam_rate"], ref, rtol=0, atol=1e-9)
     assert ref[0] > 0.02
+    _, default_info = sne.orient_normals(p, n, method="mst", return_info=True)
+    np.testing.assert_array_equal(default_info["wall_seam_rate"], walled_info["wall_seam_rate"])
 
 
 def test_double_surfaces_of_a_large_cloud_are_judged_on_the_wall_sample(monkeypatch):
@@ -477,7 +480,7 @@ def test_points_beside_thin_walls_point_away_from_their_centroid():
 
     p, truth = _thin_slab(3000, rng=50, half=(0.5, 0.4, 0.015))
     n = classical_normals(p, "pca", k=30).astype(np.float32)
-    out, _, labels, _, info = _core.orient_mst(p, n, 10, 0.0, 1, True)
+    out, _, labels, _, info = _core.orient_mst(p, n, 10, [0.0], 1, True)
     assert len(info["wall_components"]) == 1 and info["n_centroid_components"] == 1
     walls = np.isfinite(_core.orient_walls(p, n, 1))
     side = _centroid_sides_reference(p, n)
@@ -560,7 +563,7 @@ def test_graph_and_spanning_forest_match_scipy():
     for e, c in ref.items():
         assert got[e] == pytest.approx(c, abs=1e-6)
 
-    out, conf, labels, parent, info = _core.orient_mst(p, nr, k, 0.0, 2)
+    out, conf, labels, parent, info = _core.orient_mst(p, nr, k, [0.0], 2)
     g = coo_matrix((cost.astype(np.float64), (edges[:, 0], edges[:, 1])), shape=(250, 250)).tocsr()
     mst = minimum_spanning_tree(g)
     assert info["tree_cost"] == pytest.approx(mst.sum(), rel=1e-6)
@@ -646,6 +649,80 @@ def test_distance_weight_blends_edge_length():
     np.testing.assert_allclose(cost1, 0.5 * length / length.mean(), rtol=1e-5)
 
 
+def _disagreement_reference(edges, oriented, labels, n_comp):
+    """Per component, the sum of |o_a . o_b| over its graph edges with o_a . o_b < 0."""
+    d = np.einsum("ij,ij->i", oriented[edges[:, 0]].astype(np.float64), oriented[edges[:, 1]])
+    return np.bincount(labels[edges[:, 0]], weights=np.where(d < 0, -d, 0.0), minlength=n_comp)
+
+
+def test_several_distance_weights_keep_the_least_contradicted_tree_per_component():
+    rng = np.random.default_rng(0)
+    # Four noisy spheres far apart, with unoriented PCA normals: four components whose
+    # trees differ between the weights (on this seed, weights 0 and 0.5 each win some).
+    parts = []
+    for centre in (0.0, 5.0, 10.0, 15.0):
+        q, _ = sample_analytic("sphere", 1500, rng=rng)
+        parts.append(q + rng.normal(0, 0.1, q.shape) + np.float32(centre))
+    p = np.vstack(parts).astype(np.float32)
+    nr = classical_normals(p, "pca", k=12).astype(np.float32)
+    k, weights = 8, [0.0, 0.5, 2.0]
+    edges, _ = _core.orient_graph(p, nr, k, 0.0, 1)
+    singles = [_core.orient_mst(p, nr, k, [w], 2) for w in weights]
+    out, conf, labels, parent, info = _core.orient_mst(p, nr, k, weights, 2)
+    assert info["n_components"] == 4
+    ref = np.stack([_disagreement_reference(edges, s[0], labels, 4) for s in singles])
+    np.testing.assert_allclose(info["disagreement"], ref, rtol=1e-4)
+    for s in singles:  # the same components whatever the weight
+        np.testing.assert_array_equal(s[2], labels)
+    choice = info["distance_weight_choice"]
+    np.testing.assert_array_equal(choice, np.argmin(ref, axis=0))  # first of equals, as argmin
+    assert len(set(choice.tolist())) > 1, "the weights should win different components here"
+    for c in range(4):
+        s, at = singles[choice[c]], labels == c
+        np.testing.assert_array_equal(out[at], s[0][at])
+        np.testing.assert_array_equal(conf[at], s[1][at])
+        np.testing.assert_array_equal(parent[at], s[3][at])
+    # The tree cost is the kept trees', each at its own weight.
+    expected = 0.0
+    for c in range(4):
+        e_w, cost_w = _core.orient_graph(p, nr, k, weights[choice[c]], 1)
+        lookup = {(min(a, b), max(a, b)): x for (a, b), x in zip(e_w.tolist(), cost_w.tolist())}
+        child = np.flatnonzero((labels == c) & (parent >= 0))
+        expected += sum(lookup[(min(i, j), max(i, j))] for i, j in zip(child.tolist(), parent[child].tolist()))
+    assert info["tree_cost"] == pytest.approx(expected, rel=1e-5)
+    # The public function reports the weight each component kept.
+    _, pinfo = sne.orient_normals(p, nr, method="mst", k=k, distance_weight=weights, thin_walls=False,
+                                  return_info=True)
+    assert set(pinfo["distance_weight"].tolist()) <= set(weights) and len(pinfo["distance_weight"]) == 4
+
+
+def test_disagreement_leaves_out_the_edges_across_a_thin_wall():
+    # A plate thinner than the k-neighbourhood: outward normals on its two sides point apart
+    # across the crossing edges by design, and those must not count against a tree.
+    p, truth = _thin_slab(20000, rng=30)
+    n = _random_signs(truth, seed=33)
+    k = 10
+    out, _, labels, _, info = _core.orient_mst(p, n, k, [0.0, 0.1], 2, True)
+    assert len(info["wall_components"]) == 1 and info["n_wall_crossings"] > 1000
+    wall = _core.orient_walls(p, n, 2)
+    edges, _ = _core.orient_graph(p, n, k, 0.0, 2)
+    a, b = edges[:, 0], edges[:, 1]
+    chord = (p[b] - p[a]).astype(np.float64)
+    wa, wb = ~np.isnan(wall[a]), ~np.isnan(wall[b])
+
+    def beyond(offset, threshold):
+        return np.where(threshold > 0, offset > threshold, offset < threshold)
+
+    far_a = wa & beyond(np.einsum("ij,ij->i", n[a], chord), np.nan_to_num(wall[a]))
+    far_b = wb & beyond(-np.einsum("ij,ij->i", n[b], chord), np.nan_to_num(wall[b]))
+    crossing = (wa | wb) & ~(wa & wb & (far_a != far_b)) & (far_a | far_b)
+    assert crossing.sum() == info["n_wall_crossings"]
+    kept = info["distance_weight_choice"][0]
+    ref = _disagreement_reference(edges[~crossing], out, labels, 1)
+    np.testing.assert_allclose(info["disagreement"][kept], ref, rtol=1e-4)
+    assert _disagreement_reference(edges, out, labels, 1)[0] > 2 * ref[0]  # what the crossings would add
+
+
 # --------------------------------------------------------------------------- inputs
 def test_torch_and_unnormalised_inputs_are_not_modified():
     torch = pytest.importorskip("torch")
@@ -709,6 +786,10 @@ def test_tiny_clouds():
         (np.ones((10, 3)), {"k": 0}, ValueError, "k: expected an int >= 1"),
         (np.ones((10, 3)), {"k": 2.5}, TypeError, "k: expected an int"),
         (np.ones((10, 3)), {"distance_weight": -1}, ValueError, "distance_weight"),
+        (np.ones((10, 3)), {"distance_weight": []}, ValueError, "distance_weight: expected a finite number"),
+        (np.ones((10, 3)), {"distance_weight": (0.0, np.nan)}, ValueError, "distance_weight"),
+        (np.ones((10, 3)), {"distance_weight": "0.1"}, ValueError, "distance_weight"),
+        (np.ones((10, 3)), {"distance_weight": [0.1] * 9}, ValueError, "sequence of 1 to 8"),
         (np.ones((10, 3)), {"workers": 0}, ValueError, "workers"),
         (np.ones((10, 3)), {"guide": "jet"}, ValueError, "guide: expected"),
         (np.ones((10, 3)), {"thin_walls": "yes"}, TypeError, "thin_walls: expected True or False"),
@@ -820,15 +901,15 @@ def test_wall_hint_is_checked_and_only_fills_gaps():
     p, truth = _thin_slab(20000, rng=30)
     n = classical_normals(p, "pca", k=30).astype(np.float32)
     with pytest.raises(ValueError, match="wall_hint"):
-        _core.orient_mst(p, n, 10, 0.0, 1, True, np.zeros(3, np.float32))
-    plain = _core.orient_mst(p, n, 10, 0.0, 1, True)
+        _core.orient_mst(p, n, 10, [0.0], 1, True, np.zeros(3, np.float32))
+    plain = _core.orient_mst(p, n, 10, [0.0], 1, True)
     # An all-NaN hint changes nothing; a hint everywhere makes every point a wall point, the
     # cloud's own ones keeping their thresholds (the orientation stays outward).
-    again = _core.orient_mst(p, n, 10, 0.0, 1, True, np.full(len(p), np.nan, np.float32))
+    again = _core.orient_mst(p, n, 10, [0.0], 1, True, np.full(len(p), np.nan, np.float32))
     np.testing.assert_array_equal(again[0], plain[0])
     assert 0.1 * len(p) < plain[4]["n_wall_points"] < len(p)
     walls = _core.orient_walls(p, n, 1)
     hint = np.where(np.isfinite(walls), -walls, 1e-3).astype(np.float32)  # wrong where the test has its own
-    again = _core.orient_mst(p, n, 10, 0.0, 1, True, hint)
+    again = _core.orient_mst(p, n, 10, [0.0], 1, True, hint)
     assert again[4]["n_wall_points"] == len(p)
     np.testing.assert_array_equal(again[0][np.isfinite(walls)], plain[0][np.isfinite(walls)])
