@@ -629,9 +629,15 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
 
     // One weight's forest and its signs, into (o, cf, par); per component, the tree's
     // cost and the centroid rule's flips.
+    // Runs for different weights share only read-only state, so they may run concurrently.
+    struct RunStats {
+      uint64_t find_steps = 0, bfs_visits = 0;
+      size_t n_tree = 0;
+    };
     auto orient_at = [&](float weight, float* o, float* cf, int64_t* par, std::vector<double>& comp_cost,
-                         std::vector<size_t>& comp_flips) {
+                         std::vector<size_t>& comp_flips, RunStats& stats) {
       const std::vector<float> cost = blended_costs(g, weight);
+      std::vector<uint32_t> members_run(members);  // the vote's partial sorts reorder it
       std::fill(comp_cost.begin(), comp_cost.end(), 0.0);
       std::fill(comp_flips.begin(), comp_flips.end(), size_t(0));
       // Kruskal: tree edges kept as an adjacency list (CSR built afterwards).
@@ -658,7 +664,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
             comp_cost[size_t(lp[g.a[e]])] += cost[e];
           }
         }
-        find_steps += uf.steps;
+        stats.find_steps += uf.steps;
       }
       tflip.assign(ta.size(), 0);
       if (!wall_components.empty()) {
@@ -681,9 +687,10 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
             comp_cost[size_t(lp[g.a[e]])] += cost[e];
           }
         }
-        find_steps += uf2.steps;
+        stats.find_steps += uf2.steps;
       }
-      n_tree = ta.size();
+      const size_t n_tree = ta.size();
+      stats.n_tree = n_tree;
       const size_t nodes = n + 1;
       std::vector<uint32_t> start(nodes + 1, 0), adj(2 * n_tree);
       std::vector<uint8_t> aflip(2 * n_tree);
@@ -708,7 +715,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       auto propagate = [&]() {
         for (size_t h = 0; h < queue.size(); ++h) {
           const uint32_t u = queue[h];
-          ++bfs_visits;
+          ++stats.bfs_visits;
           const float* nu = o + 3 * size_t(u);
           for (uint32_t t = start[u]; t < start[u + 1]; ++t) {
             const uint32_t v = adj[t];
@@ -779,7 +786,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       // sign their wall points gave.
       for (size_t c = 0; c < n_components; ++c) {
         if (walled[c]) continue;
-        uint32_t* b = members.data() + cstart[c];
+        uint32_t* b = members_run.data() + cstart[c];
         const size_t nc = cstart[c + 1] - cstart[c];
         const size_t m = std::max<size_t>(1, nc / 50);
         double vote = 0;
@@ -802,49 +809,58 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       }
     };
 
-    // Each weight's forest in turn; per component, the orientation that contradicts the
-    // fewest graph edges (ties: the earlier weight). Normal agreement alone (weight 0)
-    // wins on noisy shapes; a scan whose views meet at grazing angles, or a part whose
-    // PCA normals turn slowly over thin features, orient better when short edges are
-    // preferred, and contradict their graph less there (bench/RESULTS.md, Orientation).
-    std::vector<double> comp_cost(n_components), best_cost(n_components);
-    std::vector<size_t> comp_flips(n_components), best_flips(n_components);
+    // Each weight's forest (concurrently, one thread each); per component, the orientation
+    // that contradicts the fewest graph edges (ties: the earlier weight). Normal agreement
+    // alone (weight 0) wins on noisy shapes; a scan whose views meet at grazing angles, or a
+    // part whose PCA normals turn slowly over thin features, orient better when short edges
+    // are preferred, and contradict their graph less there (bench/RESULTS.md, Orientation).
+    std::vector<std::vector<double>> comp_cost(W, std::vector<double>(n_components));
+    std::vector<std::vector<size_t>> comp_flips(W, std::vector<size_t>(n_components));
+    std::vector<RunStats> stats(W);
     choice.assign(n_components, 0);
     contradiction.assign(W * n_components, 0.0);
-    if (n > 0) {
-      orient_at(distance_weights[0], op, cp, pp, best_cost, best_flips);
-      disagreement(g, op, lp, across, contradiction.data(), n_components);
+    const size_t runs = n > 1 ? W : std::min<size_t>(W, n);  // one point: one trivial tree
+    std::vector<std::vector<float>> o_w(runs), c_w(runs);
+    std::vector<std::vector<int64_t>> p_w(runs);
+    for (size_t w = 1; w < runs; ++w) {
+      o_w[w].resize(3 * n);
+      c_w[w].resize(n);
+      p_w[w].resize(n);
     }
-    if (W > 1 && n > 1) {
+    parallel_for(runs, nw, 1, [&](size_t lo, size_t hi) {
+      for (size_t w = lo; w < hi; ++w) {
+        float* o = w == 0 ? op : o_w[w].data();
+        orient_at(distance_weights[w], o, w == 0 ? cp : c_w[w].data(), w == 0 ? pp : p_w[w].data(), comp_cost[w],
+                  comp_flips[w], stats[w]);
+        disagreement(g, o, lp, across, contradiction.data() + w * n_components, n_components);
+      }
+    });
+    for (const RunStats& r : stats) {
+      find_steps += r.find_steps;
+      bfs_visits += r.bfs_visits;
+      n_tree = r.n_tree;  // the same for every weight: spanning forests of one graph
+    }
+    if (runs > 1) {
+      for (size_t c = 0; c < n_components; ++c)
+        for (size_t w = 1; w < runs; ++w)
+          if (contradiction[w * n_components + c] < contradiction[size_t(choice[c]) * n_components + c])
+            choice[c] = static_cast<int64_t>(w);
       // The double-surface check (sne/orient.py) was calibrated on the first weight's wall
       // trees: a distance term keeps a tree on one sheet longer, and so hides seams.
       if (!wall_components.empty()) first.assign(op, op + 3 * n);
-      std::vector<float> o2(3 * n), c2(n);
-      std::vector<int64_t> p2(n);
-      std::vector<uint8_t> better(n_components);
-      for (size_t w = 1; w < W; ++w) {
-        orient_at(distance_weights[w], o2.data(), c2.data(), p2.data(), comp_cost, comp_flips);
-        double* row = contradiction.data() + w * n_components;
-        disagreement(g, o2.data(), lp, across, row, n_components);
-        bool any = false;
-        for (size_t c = 0; c < n_components; ++c) {
-          const double best = contradiction[size_t(choice[c]) * n_components + c];
-          better[c] = row[c] < best;
-          if (better[c]) {
-            choice[c] = static_cast<int64_t>(w);
-            best_cost[c] = comp_cost[c];
-            best_flips[c] = comp_flips[c];
-            any = true;
-          }
-        }
-        if (!any) continue;
-        for (size_t i = 0; i < n; ++i)
-          if (better[size_t(lp[i])]) {
-            std::copy_n(&o2[3 * i], 3, op + 3 * i);
-            cp[i] = c2[i];
-            pp[i] = p2[i];
-          }
+      for (size_t i = 0; i < n; ++i) {
+        const size_t w = size_t(choice[size_t(lp[i])]);
+        if (w == 0) continue;
+        std::copy_n(&o_w[w][3 * i], 3, op + 3 * i);
+        cp[i] = c_w[w][i];
+        pp[i] = p_w[w][i];
       }
+    }
+    std::vector<double> best_cost(n_components);
+    std::vector<size_t> best_flips(n_components);
+    for (size_t c = 0; c < n_components; ++c) {
+      best_cost[c] = comp_cost[size_t(choice[c])][c];
+      best_flips[c] = comp_flips[size_t(choice[c])][c];
     }
     for (size_t c = 0; c < n_components; ++c) {
       tree_cost += best_cost[c];
