@@ -24,7 +24,7 @@ Methods
         the edges whose oriented normals point apart. Normal agreement alone wins on noisy
         shapes, where short edges would cut across thin parts; short edges win where the
         normals turn slowly across a gap, as where a scan's views meet at grazing angles or
-        over a thin part's rim (100k points: a chair scan 82.3 -> 96.2 %, box.STL scan 96.2
+        over a thin part's rim (100k points: a chair scan 82.0 -> 96.2 %, box.STL scan 96.2
         -> 97.8 %; bench/RESULTS.md, Orientation). Info `distance_weight`: per component,
         the weight it kept.
     viewpoint
