@@ -544,13 +544,13 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
     // other components' trees from theirs, at the plain cost.
     std::vector<uint32_t> sub, plain;  // edges of walled / other components
     std::vector<float> penalty;
-    std::vector<uint8_t> crossing, across;  // per walled edge / per graph edge (walled only)
+    std::vector<uint8_t> across;  // per graph edge: crosses a thin wall (walled components only)
     size_t plain_points = 0, plain_components = 0;
     if (!wall_components.empty()) {
       for (size_t e = 0; e < n_edges; ++e)
         (walled[size_t(lp[g.a[e]])] ? sub : plain).push_back(static_cast<uint32_t>(e));
       penalty.assign(sub.size(), 0.0f);
-      crossing.assign(sub.size(), 0);
+      across.assign(n_edges, 0);
       const std::vector<float>& Wt = g.wall;
       parallel_for(sub.size(), nw, 4096, [&](size_t lo, size_t hi) {
         for (size_t s = lo; s < hi; ++s) {
@@ -564,12 +564,10 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
           const bool far_b = wb && beyond(-(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]), Wt[b]);
           if (wa && wb && far_a != far_b) penalty[s] = 3.0f;
           else if (!(wa || wb)) penalty[s] = 1.0f;
-          else crossing[s] = far_a || far_b;
+          else across[e] = far_a || far_b;
         }
       });
-      for (uint8_t c : crossing) n_crossing += c;
-      across.assign(n_edges, 0);
-      for (size_t r = 0; r < sub.size(); ++r) across[sub[r]] = crossing[r];
+      for (uint8_t c : across) n_crossing += c;
       for (size_t i = 0; i < n; ++i)
         if (walled[size_t(lp[i])]) {
           if (!std::isnan(g.wall[i])) ++n_anchors;
@@ -636,7 +634,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
     };
     auto orient_at = [&](float weight, float* o, float* cf, int64_t* par, std::vector<double>& comp_cost,
                          std::vector<size_t>& comp_flips, RunStats& stats) {
-      const std::vector<float> cost = blended_costs(g, weight);
+      const std::vector<float> blended = weight > 0 ? blended_costs(g, weight) : std::vector<float>();
+      const std::vector<float>& cost = weight > 0 ? blended : g.cost;
       std::vector<uint32_t> members_run(members);  // the vote's partial sorts reorder it
       std::fill(comp_cost.begin(), comp_cost.end(), 0.0);
       std::fill(comp_flips.begin(), comp_flips.end(), size_t(0));
@@ -683,7 +682,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
           if (uf2.unite(g.a[e], g.b[e])) {
             ta.push_back(g.a[e]);
             tb.push_back(g.b[e]);
-            tflip.push_back(crossing[r]);
+            tflip.push_back(across[e]);
             comp_cost[size_t(lp[g.a[e]])] += cost[e];
           }
         }
@@ -819,7 +818,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
     std::vector<RunStats> stats(W);
     choice.assign(n_components, 0);
     contradiction.assign(W * n_components, 0.0);
-    const size_t runs = n > 1 ? W : std::min<size_t>(W, n);  // one point: one trivial tree
+    const size_t runs = n > 1 ? W : n;  // one point: one trivial tree
     std::vector<std::vector<float>> o_w(runs), c_w(runs);
     std::vector<std::vector<int64_t>> p_w(runs);
     for (size_t w = 1; w < runs; ++w) {
@@ -856,15 +855,9 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
         pp[i] = p_w[w][i];
       }
     }
-    std::vector<double> best_cost(n_components);
-    std::vector<size_t> best_flips(n_components);
-    for (size_t c = 0; c < n_components; ++c) {
-      best_cost[c] = comp_cost[size_t(choice[c])][c];
-      best_flips[c] = comp_flips[size_t(choice[c])][c];
-    }
-    for (size_t c = 0; c < n_components; ++c) {
-      tree_cost += best_cost[c];
-      n_centroid_flips += best_flips[c];
+    for (size_t c = 0; c < n_components; ++c) {  // the kept trees'
+      tree_cost += comp_cost[size_t(choice[c])][c];
+      n_centroid_flips += comp_flips[size_t(choice[c])][c];
     }
   }
   py::dict info;

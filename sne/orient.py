@@ -176,10 +176,10 @@ _CHORD_SAMPLE = 200_000  # edges for the guide vote's median chord
 _SEAM_PARALLEL = 0.9  # |n_i . n_j| of an edge whose ends lie on one smooth sheet
 _SEAM_CHORD = 0.2  # and whose chord stays this close to both tangent planes (sne.dipole.chord_ratio)
 _SEAM_MAX = 0.02
-_SEAM_MIN_EDGES = 200
+_SEAM_MIN_EDGES = 200  # fewer coplanar edges: no verdict, the walls stand
 # Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
 _SPLIT_SHARE = 0.2
-_SPLIT_MIN_PIECE = 20  # fewer coplanar edges: no verdict, the walls stand
+_SPLIT_MIN_PIECE = 20  # smaller tree pieces do not decide on their own votes
 _SPLIT_VOTE_PASSES = 3  # the undecided pieces' neighbour vote
 
 
