@@ -407,6 +407,40 @@ std::vector<uint32_t> sort_edges(const std::vector<float>& cost) {
 }
 
 
+// Kruskal's scan: the edges edge_of(0), edge_of(1), ... (m of them, cheapest first) join
+// `uf` until `limit` of them have (a spanning forest needs no more); on_tree(e, a, b) gets
+// each tree edge. The endpoints are gathered a chunk at a time before the union-find loop
+// runs over them: those loads do not depend on each other, so the CPU overlaps their cache
+// misses, where inside the loop they queued behind the finds. At 1M points (~6M edges, in
+// cost order, so all over memory) that made the scan 30-50x its 100k time; the finds'
+// first loads are prefetched a few edges ahead too.
+template <class EdgeOf, class OnTree>
+void kruskal_scan(const Graph& g, size_t m, EdgeOf edge_of, UnionFind& uf, size_t limit, OnTree on_tree) {
+  constexpr size_t kChunk = 4096, kAhead = 8;
+  std::vector<uint32_t> ce(kChunk), ca(kChunk), cb(kChunk);
+  size_t joined = 0;
+  for (size_t r0 = 0; r0 < m && joined < limit; r0 += kChunk) {
+    const size_t len = std::min(kChunk, m - r0);
+    for (size_t t = 0; t < len; ++t) {
+      const uint32_t e = edge_of(r0 + t);
+      ce[t] = e;
+      ca[t] = g.a[e];
+      cb[t] = g.b[e];
+    }
+    for (size_t t = 0; t < len && joined < limit; ++t) {
+      if (t + kAhead < len) {
+        prefetch(&uf.parent[ca[t + kAhead]]);
+        prefetch(&uf.parent[cb[t + kAhead]]);
+      }
+      if (uf.unite(ca[t], cb[t])) {
+        ++joined;
+        on_tree(ce[t], ca[t], cb[t]);
+      }
+    }
+  }
+}
+
+
 py::tuple orient_graph(const farray& pts, const farray& nrm, size_t k, float distance_weight, int workers) {
   check_cloud(pts, nrm);
   const size_t n = static_cast<size_t>(pts.shape(0));
@@ -655,14 +689,13 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
         }
         const std::vector<uint32_t> order = sort_edges(wall_components.empty() ? cost : pc);
         UnionFind uf(n);
-        for (size_t r = 0; r < order.size() && ta.size() < target; ++r) {
-          const uint32_t e = wall_components.empty() ? order[r] : plain[order[r]];
-          if (uf.unite(g.a[e], g.b[e])) {
-            ta.push_back(g.a[e]);
-            tb.push_back(g.b[e]);
-            comp_cost[size_t(lp[g.a[e]])] += cost[e];
-          }
-        }
+        kruskal_scan(
+            g, order.size(), [&](size_t r) { return wall_components.empty() ? order[r] : plain[order[r]]; }, uf,
+            target, [&](uint32_t e, uint32_t a, uint32_t b) {
+              ta.push_back(a);
+              tb.push_back(b);
+              comp_cost[size_t(lp[a])] += cost[e];
+            });
         stats.find_steps += uf.steps;
       }
       tflip.assign(ta.size(), 0);
@@ -677,15 +710,15 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
           }
         std::vector<float> sc(sub.size());
         for (size_t s = 0; s < sub.size(); ++s) sc[s] = cost[sub[s]] + penalty[s];
-        for (const uint32_t r : sort_edges(sc)) {
-          const uint32_t e = sub[r];
-          if (uf2.unite(g.a[e], g.b[e])) {
-            ta.push_back(g.a[e]);
-            tb.push_back(g.b[e]);
-            tflip.push_back(across[e]);
-            comp_cost[size_t(lp[g.a[e]])] += cost[e];
-          }
-        }
+        const std::vector<uint32_t> order = sort_edges(sc);
+        kruskal_scan(
+            g, order.size(), [&](size_t r) { return sub[order[r]]; }, uf2, n,
+            [&](uint32_t e, uint32_t a, uint32_t b) {
+              ta.push_back(a);
+              tb.push_back(b);
+              tflip.push_back(across[e]);
+              comp_cost[size_t(lp[a])] += cost[e];
+            });
         stats.find_steps += uf2.steps;
       }
       const size_t n_tree = ta.size();

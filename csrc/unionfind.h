@@ -9,6 +9,15 @@
 
 namespace sne {
 
+// A hint that *p will be read soon (no effect where the compiler has no such builtin).
+inline void prefetch(const void* p) {
+#if defined(__GNUC__) || defined(__clang__)
+  __builtin_prefetch(p);
+#else
+  (void)p;
+#endif
+}
+
 struct UnionFind {
   std::vector<uint32_t> parent, size;
   uint64_t steps = 0;  // parent-pointer hops, the work that could degrade
