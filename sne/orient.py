@@ -144,6 +144,11 @@ GUIDE_K = 30
 DEFAULT_DISTANCE_WEIGHTS = (0.0, 0.1)
 #: At most this many weights (each is a spanning forest and a propagation).
 MAX_DISTANCE_WEIGHTS = 8
+#: Peak memory of `orient_normals` (method auto, the default two weights) per point, beyond
+#: its inputs: ru_maxrss over a call on analytic spheres of 1M, 2M and 4M points measured
+#: 414, 406 and 406 B (bench/RESULTS.md). `sne estimate --orient` checks a cloud against
+#: its memory limit with it.
+BYTES_PER_POINT = 420
 # Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
 # the cloud's extent, so the grid stays small), doubled while components abstain; a
 # component decides only when at least this fraction of its points (and 8) voted, by at

@@ -58,6 +58,30 @@ def test_estimate_orient_bad_options(torus_file, tmp_path, capsys, extra, match)
     assert not out.exists()
 
 
+def test_estimate_orient_refuses_a_cloud_whose_graph_would_not_fit(torus_file, tmp_path, capsys, monkeypatch):
+    # The orientation's memory per point, made huge: the estimate alone fits in 4G, its trees do not.
+    import sne.orient
+
+    monkeypatch.setattr(sne.orient, "BYTES_PER_POINT", 10**6)
+    path, _ = torus_file
+    out = tmp_path / "o.ply"
+    for orient in (["--orient"], ["--orient", "mst"]):
+        assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--memory-limit", "4G", *orient]) == 2
+        err = capsys.readouterr().err
+        assert "about 8,000 points, whose orientation needs about 7.6 GiB in memory, over --memory-limit 4G: 4.0 GiB" in err
+        assert "Traceback" not in err and not out.exists()
+    # the sensor direction needs no graph, and the estimate alone fits
+    vp = UTM + np.array([0.0, 0.0, 5.0])
+    assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--memory-limit", "4G", "--orient",
+                 "--viewpoint", *map(str, vp), "-q"]) == 0
+    assert main(["estimate", str(path), "-o", str(tmp_path / "p.ply"), "--method", "pca", "--memory-limit", "4G",
+                 "-q"]) == 0
+    # over the limit even to estimate: a viewpoint orientation still needs the cloud in memory
+    assert main(["estimate", str(path), "-o", str(tmp_path / "t.ply"), "--method", "pca", "--memory-limit", "100M",
+                 "--orient", "viewpoint", "--viewpoint", *map(str, vp)]) == 2
+    assert "--orient needs the whole cloud in memory" in capsys.readouterr().err
+
+
 def test_estimate_orient_thin_walls(tmp_path, capsys):
     # A closed 1 x 0.8 x 0.01 plate: its two faces share neighbourhoods (sne/orient.py, Thin walls).
     rng = np.random.default_rng(5)

@@ -131,7 +131,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--memory-limit", default=None, metavar="BYTES",
                         help="memory budget, e.g. 800M or 4G (default: half the available memory); a cloud "
                              "whose in-memory estimate would exceed it is streamed from the file in x-y tiles "
-                             "sized to fit (sne.tiles.estimate_normals_file): same normals for pca/jet")
+                             "sized to fit (sne.tiles.estimate_normals_file): same normals for pca/jet. "
+                             "--orient mst/auto needs the whole cloud and its graph in memory (~420 bytes a "
+                             "point): a cloud whose orientation would exceed the budget is refused before "
+                             "the estimate starts")
     parser.add_argument("--dask", default=None, metavar="ADDRESS",
                         help="estimate the tiles on a Dask cluster: tcp://host:8786 (a running scheduler; the "
                              "input and output folders must be on storage every worker sees) or local:N "
@@ -420,21 +423,41 @@ def main(args: argparse.Namespace) -> int:
 
 def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     """Tiles streamed from the file: asked for (--tile-size, --dask, --resume), or the
-    in-memory estimate would not fit --memory-limit (judged from the header or size)."""
+    in-memory estimate would not fit --memory-limit (judged from the header or size).
+    With --orient, which needs the whole cloud in memory, a cloud whose orientation would
+    not fit is refused here, before the estimate runs, rather than killed by the OS after it."""
+    from ..orient import BYTES_PER_POINT as ORIENT_BYTES_PER_POINT
     from ..tiles import default_memory_limit, parse_memory, whole_cloud_bytes
 
     if args.tile_size is not None or args.dask is not None or args.resume is not None:
         return True
     limit = parse_memory(args.memory_limit) if args.memory_limit is not None else default_memory_limit()
     size = inp.stat().st_size
-    if whole_cloud_bytes(0, args.method, size) > limit:
+    # mst and auto without a given sensor position build the k-NN graph and trees
+    graph = args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None)
+    if whole_cloud_bytes(0, args.method, size) > limit and not graph:
         return True
     from ..io import stream
 
     n = stream.count_hint(inp)
     if n is None:
         n = size // 16  # PCD, or a file the in-memory reader will describe
-    return whole_cloud_bytes(n, args.method, size) > limit
+    need = whole_cloud_bytes(n, args.method, size)
+    if graph:
+        # the estimate's own buffers are gone by then; its normals and the cloud stay
+        need = max(need, whole_cloud_bytes(0, args.method, size) + n * ORIENT_BYTES_PER_POINT)
+        if need > limit:
+            source = f"--memory-limit {args.memory_limit}" if args.memory_limit is not None else \
+                "the default limit (half the available memory)"
+            raise _error(f"--orient {args.orient}: {inp} has about {n:,} points, whose orientation needs about "
+                         f"{_gib(need)} in memory, over {source}: {_gib(limit)}; raise --memory-limit if the "
+                         "machine has it, or orient towards the sensor (--orient viewpoint), which needs no graph")
+        return False
+    return need > limit
+
+
+def _gib(nbytes: int) -> str:
+    return f"{nbytes / 1024**3:.1f} GiB" if nbytes >= 1024**3 else f"{nbytes / 1024**2:.0f} MiB"
 
 
 def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) -> int:
