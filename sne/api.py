@@ -103,6 +103,9 @@ def estimate_normals_file(
     resume=None,
     progress=None,
     log=None,
+    orient: str | None = None,
+    viewpoint=None,
+    sensor_fields=None,
     **options,
 ) -> dict:
     """Estimate normals for a point cloud file and write them, with memory bounded by a
@@ -125,14 +128,21 @@ def estimate_normals_file(
         the same folder, input and options does only the missing tiles. Emptied on success.
     progress: called with a `sne.tiles.TileReport` after each tile; log: called with a
         line of text at each stage.
+    orient: None (unoriented normals) or "viewpoint": each normal turned towards its sensor,
+        point by point as `sne.orient_normals(method="viewpoint")` does, so tiles and Dask
+        apply (the graph methods need the whole cloud: `sne.orient_normals`). The sensor:
+        `viewpoint` `(3,)` (a static scan), else per-point position properties of the file,
+        `sensor_fields` (three names) or found by the common names of `sne.io.sensor`
+        (sensor_x/y/z, scanner_x, vp_x, ...), else a .pcd's VIEWPOINT; none of them: ValueError.
     Tiled "pca"/"jet" normals are identical to the whole-cloud run (`sne.tiles`); the
     model's equal it up to float rounding in practice (its cover is keyed by input row
     and local; not proven). Temporary files (a hidden
     folder next to `output_path`) are removed on success, failure and Ctrl-C.
     Returns a dict: n_points, n_valid, n_invalid, tiled, streamed, n_tiles, tile_size,
-    halo_max, halo_points, seconds (and n_patches for "sne").
+    halo_max, halo_points, seconds (and n_patches for "sne"; orient "viewpoint" when oriented).
     """
     from .tiles import estimate_normals_file as run
 
     return run(input_path, output_path, method, k, tile_size=tile_size, memory_limit=memory_limit,
-               drop_invalid=drop_invalid, client=client, resume=resume, progress=progress, log=log, **options)
+               drop_invalid=drop_invalid, client=client, resume=resume, progress=progress, log=log, orient=orient,
+               viewpoint=viewpoint, sensor_fields=sensor_fields, **options)

@@ -1137,6 +1137,9 @@ def estimate_normals_file(
     resume=None,
     progress: Callable[[TileReport], None] | None = None,
     log: Callable[[str], None] | None = None,
+    orient: str | None = None,
+    viewpoint=None,
+    sensor_fields=None,
     **options,
 ) -> dict:
     """Normals for a point cloud file, written to `output_path`, in tiles when it is large
@@ -1178,8 +1181,33 @@ def estimate_normals_file(
     threads = options.get("threads")
     check_int(threads, "threads", allow_none=True)
 
+    if orient is not None and orient != "viewpoint":
+        raise ValueError(f"orient: expected None or 'viewpoint' (towards the sensor, point by point), got {orient!r}; "
+                         "the graph methods need the whole cloud in memory: sne.orient_normals")
+    if orient is None and (viewpoint is not None or sensor_fields is not None):
+        raise ValueError("viewpoint and sensor_fields apply with orient='viewpoint' only")
+    if viewpoint is not None and sensor_fields is not None:
+        raise ValueError("give viewpoint= or sensor_fields=, not both")
+    if viewpoint is not None:
+        from .orient import _check_viewpoint
+
+        # one position; per-point positions come from the file's own fields (sensor_fields)
+        if np.shape(viewpoint) != (3,):
+            raise ValueError(f"viewpoint: expected one sensor position (3,), got shape {np.shape(viewpoint)}; "
+                             "per-point positions are read from the file (sensor_fields=)")
+        viewpoint = _check_viewpoint(viewpoint, 0)
+
     src = stream.open_source(input_path)
     try:
+        sensor = None
+        if orient is not None:
+            sensor = viewpoint if viewpoint is not None else _file_sensor(src, input_path, sensor_fields)
+            if sensor is None:
+                from .io.sensor import SENSOR_PREFIXES
+
+                raise ValueError(f"orient='viewpoint': {input_path} has no sensor position fields (looked for "
+                                 f"{', '.join(p + '_x' for p in SENSOR_PREFIXES)}, ...); pass viewpoint= (X, Y, Z) "
+                                 "or sensor_fields= (three property names)")
         file_bytes = os.path.getsize(input_path)
         tiled = tile_size is not None or client is not None or resume is not None
         if not tiled and whole_cloud_bytes(src.size_hint(), method, file_bytes) <= limit:
@@ -1187,7 +1215,8 @@ def estimate_normals_file(
             if cloud is not None and not drop_invalid and not np.isfinite(cloud.points).all():
                 cloud = None  # read again, so that the reader's own error names the first bad point
             src.close()
-            return _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud)
+            return _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud,
+                               sensor)
 
         work_made, work = False, None
         if resume is not None:
@@ -1275,6 +1304,8 @@ def estimate_normals_file(
                         filled += rows.size
                     if filled != np.count_nonzero(finite_rows(ch.xyz)):  # the input changed?
                         raise RuntimeError(f"{input_path}: rows {ch.start}..{end - 1} do not match the tiles")
+                    if sensor is not None:
+                        normals = _towards_sensor(input_path, ch.xyz, normals, sensor, ch.props, ch.start)
                     writer.write(ch, normals)
                 writer.close()
             if resume is not None:
@@ -1284,6 +1315,8 @@ def estimate_normals_file(
                         row_ranges=0 if ranges is None else len(ranges))
             if method == "sne":
                 info["mode"] = options.get("mode", "cover")
+            if sensor is not None:
+                info["orient"] = "viewpoint"
             return info
         finally:
             if work_made:
@@ -1292,7 +1325,54 @@ def estimate_normals_file(
         src.close()
 
 
-def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud=None) -> dict:
+def _file_sensor(src, path, fields):
+    """The names `(3,)` of `src`'s per-point sensor position properties (`fields`, checked, or
+    the common names of `sne.io.sensor`), or None when it has none; a .pcd's VIEWPOINT
+    header (not the default origin) as a `(3,)` position."""
+    from .io._common import Cloud
+    from .io.sensor import sensor_positions
+
+    first = next(iter(src.chunks(1, properties=True)), None)
+    if first is not None:
+        try:
+            found = sensor_positions(Cloud(points=first.xyz, properties=first.props), fields)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+        if found is not None:
+            return found[1]
+    vp = src.meta.get("viewpoint") if src.meta.get("format") == ".pcd" else None
+    if vp and fields is None:
+        try:
+            xyz = np.asarray([float(v) for v in vp[:3]])
+        except (TypeError, ValueError):
+            return None
+        if np.isfinite(xyz).all() and np.any(xyz != 0):
+            return xyz
+    return None
+
+
+def _towards_sensor(path, xyz: np.ndarray, normals: np.ndarray, sensor, props: dict, start: int) -> np.ndarray:
+    """`normals` `(m, 3)` float32 (NaN rows: points left out) turned towards the sensor: a
+    `(3,)` position, or the names of the per-point position properties in `props`. The
+    rule of `sne.orient_normals(method="viewpoint")`, on the file's float64 coordinates."""
+    if isinstance(sensor, np.ndarray):
+        to_sensor = sensor[None, :] - xyz
+    else:
+        pos = np.column_stack([np.asarray(props[name], dtype=np.float64) for name in sensor])
+        bad = finite_rows(normals) & ~finite_rows(pos)
+        if bad.any():
+            raise ValueError(f"{path}: sensor position fields {' '.join(map(str, sensor))} are NaN/inf at "
+                             f"{int(np.count_nonzero(bad))} point(s) of rows {start}..{start + len(xyz) - 1} "
+                             f"(first at row {start + int(np.argmax(bad))})")
+        to_sensor = pos - xyz
+    dot = np.einsum("ij,ij->i", normals.astype(np.float64), to_sensor)
+    out = normals.copy()
+    out[dot < 0] *= -1.0  # NaN rows compare False and stay NaN
+    return out
+
+
+def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud=None,
+                sensor=None) -> dict:
     """A cloud that fits the budget: read whole, estimate, write (as `sne estimate` always did)."""
     from . import io as sio
     from .api import estimate_normals
@@ -1308,6 +1388,10 @@ def _whole_file(input_path, output_path, method, k, drop_invalid, model, options
     if info.get("n_invalid") and sio.ext_of(output_path) in (".las", ".laz"):
         raise ValueError(f"{output_path}: LAS cannot store the {info['n_invalid']} point(s) with NaN/inf coordinates "
                          "that drop_invalid keeps in place; write .ply, .pcd, .xyz, .npy or .normals")
+    if sensor is not None:
+        normals = _towards_sensor(input_path, cloud.points, np.asarray(normals, dtype=np.float32), sensor,
+                                  cloud.properties, 0)
+        info["orient"] = "viewpoint"
     sio.write_cloud(output_path, cloud.points, normals, like=cloud)
     info = {key: v for key, v in info.items() if key != "status"}
     info.update(tiled=False, streamed=False, n_tiles=1, seconds=time.perf_counter() - t_start)

@@ -76,10 +76,22 @@ def test_estimate_orient_refuses_a_cloud_whose_graph_would_not_fit(torus_file, t
                  "--viewpoint", *map(str, vp), "-q"]) == 0
     assert main(["estimate", str(path), "-o", str(tmp_path / "p.ply"), "--method", "pca", "--memory-limit", "4G",
                  "-q"]) == 0
-    # over the limit even to estimate: a viewpoint orientation still needs the cloud in memory
+    # auto with the file's own sensor positions turns the normals towards them: no graph either
+    pts = sio.read_cloud(path).points
+    station = np.where((pts[:, 0] < np.median(pts[:, 0]))[:, None], vp, vp + np.array([0.0, 0.0, -10.0]))
+    with_sensor = tmp_path / "s.ply"
+    sio.write_cloud(with_sensor, pts, properties={"scanner_x": station[:, 0], "scanner_y": station[:, 1],
+                                                  "scanner_z": station[:, 2]})
+    assert main(["estimate", str(with_sensor), "-o", str(out), "--method", "pca", "--memory-limit", "4G",
+                 "--orient", "-q"]) == 0
+    c = sio.read_cloud(out)
+    assert (np.sum(c.normals * (station - c.points), axis=1) >= 0).all()
+    # over the limit even to estimate: tiles, each turned towards the sensor
     assert main(["estimate", str(path), "-o", str(tmp_path / "t.ply"), "--method", "pca", "--memory-limit", "100M",
-                 "--orient", "viewpoint", "--viewpoint", *map(str, vp)]) == 2
-    assert "--orient needs the whole cloud in memory" in capsys.readouterr().err
+                 "--orient", "viewpoint", "--viewpoint", *map(str, vp)]) == 0
+    assert "tiles" in capsys.readouterr().err
+    c = sio.read_cloud(tmp_path / "t.ply")
+    assert (np.sum(c.normals * (vp - c.points), axis=1) >= 0).all()
 
 
 def test_estimate_orient_thin_walls(tmp_path, capsys):

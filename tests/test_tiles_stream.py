@@ -223,7 +223,7 @@ def test_cli_memory_limit_and_errors(tmp_path, pts, capsys, monkeypatch):
     assert main(["estimate", str(src), "-o", str(tmp_path / "c.las"), "--memory-limit", "much"]) == 2
     assert "--memory-limit: expected bytes" in capsys.readouterr().err
     assert main(["estimate", str(src), "-o", str(tmp_path / "c.las"), "--tile-size", "10", "--orient"]) == 2
-    assert "--orient needs the whole cloud" in capsys.readouterr().err
+    assert "--orient auto needs the whole cloud in memory (its k-NN graph)" in capsys.readouterr().err
     assert not (tmp_path / "c.las").exists()
 
 
@@ -320,3 +320,86 @@ def test_pcd_binary_is_memory_mapped_ascii_read_whole(tmp_path, pts, data):
     whole = tmp_path / "whole.pcd"
     sio.write_cloud(whole, cloud.points, ref, like=cloud)
     assert out.read_bytes() == whole.read_bytes()
+
+
+def _towards(points, normals, sensor):
+    """NumPy reference: each normal turned towards its sensor ((3,) or (N, 3)), float64."""
+    dot = np.sum(normals.astype(np.float64) * (sensor - points), axis=1)
+    return np.where((dot < 0)[:, None], -normals, normals)
+
+
+@pytest.mark.parametrize("tile_size", [None, 12.0])
+def test_file_tiles_turn_normals_towards_a_viewpoint(tmp_path, pts, tile_size):
+    src = write_input(tmp_path / "in.las", pts)
+    cloud = sio.read_cloud(src)
+    ref = sne.estimate_normals(cloud.points, method="pca", k=20)
+    vp = UTM + np.array([30.0, 20.0, 50.0])
+    info = estimate_normals_file(src, tmp_path / "o.las", "pca", 20, tile_size=tile_size, orient="viewpoint",
+                                 viewpoint=vp)
+    assert info["orient"] == "viewpoint" and info["tiled"] == (tile_size is not None)
+    got = sio.read_cloud(tmp_path / "o.las")
+    assert np.array_equal(got.normals, _towards(cloud.points, ref, vp).astype(np.float32))
+    assert (np.sum(got.normals * (vp - got.points), axis=1) >= 0).all()
+    assert np.array_equal(got.properties["label"], cloud.properties["label"])
+
+
+def test_file_tiles_turn_normals_towards_per_point_sensor_fields(tmp_path, pts):
+    # Two stations, each point with its own: PLY sensor_x/y/z properties, kept in the output.
+    n = len(pts)
+    station = np.where((np.arange(n) % 2 == 0)[:, None], UTM + [0.0, 0.0, 30.0], UTM + [60.0, 40.0, -30.0])
+    props = {"sensor_x": station[:, 0], "sensor_y": station[:, 1], "sensor_z": station[:, 2]}
+    path = tmp_path / "in.ply"
+    sio.write_cloud(path, pts, properties=props)
+    ref = sne.estimate_normals(pts, method="pca", k=20)
+    info = estimate_normals_file(path, tmp_path / "o.ply", "pca", 20, tile_size=12.0, orient="viewpoint")
+    got = sio.read_cloud(tmp_path / "o.ply")
+    assert info["n_tiles"] >= 8
+    assert np.array_equal(got.normals, _towards(pts, ref, station).astype(np.float32))
+    assert np.array_equal(got.properties["sensor_z"], station[:, 2])
+    # the in-memory orientation agrees wherever the sign is not a grazing-angle call
+    mem = sne.orient_normals(pts, ref, method="viewpoint", viewpoint=station)
+    cos = np.abs(np.sum(ref * (station - pts), axis=1)) / np.linalg.norm(station - pts, axis=1)
+    assert np.array_equal(np.sign(np.sum(mem * got.normals, axis=1))[cos > 1e-4], np.ones(np.sum(cos > 1e-4)))
+
+
+def test_file_tiles_viewpoint_errors(tmp_path, pts, capsys):
+    src = write_input(tmp_path / "in.las", pts)
+    with pytest.raises(ValueError, match="has no sensor position fields"):
+        estimate_normals_file(src, tmp_path / "a.las", "pca", 20, tile_size=12.0, orient="viewpoint")
+    with pytest.raises(ValueError, match="the graph methods need the whole cloud"):
+        estimate_normals_file(src, tmp_path / "a.las", "pca", 20, orient="auto")
+    with pytest.raises(ValueError, match="one sensor position"):
+        estimate_normals_file(src, tmp_path / "a.las", "pca", 20, orient="viewpoint", viewpoint=np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="with orient='viewpoint' only"):
+        estimate_normals_file(src, tmp_path / "a.las", "pca", 20, viewpoint=UTM)
+    # a sensor field NaN at a point that has a normal: one line, no output
+    n = len(pts)
+    sz = np.full(n, UTM[2] + 30.0)
+    sz[4321] = np.nan
+    path = tmp_path / "nan.ply"
+    sio.write_cloud(path, pts, properties={"sensor_x": np.full(n, UTM[0]), "sensor_y": np.full(n, UTM[1]),
+                                           "sensor_z": sz})
+    with pytest.raises(ValueError, match="NaN/inf at 1 point.*first at row 4321"):
+        estimate_normals_file(path, tmp_path / "b.ply", "pca", 20, tile_size=12.0, orient="viewpoint")
+    assert not (tmp_path / "b.ply").exists()
+    assert main(["estimate", str(path), "-o", str(tmp_path / "c.ply"), "--method", "pca", "--tile-size", "12",
+                 "--orient", "viewpoint"]) == 2
+    err = capsys.readouterr().err
+    assert "first at row 4321" in err and "--drop-invalid" not in err and "Traceback" not in err
+    assert not (tmp_path / "c.ply").exists()
+
+
+def test_cli_tiles_orient_towards_the_sensor(tmp_path, pts, capsys):
+    src = write_input(tmp_path / "in.las", pts)
+    vp = UTM + np.array([30.0, 20.0, 50.0])
+    out = tmp_path / "o.las"
+    assert main(["estimate", str(src), "-o", str(out), "--method", "pca", "--tile-size", "12", "--orient",
+                 "--viewpoint", *map(str, vp)]) == 0
+    assert "oriented (viewpoint)" in capsys.readouterr().err
+    got = sio.read_cloud(out)
+    assert (np.sum(got.normals * (vp - got.points), axis=1) >= 0).all()
+    # the graph cannot: mst on tiles is refused before any work
+    assert main(["estimate", str(src), "-o", str(tmp_path / "m.las"), "--method", "pca", "--tile-size", "12",
+                 "--orient", "mst"]) == 2
+    assert "--orient mst needs the whole cloud in memory" in capsys.readouterr().err
+    assert not (tmp_path / "m.las").exists()

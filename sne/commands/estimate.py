@@ -445,7 +445,12 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     need = whole_cloud_bytes(n, args.method, size)
     if graph:
         # the estimate's own buffers are gone by then; its normals and the cloud stay
-        need = max(need, whole_cloud_bytes(0, args.method, size) + n * ORIENT_BYTES_PER_POINT)
+        need_graph = max(need, whole_cloud_bytes(0, args.method, size) + n * ORIENT_BYTES_PER_POINT)
+        if need_graph <= limit:
+            return False
+        if args.orient == "auto" and _file_sensor(args, inp) is not None:
+            return need > limit  # auto turns the normals towards the file's sensor positions: no graph
+        need = need_graph
         if need > limit:
             source = f"--memory-limit {args.memory_limit}" if args.memory_limit is not None else \
                 "the default limit (half the available memory)"
@@ -456,6 +461,20 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     return need > limit
 
 
+def _file_sensor(args: argparse.Namespace, inp: Path):
+    """The file's per-point sensor position fields (names) or .pcd VIEWPOINT, or None."""
+    from ..io import stream
+    from ..tiles import _file_sensor as find
+
+    src = stream.open_source(inp)
+    try:
+        return find(src, inp, args.sensor_fields)
+    except ValueError as exc:
+        raise _error(str(exc)) from None
+    finally:
+        src.close()
+
+
 def _gib(nbytes: int) -> str:
     return f"{nbytes / 1024**3:.1f} GiB" if nbytes >= 1024**3 else f"{nbytes / 1024**2:.0f} MiB"
 
@@ -464,10 +483,17 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
     """`sne estimate` through `sne.tiles.estimate_normals_file` (see --memory-limit)."""
     from ..tiles import TileError, estimate_normals_file
 
-    if args.orient is not None:
-        raise _error("--orient needs the whole cloud in memory; it cannot be combined with tiles streamed from "
-                     "the file (--tile-size, --dask, --resume, or a cloud over --memory-limit: raise it)")
     options: dict = {}
+    if args.orient is not None:
+        # Towards the sensor is point by point, so it runs on tiles; the graph does not.
+        towards = args.orient == "viewpoint" or (args.orient == "auto" and (
+            args.viewpoint is not None or _file_sensor(args, inp) is not None))
+        if not towards:
+            raise _error(f"--orient {args.orient} needs the whole cloud in memory (its k-NN graph); it cannot be "
+                         "combined with tiles streamed from the file (--tile-size, --dask, --resume, or a cloud over "
+                         "--memory-limit: raise it), unless the normals are turned towards the sensor (--orient "
+                         "viewpoint with --viewpoint X Y Z or per-point sensor fields)")
+        options.update(orient="viewpoint", viewpoint=args.viewpoint, sensor_fields=args.sensor_fields)
     if threads is not None:
         options["threads"] = threads
     if args.method == "sne":
@@ -513,6 +539,8 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
         kept = f" (finished tiles kept in {args.resume})" if args.resume else ""
         raise _error(f"{inp}: {exc}{kept}") from None
     except ValueError as exc:
+        if "sensor position" in str(exc):  # --drop-invalid would not help there
+            raise _error(str(exc)) from None
         if "NaN" in str(exc) and not args.drop_invalid:
             raise _error(f"{exc} (or pass --drop-invalid)") from None
         raise
@@ -526,6 +554,7 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
             extra += (f", {info['n_tiles']} tiles (halo up to {info['halo_max']:.4g}, tile size {info['tile_size']:.4g})"
                       f"{' on Dask' if client is not None else ''}")
         dropped = f", {info['n_invalid']} invalid point(s) left out (NaN normals)" if info.get("n_invalid") else ""
+        oriented = ", oriented (viewpoint)" if info.get("orient") else ""
         print(f"sne estimate: {n} points in {seconds:.2f} s ({n / max(seconds, 1e-9):,.0f} points/s), "
-              f"method {args.method}{extra}{dropped} -> {out}", file=sys.stderr)
+              f"method {args.method}{extra}{oriented}{dropped} -> {out}", file=sys.stderr)
     return 0
