@@ -407,36 +407,67 @@ std::vector<uint32_t> sort_edges(const std::vector<float>& cost) {
 }
 
 
-// Kruskal's scan: the edges edge_of(0), edge_of(1), ... (m of them, cheapest first) join
-// `uf` until `limit` of them have (a spanning forest needs no more); on_tree(e, a, b) gets
-// each tree edge. The endpoints are gathered a chunk at a time before the union-find loop
-// runs over them: those loads do not depend on each other, so the CPU overlaps their cache
-// misses, where inside the loop they queued behind the finds. At 1M points (~6M edges, in
-// cost order, so all over memory) that made the scan 30-50x its 100k time; the finds'
-// first loads are prefetched a few edges ahead too.
+// Kruskal's scan over the candidate edges s = 0 .. m-1 (graph edge edge_of(s), cost bits
+// key[s]) in `order` (by key, then s: sort_edges), joining `uf` until `limit` have joined (a
+// spanning forest needs no more); on_tree(e, a, b) gets each tree edge, in that order.
+// Two things keep the cache misses down at 1M points (~6M edges, in cost order, so all over
+// memory), where the plain loop took 30-50x its 100k time:
+//  * endpoints are gathered a chunk at a time before the union-find loop runs over them
+//    (independent loads the CPU overlaps, where inside the loop they queued behind the
+//    finds), and the finds' first loads are prefetched a few edges ahead;
+//  * once, after the cheaper half (filter-Kruskal's idea), the other half's edges whose ends
+//    are joined already are struck in one pass in the graph's own order, where the ends lie
+//    near each other in memory; most of them are (a forest keeps ~1 edge of 6), and Kruskal
+//    would only have rejected them. The tree, and the order of its edges, are the same.
 template <class EdgeOf, class OnTree>
-void kruskal_scan(const Graph& g, size_t m, EdgeOf edge_of, UnionFind& uf, size_t limit, OnTree on_tree) {
-  constexpr size_t kChunk = 4096, kAhead = 8;
+void kruskal_scan(const Graph& g, const std::vector<float>& key, const std::vector<uint32_t>& order, EdgeOf edge_of,
+                  UnionFind& uf, size_t limit, OnTree on_tree) {
+  constexpr size_t kChunk = 4096, kAhead = 8, kFilterMin = 1 << 16;
+  const size_t m = order.size();
   std::vector<uint32_t> ce(kChunk), ca(kChunk), cb(kChunk);
+  std::vector<uint8_t> live;  // after the filter: per candidate, not joined by the first half
   size_t joined = 0;
-  for (size_t r0 = 0; r0 < m && joined < limit; r0 += kChunk) {
-    const size_t len = std::min(kChunk, m - r0);
-    for (size_t t = 0; t < len; ++t) {
-      const uint32_t e = edge_of(r0 + t);
-      ce[t] = e;
-      ca[t] = g.a[e];
-      cb[t] = g.b[e];
-    }
-    for (size_t t = 0; t < len && joined < limit; ++t) {
-      if (t + kAhead < len) {
-        prefetch(&uf.parent[ca[t + kAhead]]);
-        prefetch(&uf.parent[cb[t + kAhead]]);
+  auto scan = [&](size_t r_begin, size_t r_end) {
+    for (size_t r0 = r_begin; r0 < r_end && joined < limit; r0 += kChunk) {
+      const size_t len = std::min(kChunk, r_end - r0);
+      size_t c = 0;
+      for (size_t t = 0; t < len; ++t) {
+        const uint32_t s = order[r0 + t];
+        if (!live.empty() && !live[s]) continue;
+        const uint32_t e = edge_of(s);
+        ce[c] = e;
+        ca[c] = g.a[e];
+        cb[c] = g.b[e];
+        ++c;
       }
-      if (uf.unite(ca[t], cb[t])) {
-        ++joined;
-        on_tree(ce[t], ca[t], cb[t]);
+      for (size_t t = 0; t < c && joined < limit; ++t) {
+        if (t + kAhead < c) {
+          prefetch(&uf.parent[ca[t + kAhead]]);
+          prefetch(&uf.parent[cb[t + kAhead]]);
+        }
+        if (uf.unite(ca[t], cb[t])) {
+          ++joined;
+          on_tree(ce[t], ca[t], cb[t]);
+        }
       }
     }
+  };
+  const size_t half = m >= kFilterMin ? m / 2 : m;
+  scan(0, half);
+  if (half < m && joined < limit) {
+    // The second half is every candidate after order[half] in (key, s) order.
+    uint32_t kh;
+    std::memcpy(&kh, &key[order[half]], 4);
+    const uint32_t sh = order[half];
+    live.assign(m, 0);
+    for (size_t s = 0; s < m; ++s) {
+      uint32_t ks;
+      std::memcpy(&ks, &key[s], 4);
+      if (ks < kh || (ks == kh && s < sh)) continue;  // in the first half: scanned already
+      const uint32_t e = edge_of(s);
+      live[s] = uf.find(g.a[e]) != uf.find(g.b[e]);
+    }
+    scan(half, m);
   }
 }
 
@@ -687,11 +718,12 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
           pc.resize(plain.size());
           for (size_t r = 0; r < plain.size(); ++r) pc[r] = cost[plain[r]];
         }
-        const std::vector<uint32_t> order = sort_edges(wall_components.empty() ? cost : pc);
+        const std::vector<float>& key = wall_components.empty() ? cost : pc;
+        const std::vector<uint32_t> order = sort_edges(key);
         UnionFind uf(n);
         kruskal_scan(
-            g, order.size(), [&](size_t r) { return wall_components.empty() ? order[r] : plain[order[r]]; }, uf,
-            target, [&](uint32_t e, uint32_t a, uint32_t b) {
+            g, key, order, [&](uint32_t s) { return wall_components.empty() ? s : plain[s]; }, uf, target,
+            [&](uint32_t e, uint32_t a, uint32_t b) {
               ta.push_back(a);
               tb.push_back(b);
               comp_cost[size_t(lp[a])] += cost[e];
@@ -712,7 +744,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
         for (size_t s = 0; s < sub.size(); ++s) sc[s] = cost[sub[s]] + penalty[s];
         const std::vector<uint32_t> order = sort_edges(sc);
         kruskal_scan(
-            g, order.size(), [&](size_t r) { return sub[order[r]]; }, uf2, n,
+            g, sc, order, [&](uint32_t s) { return sub[s]; }, uf2, n,
             [&](uint32_t e, uint32_t a, uint32_t b) {
               ta.push_back(a);
               tb.push_back(b);
