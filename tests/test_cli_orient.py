@@ -139,3 +139,23 @@ def test_reconstruct_names_the_missing_package(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "open3d" else real(name, *a))
     assert main(["reconstruct", str(path), "-o", str(tmp_path / "m.ply"), "--method", "pca"]) == 2
     assert "pip install open3d" in capsys.readouterr().err
+
+
+def test_reconstruct_refuses_a_cloud_that_would_not_fit(tmp_path, capsys, monkeypatch):
+    # 1 TB a point for the orientation: refused before the cloud is read, open3d or not.
+    import importlib.machinery
+
+    import sne.orient
+
+    monkeypatch.setattr(sne.orient, "BYTES_PER_POINT", 10**12)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: importlib.machinery.ModuleSpec(name, None)
+                        if name == "open3d" else real(name, *a))
+    pts, _ = sample_analytic("sphere", 500, 1)
+    path = tmp_path / "ball.xyz"
+    sio.write_cloud(path, pts)
+    out = tmp_path / "m.ply"
+    assert main(["reconstruct", str(path), "-o", str(out), "--method", "pca"]) == 2
+    err = capsys.readouterr().err
+    assert "about 500 points, whose normals and orientation need about" in err and "GiB available" in err
+    assert "Traceback" not in err and not out.exists()

@@ -64,6 +64,7 @@ def main(args) -> int:
         raise CLIError(f"--trim-distance must be a finite number >= 0, got {args.trim_distance}")
     check_package("open3d", "sne reconstruct (screened Poisson)", "open3d")   # before any work
     check_output_file(out, what="mesh")
+    _check_memory(inp, args)
     threads = cap_threads(args.threads, "--threads", "reconstruct")
 
     from .. import io as sio
@@ -93,6 +94,27 @@ def main(args) -> int:
         print(f"sne reconstruct: {len(cloud)} points -> {len(vertices)} vertices, {len(faces)} faces in "
               f"{time.perf_counter() - t0:.1f} s -> {out}", file=sys.stderr)
     return 0
+
+
+def _check_memory(inp: Path, args) -> None:
+    """Refuse, before reading it, a cloud whose estimate or orientation (the k-NN graph and
+    its trees, unless towards --viewpoint) would need more memory than this process has."""
+    from ..io import stream
+    from ..orient import BYTES_PER_POINT as ORIENT_BYTES_PER_POINT
+    from ..tiles import available_memory, whole_cloud_bytes
+
+    size = inp.stat().st_size
+    n = stream.count_hint(inp)
+    if n is None:
+        n = size // 16
+    need = whole_cloud_bytes(n, args.method, size)
+    if args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None):
+        need = max(need, whole_cloud_bytes(0, args.method, size) + n * ORIENT_BYTES_PER_POINT)
+    have = available_memory()
+    if need > have:
+        raise CLIError(f"{inp}: about {n:,} points, whose normals and orientation need about {need / 1024**3:.1f} GiB "
+                       f"in memory, more than the {have / 1024**3:.1f} GiB available; reconstruct a subsample, or "
+                       "orient towards the sensor (--viewpoint X Y Z), which needs no graph")
 
 
 def _write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
