@@ -132,7 +132,7 @@ import numpy as np
 from ._validate import _real_array, as_cloud, check_int, column_bounds, finite_rows, resolve_workers
 from .dipole import CHORD, chord_ratio, refine_signs, tree_segments
 
-__all__ = ["DEFAULT_DISTANCE_WEIGHTS", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
+__all__ = ["BYTES_PER_POINT", "DEFAULT_DISTANCE_WEIGHTS", "DEFAULT_K", "GUIDE_K", "METHODS", "orient_normals"]
 
 METHODS = ("auto", "mst", "viewpoint")
 DEFAULT_K = 10
@@ -576,6 +576,9 @@ def orient_normals(
     workers: threads (-1: the CPUs available).
     Returns `(N, 3)` float32 oriented normals, or a tuple
     `(normals[, confidence][, info])`.
+    Memory: mst/auto hold the k-NN graph and a spanning forest per distance weight, about
+    `BYTES_PER_POINT` (420) bytes a point at the defaults beyond the inputs; "viewpoint" needs
+    a few arrays of N.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
