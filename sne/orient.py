@@ -145,10 +145,11 @@ DEFAULT_DISTANCE_WEIGHTS = (0.0, 0.1)
 #: At most this many weights (each is a spanning forest and a propagation).
 MAX_DISTANCE_WEIGHTS = 8
 #: Peak memory of `orient_normals` (method auto, the default two weights) per point, beyond
-#: its inputs: ru_maxrss over a call on analytic spheres of 1M, 2M and 4M points measured
-#: 414, 406 and 406 B (bench/RESULTS.md). `sne estimate --orient` checks a cloud against
-#: its memory limit with it.
-BYTES_PER_POINT = 420
+#: its inputs, the most measured (ru_maxrss, bench/bench_orient.py --memory): 545-553 B on a
+#: 1M-point thin plate (walled: the wall rules' edge arrays and the seam check), 388-414 B on
+#: 1M-4M-point spheres and boxes. `sne estimate --orient` and `sne reconstruct` check a cloud
+#: against their memory budget with it.
+BYTES_PER_POINT = 560
 # Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
 # the cloud's extent, so the grid stays small), doubled while components abstain; a
 # component decides only when at least this fraction of its points (and 8) voted, by at
@@ -182,6 +183,7 @@ _SEAM_PARALLEL = 0.9  # |n_i . n_j| of an edge whose ends lie on one smooth shee
 _SEAM_CHORD = 0.2  # and whose chord stays this close to both tangent planes (sne.dipole.chord_ratio)
 _SEAM_MAX = 0.02
 _SEAM_MIN_EDGES = 200  # fewer coplanar edges: no verdict, the walls stand
+_SEAM_CHUNK = 1 << 19  # graph edges per step of the seam count
 # Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
 _SPLIT_SHARE = 0.2
 _SPLIT_MIN_PIECE = 20  # smaller tree pieces do not decide on their own votes
@@ -452,13 +454,22 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
     edges, _ = core.orient_graph(pts, unit, k, 0.0, workers)
     in_wall = np.zeros(n_comp, dtype=bool)
     in_wall[walled] = True
-    if not in_wall[labels].all():
-        edges = edges[in_wall[np.take(labels, edges[:, 0])]]
-    a, b, _ = _coplanar_edges(pts, unit, edges[:, 0], edges[:, 1], _SEAM_CHORD)
-    seam = np.einsum("ij,ij->i", np.take(oriented, a, axis=0), np.take(oriented, b, axis=0)) < 0
-    lab = np.take(labels, a)
-    count = np.bincount(lab, minlength=n_comp)[walled]
-    rate = np.bincount(lab, weights=seam, minlength=n_comp)[walled] / np.maximum(count, 1)
+    some = not in_wall[labels].all()
+    count = np.zeros(n_comp)
+    seams = np.zeros(n_comp)
+    # The edges a chunk at a time: their (E, 3) float64 chords and gathers over a whole 1M-point
+    # graph doubled the peak memory of orient_normals on thin-walled clouds (454 -> 857 B a point).
+    for lo in range(0, len(edges), _SEAM_CHUNK):
+        chunk = edges[lo:lo + _SEAM_CHUNK]
+        if some:
+            chunk = chunk[in_wall[np.take(labels, chunk[:, 0])]]
+        a, b, _ = _coplanar_edges(pts, unit, chunk[:, 0], chunk[:, 1], _SEAM_CHORD)
+        seam = np.einsum("ij,ij->i", np.take(oriented, a, axis=0), np.take(oriented, b, axis=0)) < 0
+        lab = np.take(labels, a)
+        count += np.bincount(lab, minlength=n_comp)
+        seams += np.bincount(lab, weights=seam, minlength=n_comp)
+    count, seams = count[walled], seams[walled]
+    rate = seams / np.maximum(count, 1)
     return rate, (count >= _SEAM_MIN_EDGES) & (rate > _SEAM_MAX)
 
 
@@ -577,7 +588,7 @@ def orient_normals(
     Returns `(N, 3)` float32 oriented normals, or a tuple
     `(normals[, confidence][, info])`.
     Memory: mst/auto hold the k-NN graph and a spanning forest per distance weight, about
-    `BYTES_PER_POINT` (420) bytes a point at the defaults beyond the inputs; "viewpoint" needs
+    `BYTES_PER_POINT` (560) bytes a point at the defaults beyond the inputs (~410 without thin walls); "viewpoint" needs
     a few arrays of N.
     """
     if method not in METHODS:
