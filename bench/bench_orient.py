@@ -18,6 +18,11 @@ killed after --o3d-timeout seconds).
 
 Speed: sne auto / mst and Open3D on the same PCA normals, for a sphere and a 2 x 2 x 0.6
 box with a square through-hole (large flat faces), at each --speed size.
+
+Memory (--memory 1000000,2000000): peak RSS of one sne auto call beyond what the process held
+before (`ru_maxrss`, a fresh child process per cloud), in bytes a point, against
+`sne.orient.BYTES_PER_POINT` (what `sne estimate --orient` plans with); exits 1 if a cloud
+needs more.
 """
 from __future__ import annotations
 
@@ -255,6 +260,63 @@ def speed(args):
                   f"(outward %: sne {100 * acc:.2f}, o3d {acc3})", flush=True)
 
 
+def thin_plate(n, rng, half=(0.5, 0.4, 0.0005)):
+    """Area-uniform sample of a closed 1 x 0.8 x 0.001 plate with outward normals: at 1M points
+    its faces are ~1 spacing apart, so nearly every point is a wall point (the wall rules and
+    the seam check run: orientation's largest memory per point)."""
+    rng = np.random.default_rng(rng)
+    ext = np.asarray(half)
+    faces = [(axis, sign) for axis in range(3) for sign in (-1.0, 1.0)]
+    areas = np.array([4 * np.prod(np.delete(ext, axis)) for axis, _ in faces])
+    pts, nrm = [], []
+    for (axis, sign), m in zip(faces, rng.multinomial(n, areas / areas.sum())):
+        q = rng.uniform(-ext, ext, (m, 3))
+        q[:, axis] = sign * ext[axis]
+        nr = np.zeros((m, 3))
+        nr[:, axis] = sign
+        pts.append(q)
+        nrm.append(nr)
+    return np.vstack(pts).astype(np.float32), np.vstack(nrm).astype(np.float32)
+
+
+_MEMORY_CLOUDS = {"sphere": lambda m: sample_analytic("sphere", m, 0), "box_with_hole": lambda m: box_with_hole(m, 0),
+                  "thin_plate": lambda m: thin_plate(m, 0)}
+
+
+def _peak_per_point(label: str, size: int, queue) -> None:
+    """Child process: bytes a point of one sne auto call's peak RSS over what was held before."""
+    import resource
+
+    p, truth = _MEMORY_CLOUDS[label](size)
+    # exact normals with random signs for the plate (PCA's smear its 1-spacing-thin faces)
+    n = (truth * np.where(np.random.default_rng(0).random(size) < 0.5, -1, 1)[:, None]).astype(np.float32) \
+        if label == "thin_plate" else classical_normals(p, "pca", k=30).astype(np.float32)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    sne.orient_normals(p, n)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    queue.put((after - before) * 1024 / size)  # ru_maxrss is in KiB on Linux
+
+
+def memory(args) -> int:
+    from sne.orient import BYTES_PER_POINT
+
+    print(f"\nmemory: peak RSS of one sne auto call beyond the process's before it, bytes a point "
+          f"(sne.orient.BYTES_PER_POINT = {BYTES_PER_POINT}):")
+    over = 0
+    ctx = mp.get_context("spawn")
+    for size in [int(s) for s in args.memory.split(",") if s]:
+        for label in _MEMORY_CLOUDS:
+            queue = ctx.Queue()
+            child = ctx.Process(target=_peak_per_point, args=(label, size, queue))
+            child.start()
+            per_point = queue.get()
+            child.join()
+            over += per_point > BYTES_PER_POINT
+            print(f"{label:22s} {size:9d} {per_point:7.0f} B/point"
+                  f"{'   over BYTES_PER_POINT' if per_point > BYTES_PER_POINT else ''}", flush=True)
+    return 1 if over else 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--meshes", default=None, help="folder of meshes (test split used); omit: analytic only")
@@ -266,6 +328,7 @@ def main():
     ap.add_argument("--speed", default="100000,1000000", help="comma-separated cloud sizes ('' to skip)")
     ap.add_argument("--o3d-speed-timeout", type=float, default=300.0)
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--memory", default="", help="comma-separated cloud sizes for the peak-memory check ('' skips)")
     ap.add_argument("--input", choices=("pca", "sne"), default="pca",
                     help="unoriented input normals of the accuracy part: sne PCA k=30 or the sne model")
     args = ap.parse_args()
@@ -274,6 +337,8 @@ def main():
         accuracy(args)
     if args.speed:
         speed(args)
+    if args.memory:
+        sys.exit(memory(args))
 
 
 if __name__ == "__main__":
