@@ -381,25 +381,51 @@ std::vector<float> blended_costs(const Graph& g, float distance_weight) {
 }
 
 // Edge indices sorted by cost ascending, ties by edge index: LSD radix sort on
-// the float bit patterns (costs are >= 0, so their bits order like the values).
-std::vector<uint32_t> sort_edges(const std::vector<float>& cost) {
+// the float bit patterns (costs are >= 0, so their bits order like the values), 8 bits a
+// pass. With nw > 1 threads each pass is split into nw contiguous blocks, each counted and
+// scattered by one thread at offsets from a (digit, block) prefix: the same stable order.
+std::vector<uint32_t> sort_edges(const std::vector<float>& cost, int nw = 1) {
   const size_t E = cost.size();
+  const size_t T = nw > 1 && E >= (size_t(1) << 16) ? size_t(nw) : 1;
+  auto first = [&](size_t b) { return b * E / T; };
   std::vector<uint32_t> key(E), idx(E), key2(E), idx2(E);
-  for (size_t e = 0; e < E; ++e) {
-    std::memcpy(&key[e], &cost[e], 4);
-    idx[e] = static_cast<uint32_t>(e);
-  }
+  parallel_for(T, nw, 1, [&](size_t lo, size_t hi) {
+    for (size_t b = lo; b < hi; ++b)
+      for (size_t e = first(b); e < first(b + 1); ++e) {
+        std::memcpy(&key[e], &cost[e], 4);
+        idx[e] = static_cast<uint32_t>(e);
+      }
+  });
+  std::vector<size_t> hist(T * 256);
   for (int pass = 0; pass < 4; ++pass) {
     const int shift = 8 * pass;
-    size_t hist[257] = {0};
-    for (size_t e = 0; e < E; ++e) ++hist[((key[e] >> shift) & 0xFF) + 1];
-    if (hist[1] == E && pass > 0) continue;  // all zero in this byte: order unchanged
-    for (int b = 0; b < 256; ++b) hist[b + 1] += hist[b];
-    for (size_t e = 0; e < E; ++e) {
-      const size_t pos = hist[(key[e] >> shift) & 0xFF]++;
-      key2[pos] = key[e];
-      idx2[pos] = idx[e];
-    }
+    std::fill(hist.begin(), hist.end(), size_t(0));
+    parallel_for(T, nw, 1, [&](size_t lo, size_t hi) {
+      for (size_t b = lo; b < hi; ++b) {
+        size_t* h = &hist[b * 256];
+        for (size_t e = first(b); e < first(b + 1); ++e) ++h[(key[e] >> shift) & 0xFF];
+      }
+    });
+    size_t zeros = 0;
+    for (size_t b = 0; b < T; ++b) zeros += hist[b * 256];
+    if (zeros == E && pass > 0) continue;  // all zero in this byte: order unchanged
+    size_t run = 0;
+    for (size_t d = 0; d < 256; ++d)
+      for (size_t b = 0; b < T; ++b) {
+        const size_t c = hist[b * 256 + d];
+        hist[b * 256 + d] = run;
+        run += c;
+      }
+    parallel_for(T, nw, 1, [&](size_t lo, size_t hi) {
+      for (size_t b = lo; b < hi; ++b) {
+        size_t* h = &hist[b * 256];
+        for (size_t e = first(b); e < first(b + 1); ++e) {
+          const size_t pos = h[(key[e] >> shift) & 0xFF]++;
+          key2[pos] = key[e];
+          idx2[pos] = idx[e];
+        }
+      }
+    });
     key.swap(key2);
     idx.swap(idx2);
   }
@@ -697,10 +723,30 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       uint64_t find_steps = 0, bfs_visits = 0;
       size_t n_tree = 0;
     };
-    auto orient_at = [&](float weight, float* o, float* cf, int64_t* par, std::vector<double>& comp_cost,
-                         std::vector<size_t>& comp_flips, RunStats& stats) {
-      const std::vector<float> blended = weight > 0 ? blended_costs(g, weight) : std::vector<float>();
-      const std::vector<float>& cost = weight > 0 ? blended : g.cost;
+    // Each weight's costs and Kruskal orders, sorted one weight at a time with every thread
+    // before the forests run concurrently: two sorts at once had both sets of radix buffers
+    // (16 bytes an edge each) alive together.
+    struct Sorted {
+      std::vector<float> blended, pc, sc;  // the weight's costs (w > 0); walled: plain / walled edges' keys
+      std::vector<uint32_t> plain_order, sub_order;
+    };
+    auto presort = [&](float weight, Sorted& s) {
+      if (weight > 0) s.blended = blended_costs(g, weight);
+      const std::vector<float>& cost = weight > 0 ? s.blended : g.cost;
+      if (wall_components.empty()) {
+        s.plain_order = sort_edges(cost, nw);
+        return;
+      }
+      s.pc.resize(plain.size());
+      for (size_t r = 0; r < plain.size(); ++r) s.pc[r] = cost[plain[r]];
+      s.plain_order = sort_edges(s.pc, nw);
+      s.sc.resize(sub.size());
+      for (size_t r = 0; r < sub.size(); ++r) s.sc[r] = cost[sub[r]] + penalty[r];
+      s.sub_order = sort_edges(s.sc, nw);
+    };
+    auto orient_at = [&](float weight, Sorted& sorted, float* o, float* cf, int64_t* par,
+                         std::vector<double>& comp_cost, std::vector<size_t>& comp_flips, RunStats& stats) {
+      const std::vector<float>& cost = weight > 0 ? sorted.blended : g.cost;
       std::vector<uint32_t> members_run(members);  // the vote's partial sorts reorder it
       std::fill(comp_cost.begin(), comp_cost.end(), 0.0);
       std::fill(comp_flips.begin(), comp_flips.end(), size_t(0));
@@ -713,13 +759,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       tflip.reserve(n);
       {
         const size_t target = plain_points - plain_components;
-        std::vector<float> pc;
-        if (!wall_components.empty()) {
-          pc.resize(plain.size());
-          for (size_t r = 0; r < plain.size(); ++r) pc[r] = cost[plain[r]];
-        }
-        const std::vector<float>& key = wall_components.empty() ? cost : pc;
-        const std::vector<uint32_t> order = sort_edges(key);
+        const std::vector<float>& key = wall_components.empty() ? cost : sorted.pc;
+        const std::vector<uint32_t>& order = sorted.plain_order;
         UnionFind uf(n);
         kruskal_scan(
             g, key, order, [&](uint32_t s) { return wall_components.empty() ? s : plain[s]; }, uf, target,
@@ -740,11 +781,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
             tb.push_back(static_cast<uint32_t>(i));
             tflip.push_back(0);
           }
-        std::vector<float> sc(sub.size());
-        for (size_t s = 0; s < sub.size(); ++s) sc[s] = cost[sub[s]] + penalty[s];
-        const std::vector<uint32_t> order = sort_edges(sc);
         kruskal_scan(
-            g, sc, order, [&](uint32_t s) { return sub[s]; }, uf2, n,
+            g, sorted.sc, sorted.sub_order, [&](uint32_t s) { return sub[s]; }, uf2, n,
             [&](uint32_t e, uint32_t a, uint32_t b) {
               ta.push_back(a);
               tb.push_back(b);
@@ -891,11 +929,14 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       c_w[w].resize(n);
       p_w[w].resize(n);
     }
+    std::vector<Sorted> sorted(runs);
+    for (size_t w = 0; w < runs; ++w) presort(distance_weights[w], sorted[w]);
     parallel_for(runs, nw, 1, [&](size_t lo, size_t hi) {
       for (size_t w = lo; w < hi; ++w) {
         float* o = w == 0 ? op : o_w[w].data();
-        orient_at(distance_weights[w], o, w == 0 ? cp : c_w[w].data(), w == 0 ? pp : p_w[w].data(), comp_cost[w],
-                  comp_flips[w], stats[w]);
+        orient_at(distance_weights[w], sorted[w], o, w == 0 ? cp : c_w[w].data(), w == 0 ? pp : p_w[w].data(),
+                  comp_cost[w], comp_flips[w], stats[w]);
+        sorted[w] = Sorted();  // its costs and orders are done with
         disagreement(g, o, lp, across, contradiction.data() + w * n_components, n_components);
       }
     });
