@@ -145,11 +145,11 @@ DEFAULT_DISTANCE_WEIGHTS = (0.0, 0.1)
 #: At most this many weights (each is a spanning forest and a propagation).
 MAX_DISTANCE_WEIGHTS = 8
 #: Peak memory of `orient_normals` (method auto, the default two weights) per point, beyond
-#: its inputs, the most measured (ru_maxrss, bench/bench_orient.py --memory): 545-553 B on a
-#: 1M-point thin plate (walled: the wall rules' edge arrays and the seam check), 388-414 B on
-#: 1M-4M-point spheres and boxes. `sne estimate --orient` and `sne reconstruct` check a cloud
-#: against their memory budget with it.
-BYTES_PER_POINT = 560
+#: its inputs: the most measured (ru_maxrss, bench/bench_orient.py --memory) plus 5 %, 495 B
+#: on a 1M-point thin plate (walled: the wall rules' edge arrays and the seam check); spheres
+#: and boxes of 1M-2M points take 313-381 B. `sne estimate --orient` and `sne reconstruct`
+#: check a cloud against their memory budget with it.
+BYTES_PER_POINT = 520
 # Outward check: voxel = this x the median k-th-neighbour distance (at least 1/160 of
 # the cloud's extent, so the grid stays small), doubled while components abstain; a
 # component decides only when at least this fraction of its points (and 8) voted, by at
@@ -588,7 +588,7 @@ def orient_normals(
     Returns `(N, 3)` float32 oriented normals, or a tuple
     `(normals[, confidence][, info])`.
     Memory: mst/auto hold the k-NN graph and a spanning forest per distance weight, about
-    `BYTES_PER_POINT` (560) bytes a point at the defaults beyond the inputs (~410 without thin walls); "viewpoint" needs
+    `BYTES_PER_POINT` (520) bytes a point at the defaults beyond the inputs (~380 without thin walls); "viewpoint" needs
     a few arrays of N.
     """
     if method not in METHODS:

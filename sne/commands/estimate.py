@@ -132,7 +132,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="memory budget, e.g. 800M or 4G (default: half the available memory); a cloud "
                              "whose in-memory estimate would exceed it is streamed from the file in x-y tiles "
                              "sized to fit (sne.tiles.estimate_normals_file): same normals for pca/jet. "
-                             "--orient mst/auto needs the whole cloud and its graph in memory (up to ~560 bytes a "
+                             "--orient mst/auto needs the whole cloud and its graph in memory (up to ~520 bytes a "
                              "point): a cloud whose orientation would exceed the budget is refused before "
                              "the estimate starts")
     parser.add_argument("--dask", default=None, metavar="ADDRESS",
