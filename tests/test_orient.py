@@ -585,6 +585,54 @@ def test_graph_and_spanning_forest_match_scipy():
     np.testing.assert_array_equal(np.abs(out), np.abs(nr))
 
 
+def _kruskal_reference(n, edges, cost):
+    """Kruskal in NumPy/Python: edges by (cost, index), union by size; the tree edges' indices."""
+    parent = np.arange(n)
+    size = np.ones(n, dtype=np.int64)
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    kept = []
+    for e in np.lexsort((np.arange(len(cost)), cost)).tolist():
+        a, b = find(edges[e, 0]), find(edges[e, 1])
+        if a != b:
+            if size[a] < size[b]:
+                a, b = b, a
+            parent[b] = a
+            size[a] += size[b]
+            kept.append(e)
+    return np.array(kept)
+
+
+def test_spanning_forest_of_a_large_graph_matches_kruskal_and_scipy():
+    # Over 2^16 edges: the block-parallel radix sort and the scan's filter pass both run.
+    rng = np.random.default_rng(21)
+    p = rng.random((24000, 3)).astype(np.float32)
+    nr = rng.standard_normal((24000, 3))
+    nr = (nr / np.linalg.norm(nr, axis=1, keepdims=True)).astype(np.float32)
+    k = 6
+    edges, cost = _core.orient_graph(p, nr, k, 0.0, 1)
+    assert len(edges) > 1 << 16
+    out, conf, labels, parent, info = _core.orient_mst(p, nr, k, [0.0], 2)
+    child = np.flatnonzero(parent >= 0)
+    got = {(min(a, b), max(a, b)) for a, b in zip(child.tolist(), parent[child].tolist())}
+    ref = {(min(a, b), max(a, b)) for a, b in edges[_kruskal_reference(len(p), edges, cost)].tolist()}
+    assert got == ref
+    g = coo_matrix((cost.astype(np.float64), (edges[:, 0], edges[:, 1])), shape=(len(p), len(p))).tocsr()
+    assert info["tree_cost"] == pytest.approx(minimum_spanning_tree(g).sum(), rel=1e-6)
+    # one thread or two, one weight or two: the same forest for weight 0
+    for workers, weights in ((1, [0.0]), (1, [0.0, 0.1]), (2, [0.0, 0.1])):
+        o2, c2, l2, p2, _ = _core.orient_mst(p, nr, k, weights, workers)
+        w0 = _core.orient_mst(p, nr, k, [0.0], workers)
+        np.testing.assert_array_equal(w0[3], parent)
+        np.testing.assert_array_equal(w0[0], out)
+        np.testing.assert_array_equal(l2, labels)
+
+
 def _wall_thresholds_reference(p, nr, k_near=16, k_far=24):
     """NumPy version of the wall test in csrc/orient.cpp (see its constants): the 2-means
     split of the offsets along the normal of a point and its k_near nearest, or where that
