@@ -384,7 +384,7 @@ std::vector<float> blended_costs(const Graph& g, float distance_weight) {
 // the float bit patterns (costs are >= 0, so their bits order like the values), 8 bits a
 // pass. With nw > 1 threads each pass is split into nw contiguous blocks, each counted and
 // scattered by one thread at offsets from a (digit, block) prefix: the same stable order.
-std::vector<uint32_t> sort_edges(const std::vector<float>& cost, int nw = 1) {
+std::vector<uint32_t> sort_edges(const std::vector<float>& cost, int nw) {
   const size_t E = cost.size();
   const size_t T = nw > 1 && E >= (size_t(1) << 16) ? size_t(nw) : 1;
   auto first = [&](size_t b) { return b * E / T; };

@@ -651,9 +651,26 @@ def default_memory_limit() -> int:
     return available_memory() // 2
 
 
-def whole_cloud_bytes(n_points: int, method: str, file_bytes: int = 0) -> int:
-    """Rough peak of an in-memory estimate of `n_points` (plus the file read whole)."""
-    return int(_BASE_BYTES[method] + n_points * BYTES_PER_POINT[method] + file_bytes)
+def whole_cloud_bytes(n_points: int, method: str, file_bytes: int = 0, orient_graph: bool = False) -> int:
+    """Rough peak of an in-memory estimate of `n_points` (plus the file read whole); with
+    `orient_graph`, or of the spanning-tree orientation after it (`sne.orient.BYTES_PER_POINT`:
+    the estimate's own buffers are gone by then, its normals and the cloud stay), the larger."""
+    need = int(_BASE_BYTES[method] + n_points * BYTES_PER_POINT[method] + file_bytes)
+    if orient_graph:
+        from .orient import BYTES_PER_POINT as ORIENT_BYTES_PER_POINT
+
+        need = max(need, int(_BASE_BYTES[method] + file_bytes + n_points * ORIENT_BYTES_PER_POINT))
+    return need
+
+
+def file_points_hint(path, file_bytes: int) -> int:
+    """Points in the file at `path`: its header's or a counting pass's figure
+    (`sne.io.stream.count_hint`), else a guess from its size (PCD, or a file the in-memory
+    reader will describe)."""
+    from .io import stream
+
+    n = stream.count_hint(path)
+    return n if n is not None else file_bytes // 16
 
 
 def tile_points_for(memory_limit: int, method: str) -> int:
@@ -1330,7 +1347,7 @@ def _file_sensor(src, path, fields):
     the common names of `sne.io.sensor`), or None when it has none; a .pcd's VIEWPOINT
     header (not the default origin) as a `(3,)` position."""
     from .io._common import Cloud
-    from .io.sensor import sensor_positions
+    from .io.sensor import pcd_viewpoint, sensor_positions
 
     first = next(iter(src.chunks(1, properties=True)), None)
     if first is not None:
@@ -1340,23 +1357,17 @@ def _file_sensor(src, path, fields):
             raise ValueError(f"{path}: {exc}") from None
         if found is not None:
             return found[1]
-    vp = src.meta.get("viewpoint") if src.meta.get("format") == ".pcd" else None
-    if vp and fields is None:
-        try:
-            xyz = np.asarray([float(v) for v in vp[:3]])
-        except (TypeError, ValueError):
-            return None
-        if np.isfinite(xyz).all() and np.any(xyz != 0):
-            return xyz
-    return None
+    return pcd_viewpoint(src.meta) if fields is None else None
 
 
 def _towards_sensor(path, xyz: np.ndarray, normals: np.ndarray, sensor, props: dict, start: int) -> np.ndarray:
     """`normals` `(m, 3)` float32 (NaN rows: points left out) turned towards the sensor: a
     `(3,)` position, or the names of the per-point position properties in `props`. The
     rule of `sne.orient_normals(method="viewpoint")`, on the file's float64 coordinates."""
+    from .orient import _towards_viewpoint
+
     if isinstance(sensor, np.ndarray):
-        to_sensor = sensor[None, :] - xyz
+        position = sensor
     else:
         pos = np.column_stack([np.asarray(props[name], dtype=np.float64) for name in sensor])
         bad = finite_rows(normals) & ~finite_rows(pos)
@@ -1364,11 +1375,9 @@ def _towards_sensor(path, xyz: np.ndarray, normals: np.ndarray, sensor, props: d
             raise ValueError(f"{path}: sensor position fields {' '.join(map(str, sensor))} are NaN/inf at "
                              f"{int(np.count_nonzero(bad))} point(s) of rows {start}..{start + len(xyz) - 1} "
                              f"(first at row {start + int(np.argmax(bad))})")
-        to_sensor = pos - xyz
-    dot = np.einsum("ij,ij->i", normals.astype(np.float64), to_sensor)
-    out = normals.copy()
-    out[dot < 0] *= -1.0  # NaN rows compare False and stay NaN
-    return out
+        position = pos
+    sign, _ = _towards_viewpoint(xyz, normals.astype(np.float64), position)  # NaN rows keep +1 and stay NaN
+    return normals * sign.astype(np.float32)[:, None]
 
 
 def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud=None,

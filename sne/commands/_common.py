@@ -93,6 +93,11 @@ def _mb(n: int) -> str:
     return f"{n / 1e6:,.1f} MB" if n >= 1e5 else f"{n:,} bytes"
 
 
+def gib(n: int) -> str:
+    """Bytes as GiB (MiB below one GiB), as --memory-limit counts them."""
+    return f"{n / 1024**3:.1f} GiB" if n >= 1024**3 else f"{n / 1024**2:.0f} MiB"
+
+
 def check_package(module: str | tuple[str, ...], purpose: str, install: str | None = None) -> None:
     """CLIError up front, before any work, when an optional package is not installed.
 

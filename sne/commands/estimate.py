@@ -272,7 +272,7 @@ def _viewpoint(args: argparse.Namespace, cloud, valid=None):
     if args.viewpoint is not None:
         return np.asarray(args.viewpoint, dtype=np.float64)
     from .._validate import finite_rows
-    from ..io.sensor import sensor_positions
+    from ..io.sensor import pcd_viewpoint, sensor_positions
 
     try:
         found = sensor_positions(cloud, args.sensor_fields)
@@ -287,15 +287,7 @@ def _viewpoint(args: argparse.Namespace, cloud, valid=None):
                          f"{int(np.count_nonzero(~need))} point(s) (first at row {int(np.argmin(need))})")
         pos[~ok] = 0.0
         return pos
-    vp = cloud.meta.get("viewpoint") if cloud.meta.get("format") == ".pcd" else None
-    if vp:
-        try:
-            xyz = np.asarray([float(v) for v in vp[:3]])
-        except (TypeError, ValueError):
-            return None
-        if np.isfinite(xyz).all() and np.any(xyz != 0):
-            return xyz
-    return None
+    return pcd_viewpoint(cloud.meta)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -426,8 +418,8 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     in-memory estimate would not fit --memory-limit (judged from the header or size).
     With --orient, which needs the whole cloud in memory, a cloud whose orientation would
     not fit is refused here, before the estimate runs, rather than killed by the OS after it."""
-    from ..orient import BYTES_PER_POINT as ORIENT_BYTES_PER_POINT
-    from ..tiles import default_memory_limit, parse_memory, whole_cloud_bytes
+    from ..tiles import default_memory_limit, file_points_hint, parse_memory, whole_cloud_bytes
+    from ._common import gib
 
     if args.tile_size is not None or args.dask is not None or args.resume is not None:
         return True
@@ -437,15 +429,10 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     graph = args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None)
     if whole_cloud_bytes(0, args.method, size) > limit and not graph:
         return True
-    from ..io import stream
-
-    n = stream.count_hint(inp)
-    if n is None:
-        n = size // 16  # PCD, or a file the in-memory reader will describe
+    n = file_points_hint(inp, size)
     need = whole_cloud_bytes(n, args.method, size)
     if graph:
-        # the estimate's own buffers are gone by then; its normals and the cloud stay
-        need_graph = max(need, whole_cloud_bytes(0, args.method, size) + n * ORIENT_BYTES_PER_POINT)
+        need_graph = whole_cloud_bytes(n, args.method, size, orient_graph=True)
         if need_graph <= limit:
             return False
         if args.orient == "auto" and _file_sensor(args, inp) is not None:
@@ -455,7 +442,7 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
             source = f"--memory-limit {args.memory_limit}" if args.memory_limit is not None else \
                 "the default limit (half the available memory)"
             raise _error(f"--orient {args.orient}: {inp} has about {n:,} points, whose orientation needs about "
-                         f"{_gib(need)} in memory, over {source}: {_gib(limit)}; raise --memory-limit if the "
+                         f"{gib(need)} in memory, over {source}: {gib(limit)}; raise --memory-limit if the "
                          "machine has it, or orient towards the sensor (--orient viewpoint), which needs no graph")
         return False
     return need > limit
@@ -473,10 +460,6 @@ def _file_sensor(args: argparse.Namespace, inp: Path):
         raise _error(str(exc)) from None
     finally:
         src.close()
-
-
-def _gib(nbytes: int) -> str:
-    return f"{nbytes / 1024**3:.1f} GiB" if nbytes >= 1024**3 else f"{nbytes / 1024**2:.0f} MiB"
 
 
 def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) -> int:

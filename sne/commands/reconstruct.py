@@ -99,21 +99,17 @@ def main(args) -> int:
 def _check_memory(inp: Path, args) -> None:
     """Refuse, before reading it, a cloud whose estimate or orientation (the k-NN graph and
     its trees, unless towards --viewpoint) would need more memory than this process has."""
-    from ..io import stream
-    from ..orient import BYTES_PER_POINT as ORIENT_BYTES_PER_POINT
-    from ..tiles import available_memory, whole_cloud_bytes
+    from ..tiles import available_memory, file_points_hint, whole_cloud_bytes
+    from ._common import gib
 
     size = inp.stat().st_size
-    n = stream.count_hint(inp)
-    if n is None:
-        n = size // 16
-    need = whole_cloud_bytes(n, args.method, size)
-    if args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None):
-        need = max(need, whole_cloud_bytes(0, args.method, size) + n * ORIENT_BYTES_PER_POINT)
+    n = file_points_hint(inp, size)
+    graph = args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None)
+    need = whole_cloud_bytes(n, args.method, size, orient_graph=graph)
     have = available_memory()
     if need > have:
-        raise CLIError(f"{inp}: about {n:,} points, whose normals and orientation need about {need / 1024**3:.1f} GiB "
-                       f"in memory, more than the {have / 1024**3:.1f} GiB available; reconstruct a subsample, or "
+        raise CLIError(f"{inp}: about {n:,} points, whose normals and orientation need about {gib(need)} "
+                       f"in memory, more than the {gib(have)} available; reconstruct a subsample, or "
                        "orient towards the sensor (--viewpoint X Y Z), which needs no graph")
 
 

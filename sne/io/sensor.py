@@ -23,7 +23,7 @@ import numpy as np
 
 from ._common import Cloud
 
-__all__ = ["SENSOR_PREFIXES", "sensor_positions"]
+__all__ = ["SENSOR_PREFIXES", "pcd_viewpoint", "sensor_positions"]
 
 SENSOR_PREFIXES = ("sensor", "scanner", "viewpoint", "vp", "origin", "scan_origin", "sensor_origin",
                    "scanner_origin")
@@ -38,6 +38,19 @@ def _find_fields(names) -> tuple[str, str, str] | None:
             if all(h is not None for h in hit):
                 return tuple(hit)  # type: ignore[return-value]
     return None
+
+
+def pcd_viewpoint(meta: dict) -> np.ndarray | None:
+    """A .pcd header's VIEWPOINT translation `(3,)` float64 (`meta` of the cloud or stream
+    source), or None for other formats, the default origin, or a value that is not numbers."""
+    vp = meta.get("viewpoint") if meta.get("format") == ".pcd" else None
+    if not vp:
+        return None
+    try:
+        xyz = np.asarray([float(v) for v in vp[:3]])
+    except (TypeError, ValueError):
+        return None
+    return xyz if np.isfinite(xyz).all() and np.any(xyz != 0) else None
 
 
 def sensor_positions(cloud: Cloud, fields=None) -> tuple[np.ndarray, tuple[str, str, str]] | None:
