@@ -403,3 +403,20 @@ def test_cli_tiles_orient_towards_the_sensor(tmp_path, pts, capsys):
                  "--orient", "mst"]) == 2
     assert "--orient mst needs the whole cloud in memory" in capsys.readouterr().err
     assert not (tmp_path / "m.las").exists()
+
+
+def test_pcd_viewpoint_header_orients_in_memory_and_on_tiles(tmp_path, pts, capsys):
+    # A PCD's VIEWPOINT (not the default origin) is the sensor when nothing else gives one.
+    vp = UTM + np.array([30.0, 20.0, 50.0])
+    rows = [f"{x:.4f} {y:.4f} {z:.4f}" for x, y, z in pts]
+    head = ("VERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\n"
+            f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT {vp[0]} {vp[1]} {vp[2]} 1 0 0 0\nPOINTS {len(pts)}\nDATA ascii\n")
+    src = tmp_path / "in.pcd"
+    src.write_text(head + "\n".join(rows) + "\n")
+    info = estimate_normals_file(src, tmp_path / "t.ply", "pca", 20, tile_size=12.0, orient="viewpoint")
+    assert info["orient"] == "viewpoint" and info["tiled"]
+    for out in (tmp_path / "t.ply", tmp_path / "m.ply"):
+        if out.name == "m.ply":
+            assert main(["estimate", str(src), "-o", str(out), "--method", "pca", "--orient", "viewpoint", "-q"]) == 0
+        got = sio.read_cloud(out)
+        assert (np.sum(got.normals * (vp - got.points), axis=1) >= 0).all()
