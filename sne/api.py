@@ -106,6 +106,8 @@ def estimate_normals_file(
     orient: str | None = None,
     viewpoint=None,
     sensor_fields=None,
+    orient_k: int | None = None,
+    thin_walls: bool = True,
     **options,
 ) -> dict:
     """Estimate normals for a point cloud file and write them, with memory bounded by a
@@ -128,21 +130,30 @@ def estimate_normals_file(
         the same folder, input and options does only the missing tiles. Emptied on success.
     progress: called with a `sne.tiles.TileReport` after each tile; log: called with a
         line of text at each stage.
-    orient: None (unoriented normals) or "viewpoint": each normal turned towards its sensor,
-        point by point as `sne.orient_normals(method="viewpoint")` does, so tiles and Dask
-        apply (the graph methods need the whole cloud: `sne.orient_normals`). The sensor:
-        `viewpoint` `(3,)` (a static scan), else per-point position properties of the file,
-        `sensor_fields` (three names) or found by the common names of `sne.io.sensor`
-        (sensor_x/y/z, scanner_x, vp_x, ...), else a .pcd's VIEWPOINT; none of them: ValueError.
+    orient: None (unoriented normals), "viewpoint", "mst" or "auto" (`sne.orient_normals`).
+        "viewpoint" turns each normal towards its sensor, point by point, on tiles and Dask
+        too. The sensor: `viewpoint` `(3,)` (a static scan), else per-point position
+        properties of the file, `sensor_fields` (three names) or found by the common names
+        of `sne.io.sensor` (sensor_x/y/z, scanner_x, vp_x, ...), else a .pcd's VIEWPOINT;
+        none of them: ValueError. "auto" does that when the sensor is known, else what
+        "mst" does: the spanning-tree orientation (auto: with the outward check and
+        dipole step) of the whole cloud when its graph fits `memory_limit` and no tiles
+        were asked for; on tiles, of a sample of the cloud (up to 1M points,
+        `sne.orient_tiles`), whose vote then orients each tile's own spanning forest.
+        The model's and jet's normals are oriented over PCA normals (`guide="pca"`).
+    orient_k, thin_walls: "mst"/"auto": as `k` and `thin_walls` of `sne.orient_normals`.
     Tiled "pca"/"jet" normals are identical to the whole-cloud run (`sne.tiles`); the
     model's equal it up to float rounding in practice (its cover is keyed by input row
     and local; not proven). Temporary files (a hidden
     folder next to `output_path`) are removed on success, failure and Ctrl-C.
     Returns a dict: n_points, n_valid, n_invalid, tiled, streamed, n_tiles, tile_size,
-    halo_max, halo_points, seconds (and n_patches for "sne"; orient "viewpoint" when oriented).
+    halo_max, halo_points, seconds (and n_patches for "sne"; orient: the method, when
+    oriented, and on tiles by the graph orient_sample, orient_whole (whether the sample
+    was the whole cloud), orient_components, orient_flipped_components).
     """
     from .tiles import estimate_normals_file as run
 
     return run(input_path, output_path, method, k, tile_size=tile_size, memory_limit=memory_limit,
                drop_invalid=drop_invalid, client=client, resume=resume, progress=progress, log=log, orient=orient,
-               viewpoint=viewpoint, sensor_fields=sensor_fields, **options)
+               viewpoint=viewpoint, sensor_fields=sensor_fields, orient_k=orient_k,
+               thin_walls=thin_walls, **options)

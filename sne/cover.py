@@ -35,18 +35,24 @@ def check_cover_fraction(cover_fraction) -> float:
     return float(cover_fraction)
 
 
+def splitmix64(keys: np.ndarray, seed: int) -> np.ndarray:
+    """`(N,)` uint64 splitmix64 hashes of int64 `keys` under `seed`: a pseudo-random value
+    that depends on nothing but the key (the cover's visiting order; the tiles' orientation
+    sample, `sne.orient_tiles`)."""
+    mask = np.uint64(0xFFFFFFFFFFFFFFFF)
+    with np.errstate(over="ignore"):
+        z = keys.astype(np.uint64) + np.uint64((int(seed) * 0x9E3779B97F4A7C15 + 1) & 0xFFFFFFFFFFFFFFFF)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9) & mask
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB) & mask
+        return z ^ (z >> np.uint64(31))
+
+
 def visit_order(candidates: np.ndarray, keys: np.ndarray, seed: int) -> np.ndarray:
     """The candidates `(M,)` int64 in the cover's visiting order: sorted by a hash
     (splitmix64) of their `keys` `(N,)` int64 and the seed, ties by index. A pseudo-random
     order that depends on nothing but each point's own key, so a sub-cloud whose keys are
     its rows in a larger cloud visits its points in the larger cloud's relative order."""
-    mask = np.uint64(0xFFFFFFFFFFFFFFFF)
-    with np.errstate(over="ignore"):
-        z = keys[candidates].astype(np.uint64) + np.uint64((int(seed) * 0x9E3779B97F4A7C15 + 1) & 0xFFFFFFFFFFFFFFFF)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9) & mask
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB) & mask
-        z = z ^ (z >> np.uint64(31))
-    return candidates[np.argsort(z, kind="stable")]
+    return candidates[np.argsort(splitmix64(keys[candidates], seed), kind="stable")]
 
 
 def _inside(pt, reach2: float) -> np.ndarray:

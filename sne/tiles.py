@@ -673,10 +673,16 @@ def file_points_hint(path, file_bytes: int) -> int:
     return n if n is not None else file_bytes // 16
 
 
-def tile_points_for(memory_limit: int, method: str) -> int:
+def tile_points_for(memory_limit: int, method: str, orient_graph: bool = False) -> int:
     """Points per tile that keep a tiled run under `memory_limit`: a tile is estimated
-    with its halo (~1.5x) and loaded with its neighbour cells (20 B a point, ~9x)."""
-    per_point = 1.6 * BYTES_PER_POINT[method] + 9 * _BUCKET.itemsize
+    with its halo (~1.5x) and loaded with its neighbour cells (20 B a point, ~9x); with
+    `orient_graph` it is also oriented (`sne.orient.BYTES_PER_POINT`, interior only)."""
+    per_point = 1.6 * BYTES_PER_POINT[method]
+    if orient_graph:
+        from .orient import BYTES_PER_POINT as ORIENT_BYTES_PER_POINT
+
+        per_point = max(per_point, ORIENT_BYTES_PER_POINT + 100.0)  # + the vote's buffers
+    per_point += 9 * _BUCKET.itemsize
     return max(int((memory_limit - _BASE_BYTES[method]) / per_point), _MIN_TILE_POINTS)
 
 
@@ -853,14 +859,33 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
 
 
 def _save_part(plan: TilePlan, res: TileResult) -> None:
+    save_part(plan.part_file(res.t), res.rows, res.normals)
+
+
+def read_part(path: str, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """A whole part file (`_save_part`): `(m,)` int64 rows, ascending, and `(m, 3)` float32."""
+    with open(path, "rb") as fh:
+        rows = np.fromfile(fh, dtype="<i8", count=m)
+        normals = np.fromfile(fh, dtype="<f4", count=3 * m).reshape(m, 3)
+    if rows.size != m or normals.shape[0] != m:
+        raise RuntimeError(f"{path}: a part file is shorter than its tile ({m} points)")
+    return rows, normals
+
+
+def save_part(path: str, rows: np.ndarray, normals: np.ndarray) -> None:
     """rows (int64) then normals (float32), atomically: a part file is a finished tile."""
     import os
 
-    path = plan.part_file(res.t)
     with open(path + ".tmp", "wb") as fh:
-        fh.write(np.ascontiguousarray(res.rows, dtype="<i8").tobytes())
-        fh.write(np.ascontiguousarray(res.normals, dtype="<f4").tobytes())
+        fh.write(np.ascontiguousarray(rows, dtype="<i8").tobytes())
+        fh.write(np.ascontiguousarray(normals, dtype="<f4").tobytes())
     os.replace(path + ".tmp", path)
+
+
+def tile_points(plan: TilePlan, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tile `t`'s interior from the work folder: `(m,)` int64 input rows, ascending (those
+    of its part file), and `(m, 3)` float32 internal coordinates."""
+    return _load_cells(plan, _subs_of_tile(plan, int(plan.cells[t])))
 
 
 class _PartReader:
@@ -1157,6 +1182,8 @@ def estimate_normals_file(
     orient: str | None = None,
     viewpoint=None,
     sensor_fields=None,
+    orient_k: int | None = None,
+    thin_walls: bool = True,
     **options,
 ) -> dict:
     """Normals for a point cloud file, written to `output_path`, in tiles when it is large
@@ -1198,11 +1225,18 @@ def estimate_normals_file(
     threads = options.get("threads")
     check_int(threads, "threads", allow_none=True)
 
-    if orient is not None and orient != "viewpoint":
-        raise ValueError(f"orient: expected None or 'viewpoint' (towards the sensor, point by point), got {orient!r}; "
-                         "the graph methods need the whole cloud in memory: sne.orient_normals")
+    if orient not in (None, "viewpoint", "mst", "auto"):
+        raise ValueError(f"orient: expected None, 'auto', 'mst' or 'viewpoint', got {orient!r}")
     if orient is None and (viewpoint is not None or sensor_fields is not None):
-        raise ValueError("viewpoint and sensor_fields apply with orient='viewpoint' only")
+        raise ValueError("viewpoint and sensor_fields apply with orient='viewpoint' or 'auto' only")
+    if orient == "mst" and (viewpoint is not None or sensor_fields is not None):
+        raise ValueError("viewpoint and sensor_fields are not used by orient='mst' (use 'viewpoint' or 'auto')")
+    if orient in (None, "viewpoint") and (orient_k is not None or thin_walls is not True):
+        raise ValueError("orient_k and thin_walls apply with orient='mst' or 'auto' only")
+    if orient_k is not None:
+        check_int(orient_k, "orient_k")
+    if not isinstance(thin_walls, (bool, np.bool_)):
+        raise TypeError(f"thin_walls: expected True or False, got {thin_walls!r}")
     if viewpoint is not None and sensor_fields is not None:
         raise ValueError("give viewpoint= or sensor_fields=, not both")
     if viewpoint is not None:
@@ -1217,23 +1251,30 @@ def estimate_normals_file(
     src = stream.open_source(input_path)
     try:
         sensor = None
-        if orient is not None:
+        if orient in ("viewpoint", "auto"):
             sensor = viewpoint if viewpoint is not None else _file_sensor(src, input_path, sensor_fields)
-            if sensor is None:
+            if sensor is None and orient == "viewpoint":
                 from .io.sensor import SENSOR_PREFIXES
 
                 raise ValueError(f"orient='viewpoint': {input_path} has no sensor position fields (looked for "
                                  f"{', '.join(p + '_x' for p in SENSOR_PREFIXES)}, ...); pass viewpoint= (X, Y, Z) "
                                  "or sensor_fields= (three property names)")
+        # auto without a sensor position, and mst: the k-NN graph's spanning forest
+        graph = None
+        if orient is not None and sensor is None:
+            from .orient_tiles import OrientSpec, sample_points_for
+
+            graph = OrientSpec(orient, orient_k, method != "pca", bool(thin_walls),
+                               sample_points_for(limit, _BASE_BYTES[method]))
         file_bytes = os.path.getsize(input_path)
         tiled = tile_size is not None or client is not None or resume is not None
-        if not tiled and whole_cloud_bytes(src.size_hint(), method, file_bytes) <= limit:
+        if not tiled and whole_cloud_bytes(src.size_hint(), method, file_bytes, graph is not None) <= limit:
             cloud = getattr(src, "cloud", None)  # read whole already (formats without a chunked reader)
             if cloud is not None and not drop_invalid and not np.isfinite(cloud.points).all():
                 cloud = None  # read again, so that the reader's own error names the first bad point
             src.close()
             return _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud,
-                               sensor)
+                               sensor, graph)
 
         work_made, work = False, None
         if resume is not None:
@@ -1270,7 +1311,7 @@ def estimate_normals_file(
                     tile_size = asked_tile_size
                     if tile_size is None:
                         area = float(max(hi[0] - lo[0], 1e-300) * max(hi[1] - lo[1], 1e-300))
-                        per_tile = tile_points_for(limit, method)
+                        per_tile = tile_points_for(limit, method, graph is not None)
                         tile_size = max(math.sqrt(area * per_tile / max(n - n_bad, 1)), frame.scale * 2.0**-20)
                     size = tile_size / frame.scale
                     ilo, ihi = frame.to_internal(lo[None]), frame.to_internal(hi[None])
@@ -1307,10 +1348,16 @@ def estimate_normals_file(
                 raise ValueError(f"{output_path}: LAS cannot store the {n_bad} point(s) with NaN/inf coordinates "
                                  "that drop_invalid keeps in place; write .ply, .pcd, .xyz, .npy or .normals")
             info = _run_tiles(plan, client, model, threads, progress)
+            part_file = plan.part_file
+            if graph is not None:
+                from .orient_tiles import orient_tiles, oriented_file
+
+                info.update(orient_tiles(plan, graph, client, threads, say))
+                part_file = lambda t: oriented_file(plan.work, t)  # noqa: E731
             say(f"writing {output_path}")
             with atomic_write(output_path, "wb") as fh:
                 writer = stream.open_writer(output_path, fh, src, n, lo, hi)
-                readers = [_PartReader(plan.part_file(t), plan.counts[t]) for t in range(len(plan.cells))]
+                readers = [_PartReader(part_file(t), plan.counts[t]) for t in range(len(plan.cells))]
                 for ch in src.chunks(_FILE_CHUNK, properties=True):
                     end = ch.start + len(ch)
                     normals = np.full((len(ch), 3), np.nan, dtype=np.float32)
@@ -1381,7 +1428,7 @@ def _towards_sensor(path, xyz: np.ndarray, normals: np.ndarray, sensor, props: d
 
 
 def _whole_file(input_path, output_path, method, k, drop_invalid, model, options, t_start, cloud=None,
-                sensor=None) -> dict:
+                sensor=None, graph=None) -> dict:
     """A cloud that fits the budget: read whole, estimate, write (as `sne estimate` always did)."""
     from . import io as sio
     from .api import estimate_normals
@@ -1401,6 +1448,13 @@ def _whole_file(input_path, output_path, method, k, drop_invalid, model, options
         normals = _towards_sensor(input_path, cloud.points, np.asarray(normals, dtype=np.float32), sensor,
                                   cloud.properties, 0)
         info["orient"] = "viewpoint"
+    if graph is not None:
+        from .orient import orient_normals
+        from .orient_tiles import _orient_kwargs
+
+        normals = orient_normals(cloud.points, normals, method=graph.method,
+                                 **_orient_kwargs(graph, options.get("threads") or -1))
+        info["orient"] = graph.method
     sio.write_cloud(output_path, cloud.points, normals, like=cloud)
     info = {key: v for key, v in info.items() if key != "status"}
     info.update(tiled=False, streamed=False, n_tiles=1, seconds=time.perf_counter() - t_start)
@@ -1481,7 +1535,7 @@ def _remove_work(work, keep_folder: bool) -> None:
     import os
     import shutil
 
-    for sub in ("cells", "parts"):
+    for sub in ("cells", "parts", "oriented"):
         shutil.rmtree(os.path.join(work, sub), ignore_errors=True)
     for name in (_MANIFEST, "plan.npz"):
         try:

@@ -58,18 +58,19 @@ def test_estimate_orient_bad_options(torus_file, tmp_path, capsys, extra, match)
     assert not out.exists()
 
 
-def test_estimate_orient_refuses_a_cloud_whose_graph_would_not_fit(torus_file, tmp_path, capsys, monkeypatch):
-    # The orientation's memory per point, made huge: the estimate alone fits in 4G, its trees do not.
+def test_estimate_orient_tiles_a_cloud_whose_graph_would_not_fit(torus_file, tmp_path, capsys, monkeypatch):
+    # The orientation's memory per point, made huge: the estimate alone fits in 4G, its trees
+    # do not. The cloud goes to tiles and is oriented there (sne.orient_tiles), still outward.
     import sne.orient
 
     monkeypatch.setattr(sne.orient, "BYTES_PER_POINT", 10**6)
-    path, _ = torus_file
+    path, gt = torus_file
     out = tmp_path / "o.ply"
     for orient in (["--orient"], ["--orient", "mst"]):
-        assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--memory-limit", "4G", *orient]) == 2
+        assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--memory-limit", "4G", *orient]) == 0
         err = capsys.readouterr().err
-        assert "about 8,000 points, whose orientation needs about 7.6 GiB in memory, over --memory-limit 4G: 4.0 GiB" in err
-        assert "Traceback" not in err and not out.exists()
+        assert "tiles (halo up to" in err and f"oriented ({orient[-1].lstrip('-').replace('orient', 'auto')}" in err
+        assert np.mean(np.sum(sio.read_cloud(out).normals * gt, axis=1) > 0) > 0.99
     # the sensor direction needs no graph, and the estimate alone fits
     vp = UTM + np.array([0.0, 0.0, 5.0])
     assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--memory-limit", "4G", "--orient",

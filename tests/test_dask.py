@@ -81,6 +81,23 @@ def test_dask_equals_one_process(tmp_path, src, client, method):
     assert (tmp_path / "one.npy").read_bytes() == (tmp_path / "dask.npy").read_bytes()
 
 
+def test_dask_orients_tiles_as_one_process(tmp_path, src, client, monkeypatch):
+    # The graph orientation on tiles (sne.orient_tiles): the sample on the driver, a task
+    # per tile on the workers; the same bytes as the one-process run.
+    import sne.orient_tiles as ot
+
+    monkeypatch.setattr(ot, "ORIENT_SAMPLE", 1000)
+    one = estimate_normals_file(src, tmp_path / "one.npy", "pca", 20, tile_size=2.0, orient="mst", threads=1)
+    on_dask = estimate_normals_file(src, tmp_path / "dask.npy", "pca", 20, tile_size=2.0, orient="mst", threads=1,
+                                    client=client)
+    assert not one["orient_whole"] and one["orient_components"] == on_dask["orient_components"] >= 16
+    assert (tmp_path / "one.npy").read_bytes() == (tmp_path / "dask.npy").read_bytes()
+    from sne import io as sio
+
+    z = sio.read_cloud(tmp_path / "dask.npy").normals[:, 2]
+    assert (z > 0).all() or (z < 0).all()  # one sheet, one side
+
+
 @pytest.mark.parametrize("ext", [".las", ".laz", ".ply", ".xyz"])
 def test_dask_reads_row_ranges_of_the_input(tmp_path, client, ext, monkeypatch):
     """Files that can be read from any row (memory-mapped binary PLY/.npy, LAS/LAZ by

@@ -222,9 +222,6 @@ def test_cli_memory_limit_and_errors(tmp_path, pts, capsys, monkeypatch):
     assert np.array_equal(a.normals, b.normals) and np.array_equal(a.points, b.points)
     assert main(["estimate", str(src), "-o", str(tmp_path / "c.las"), "--memory-limit", "much"]) == 2
     assert "--memory-limit: expected bytes" in capsys.readouterr().err
-    assert main(["estimate", str(src), "-o", str(tmp_path / "c.las"), "--tile-size", "10", "--orient"]) == 2
-    assert "--orient auto needs the whole cloud in memory (its k-NN graph)" in capsys.readouterr().err
-    assert not (tmp_path / "c.las").exists()
 
 
 def test_cli_dask_without_distributed_says_what_to_install(tmp_path, pts, capsys, monkeypatch):
@@ -366,11 +363,9 @@ def test_file_tiles_viewpoint_errors(tmp_path, pts, capsys):
     src = write_input(tmp_path / "in.las", pts)
     with pytest.raises(ValueError, match="has no sensor position fields"):
         estimate_normals_file(src, tmp_path / "a.las", "pca", 20, tile_size=12.0, orient="viewpoint")
-    with pytest.raises(ValueError, match="the graph methods need the whole cloud"):
-        estimate_normals_file(src, tmp_path / "a.las", "pca", 20, orient="auto")
     with pytest.raises(ValueError, match="one sensor position"):
         estimate_normals_file(src, tmp_path / "a.las", "pca", 20, orient="viewpoint", viewpoint=np.zeros((2, 3)))
-    with pytest.raises(ValueError, match="with orient='viewpoint' only"):
+    with pytest.raises(ValueError, match="with orient='viewpoint' or 'auto' only"):
         estimate_normals_file(src, tmp_path / "a.las", "pca", 20, viewpoint=UTM)
     # a sensor field NaN at a point that has a normal: one line, no output
     n = len(pts)
@@ -398,11 +393,12 @@ def test_cli_tiles_orient_towards_the_sensor(tmp_path, pts, capsys):
     assert "oriented (viewpoint)" in capsys.readouterr().err
     got = sio.read_cloud(out)
     assert (np.sum(got.normals * (vp - got.points), axis=1) >= 0).all()
-    # the graph cannot: mst on tiles is refused before any work
+    # the graph on tiles (sne.orient_tiles): a terrain is one sheet, all its normals to one side
     assert main(["estimate", str(src), "-o", str(tmp_path / "m.las"), "--method", "pca", "--tile-size", "12",
-                 "--orient", "mst"]) == 2
-    assert "--orient mst needs the whole cloud in memory" in capsys.readouterr().err
-    assert not (tmp_path / "m.las").exists()
+                 "--orient", "mst"]) == 0
+    assert "oriented (mst)" in capsys.readouterr().err
+    z = sio.read_cloud(tmp_path / "m.las").normals[:, 2]
+    assert (z > 0).all() or (z < 0).all()
 
 
 def test_pcd_viewpoint_header_orients_in_memory_and_on_tiles(tmp_path, pts, capsys):

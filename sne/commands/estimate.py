@@ -132,9 +132,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="memory budget, e.g. 800M or 4G (default: half the available memory); a cloud "
                              "whose in-memory estimate would exceed it is streamed from the file in x-y tiles "
                              "sized to fit (sne.tiles.estimate_normals_file): same normals for pca/jet. "
-                             "--orient mst/auto needs the whole cloud and its graph in memory (up to ~520 bytes a "
-                             "point): a cloud whose orientation would exceed the budget is refused before "
-                             "the estimate starts")
+                             "--orient mst/auto orients the whole cloud's graph in memory (up to ~520 bytes a "
+                             "point) when it fits the budget, else a sample of up to 1M points whole and each "
+                             "tile by the sample's vote (sne.orient_tiles)")
     parser.add_argument("--dask", default=None, metavar="ADDRESS",
                         help="estimate the tiles on a Dask cluster: tcp://host:8786 (a running scheduler; the "
                              "input and output folders must be on storage every worker sees) or local:N "
@@ -416,10 +416,9 @@ def main(args: argparse.Namespace) -> int:
 def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
     """Tiles streamed from the file: asked for (--tile-size, --dask, --resume), or the
     in-memory estimate would not fit --memory-limit (judged from the header or size).
-    With --orient, which needs the whole cloud in memory, a cloud whose orientation would
-    not fit is refused here, before the estimate runs, rather than killed by the OS after it."""
+    With --orient mst/auto (no sensor), also when the whole cloud's graph orientation would
+    not fit: the tiles are then oriented by a sample (`sne.orient_tiles`)."""
     from ..tiles import default_memory_limit, file_points_hint, parse_memory, whole_cloud_bytes
-    from ._common import gib
 
     if args.tile_size is not None or args.dask is not None or args.resume is not None:
         return True
@@ -437,14 +436,7 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
             return False
         if args.orient == "auto" and _file_sensor(args, inp) is not None:
             return need > limit  # auto turns the normals towards the file's sensor positions: no graph
-        need = need_graph
-        if need > limit:
-            source = f"--memory-limit {args.memory_limit}" if args.memory_limit is not None else \
-                "the default limit (half the available memory)"
-            raise _error(f"--orient {args.orient}: {inp} has about {n:,} points, whose orientation needs about "
-                         f"{gib(need)} in memory, over {source}: {gib(limit)}; raise --memory-limit if the "
-                         "machine has it, or orient towards the sensor (--orient viewpoint), which needs no graph")
-        return False
+        return True
     return need > limit
 
 
@@ -468,15 +460,11 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
 
     options: dict = {}
     if args.orient is not None:
-        # Towards the sensor is point by point, so it runs on tiles; the graph does not.
-        towards = args.orient == "viewpoint" or (args.orient == "auto" and (
-            args.viewpoint is not None or _file_sensor(args, inp) is not None))
-        if not towards:
-            raise _error(f"--orient {args.orient} needs the whole cloud in memory (its k-NN graph); it cannot be "
-                         "combined with tiles streamed from the file (--tile-size, --dask, --resume, or a cloud over "
-                         "--memory-limit: raise it), unless the normals are turned towards the sensor (--orient "
-                         "viewpoint with --viewpoint X Y Z or per-point sensor fields)")
-        options.update(orient="viewpoint", viewpoint=args.viewpoint, sensor_fields=args.sensor_fields)
+        # Towards the sensor is point by point; mst, and auto without a sensor, orient a
+        # sample of the cloud whole and each tile by its vote (sne.orient_tiles).
+        options.update(orient=args.orient, viewpoint=args.viewpoint, sensor_fields=args.sensor_fields)
+        if args.orient != "viewpoint":
+            options.update(orient_k=args.orient_k, thin_walls=not args.no_thin_walls)
     if threads is not None:
         options["threads"] = threads
     if args.method == "sne":
@@ -506,8 +494,10 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
 
     from ._common import check_free_space
 
-    # The output, plus the work folder beside it (20 B a point bucketed, 20 B a point of parts).
-    check_free_space(out, inp.stat().st_size + 40 * (inp.stat().st_size // 24))
+    # The output, plus the work folder beside it (20 B a point bucketed, 20 B a point of parts,
+    # and 20 more of oriented parts for the graph orientation).
+    per_point = 60 if options.get("orient") in ("mst", "auto") else 40
+    check_free_space(out, inp.stat().st_size + per_point * (inp.stat().st_size // 24))
     client, close = None, None
     if args.dask is not None:
         from ..distributed import connect
@@ -537,7 +527,10 @@ def _main_tiled(args: argparse.Namespace, inp: Path, out: Path, threads, model) 
             extra += (f", {info['n_tiles']} tiles (halo up to {info['halo_max']:.4g}, tile size {info['tile_size']:.4g})"
                       f"{' on Dask' if client is not None else ''}")
         dropped = f", {info['n_invalid']} invalid point(s) left out (NaN normals)" if info.get("n_invalid") else ""
-        oriented = ", oriented (viewpoint)" if info.get("orient") else ""
+        oriented = ""
+        if info.get("orient"):
+            how = "" if info.get("orient_whole", True) else f", by a {info['orient_sample']:,}-point sample"
+            oriented = f", oriented ({info['orient']}{how})"
         print(f"sne estimate: {n} points in {seconds:.2f} s ({n / max(seconds, 1e-9):,.0f} points/s), "
               f"method {args.method}{extra}{oriented}{dropped} -> {out}", file=sys.stderr)
     return 0

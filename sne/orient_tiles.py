@@ -1,0 +1,291 @@
+"""Graph orientation (mst / auto) of a cloud whose normals were estimated on tiles.
+
+Stage: between the tiles' normals (the part files of `sne.tiles.estimate_normals_file`) and
+the output. In: the tile plan, whose work folder holds every tile's points and unoriented
+normals. Out: one oriented part file per tile (`oriented/<t>.bin`, same layout), which the
+writer reads instead. Used for clouds whose graph orientation does not fit in memory whole
+(`sne.orient.BYTES_PER_POINT` a point), and wherever tiles or Dask were asked for.
+
+How
+    1. A sample of the cloud: every point whose input row hashes (splitmix64) below
+       ``sample / N``, at most `ORIENT_SAMPLE` points (fewer when the memory limit says so),
+       read from the tiles. It is oriented whole by `sne.orient_normals` with the method
+       asked for: the spanning forest, the thin-wall rules, and for auto the outward check,
+       the dipole step and the split vote, on the sample's own k-NN graph.
+    2. Each tile's interior is oriented by the spanning forest alone (`method="mst"`, the
+       thin-wall rules at full density), which fixes its signs up to one per connected
+       component of the tile's graph. Each such component then takes the sign its points
+       vote for: a point's vote is ``sum_j w_j (n_i . m_j)`` over its `VOTE_K` nearest sample
+       points j (oriented normals m_j), where ``w_j`` falls from 1 to 0 as the chord p_i - p_j
+       leaves j's tangent plane (sine 0 -> `SIDE_LIMIT`): across a thin wall, the other
+       face's sample points, whose normals are opposite, do not vote.
+    When the sample is the whole cloud (N at most the sample size), step 1 is the whole
+    cloud's orientation and each point takes its own oriented sign from it (step 2 is
+    skipped): the result is `sne.orient_normals` on the whole cloud, up to the float32
+    coordinates of the tiles.
+
+What a tile cannot see: where the forest of a tile component is wrong inside (a flip the
+whole cloud's dipole step would repair), the vote cannot fix it, because it turns whole
+components. What the sample cannot see: walls thinner than its spacing (the tiles' own
+thin-wall rules still hold at full density there). Measured against the whole-cloud run in
+bench/RESULTS.md ("Orientation on tiles").
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["ORIENT_SAMPLE", "OrientSpec", "orient_tiles", "orient_tile", "sample_points_for", "oriented_file"]
+
+ORIENT_SAMPLE = 1_000_000  # points oriented whole (a 1M-point orientation takes ~2-3 s, ~0.5 GB)
+VOTE_K = 4  # nearest sample points voting for a tile point's sign
+SIDE_LIMIT = 0.5  # sine of a chord out of a sample point's tangent plane at which its vote falls to 0
+_SAMPLE_SEED = 0x5A17
+_SAMPLE_BYTES = 48  # a sample point's rows, coordinates (float32 and float64) and normals, beyond the orientation
+_MIN_SAMPLE = 10_000
+_QUERY_CHUNK = 1 << 18  # tile points per vote query (bounds the (chunk, VOTE_K, 3) buffers)
+# A segment of a tile (`_segments`) of at least SEGMENT_MIN points is turned when the
+# sample's votes against it outweigh those for it by this share of their total weight.
+# Smaller segments and closer votes keep the tile's own signs: at high noise most segments
+# are small and their votes noisy. 300k points, 30k sample, auto tiles (bench/RESULTS.md,
+# "Orientation on tiles"): box.STL low noise 92.45 % without the step, 93.91 % with these
+# limits; turning every segment down to one point (share 0.3) took ballA med noise from
+# 94.82 to 92.35 % and decimated-max med noise from 93.33 to 90.14 %.
+SEGMENT_MIN = 50
+SEGMENT_AGAINST = 0.5
+
+
+class OrientSpec(NamedTuple):
+    """How the tiles are oriented (small and picklable: sent to Dask workers)."""
+
+    method: str  #: "auto" or "mst"
+    k: int | None  #: neighbours per point in the spanning-tree graph (None: the default)
+    guide: bool  #: propagate over PCA normals (the model's and jet's sharp normals; sne/orient.py)
+    thin_walls: bool
+    sample: int  #: points in the sample oriented whole
+
+    def as_json(self) -> dict:
+        return {"method": self.method, "k": self.k, "guide": self.guide, "thin_walls": self.thin_walls,
+                "sample": self.sample}
+
+
+def sample_points_for(memory_limit: int, base_bytes: int) -> int:
+    """The sample size that orients within `memory_limit` (`base_bytes`: what the process
+    holds besides): at most `ORIENT_SAMPLE`, and at least 10k when that is not less."""
+    from .orient import BYTES_PER_POINT
+
+    fit = (memory_limit - base_bytes) // (BYTES_PER_POINT + _SAMPLE_BYTES)
+    return int(min(ORIENT_SAMPLE, max(_MIN_SAMPLE, fit)))
+
+
+def oriented_file(work: str, t: int) -> str:
+    return f"{work}/oriented/{int(t)}.bin"
+
+
+def _folder(work: str) -> str:
+    return f"{work}/oriented"
+
+
+def _sampled(rows: np.ndarray, n_valid: int, sample: int) -> np.ndarray:
+    """`(m,)` bool: the rows in the sample (a hash of the row alone: the same for any tiling)."""
+    if sample >= n_valid:
+        return np.ones(rows.shape, dtype=bool)
+    from .cover import splitmix64
+
+    cut = np.uint64(min(int(sample / n_valid * 2.0**64), 2**64 - 1))
+    return splitmix64(rows, _SAMPLE_SEED) < cut
+
+
+def _orient_kwargs(spec: OrientSpec, workers: int) -> dict:
+    return {"k": spec.k, "guide": "pca" if spec.guide else None, "thin_walls": spec.thin_walls,
+            "drop_invalid": True, "workers": workers}
+
+
+def _orient_sample(plan, spec: OrientSpec, threads, log) -> dict:
+    """Step 1: read the sample from the tiles, orient it whole, save it (atomically, last)."""
+    from .knn import KDTree
+    from .orient import orient_normals
+    from .tiles import read_part, tile_points
+
+    folder = _folder(plan.work)
+    rows_l, xyz_l, nrm_l = [], [], []
+    for t in range(len(plan.cells)):
+        rows, xyz = tile_points(plan, t)
+        prow, normals = read_part(plan.part_file(t), int(plan.counts[t]))
+        if not np.array_equal(rows, prow):  # pragma: no cover - both come from the same buckets
+            raise RuntimeError(f"tile {t + 1}: its part file does not match its points")
+        pick = _sampled(rows, plan.n_valid, spec.sample)
+        rows_l.append(rows[pick])
+        xyz_l.append(xyz[pick])
+        nrm_l.append(normals[pick])
+    rows = np.concatenate(rows_l)
+    order = np.argsort(rows, kind="stable")
+    rows = rows[order]
+    xyz = np.concatenate(xyz_l)[order]
+    normals = np.concatenate(nrm_l)[order]
+    del rows_l, xyz_l, nrm_l
+    exact = spec.sample >= plan.n_valid
+    if log is not None:
+        what = "the whole cloud" if exact else f"a sample of {rows.size:,} points"
+        log(f"orienting {what} ({spec.method})")
+    workers = threads or -1
+    oriented = orient_normals(xyz.astype(np.float64), normals, method=spec.method,
+                              **_orient_kwargs(spec, workers))
+    spacing = 0.0
+    if rows.size > VOTE_K:
+        probe = xyz[:: max(1, rows.size // 10_000)]
+        d, _ = KDTree(xyz).query(probe, k=VOTE_K + 1, workers=workers)
+        spacing = float(np.median(d[:, -1]))
+    for name, arr in (("rows", rows), ("xyz", xyz), ("normals", oriented)):
+        np.save(f"{folder}/sample_{name}.npy", arr)
+    meta = {"exact": bool(exact), "n": int(rows.size), "spacing": spacing}
+    with open(f"{folder}/sample.json.tmp", "w") as fh:
+        json.dump(meta, fh)
+    os.replace(f"{folder}/sample.json.tmp", f"{folder}/sample.json")
+    return meta
+
+
+def _votes(xyz: np.ndarray, oriented: np.ndarray, s_xyz: np.ndarray, s_nrm: np.ndarray, workers: int) -> np.ndarray:
+    """`(m,)` float64: each tile point's vote for its current sign (see the module doc)."""
+    from .knn import KDTree
+
+    tree = KDTree(s_xyz)
+    kk = min(VOTE_K, len(s_xyz))
+    out = np.zeros(len(xyz))
+    for a in range(0, len(xyz), _QUERY_CHUNK):
+        p, n = xyz[a:a + _QUERY_CHUNK].astype(np.float64), oriented[a:a + _QUERY_CHUNK].astype(np.float64)
+        d, j = tree.query(p, k=kk, workers=workers)
+        m = s_nrm[j].astype(np.float64)  # (c, K, 3)
+        chord = p[:, None, :] - s_xyz[j].astype(np.float64)
+        sine = np.abs(np.einsum("ckd,ckd->ck", chord, m)) / np.maximum(d, 1e-30)
+        w = np.clip(1.0 - sine / SIDE_LIMIT, 0.0, 1.0)
+        out[a:a + _QUERY_CHUNK] = np.einsum("ck,ck->c", w, np.einsum("cd,ckd->ck", n, m))
+    return out
+
+
+def _segments(pts: np.ndarray, oriented: np.ndarray, k: int | None, workers: int) -> np.ndarray:
+    """`(m,)` int64 segment of each point: the components of the k-NN graph's edges whose
+    oriented normals agree (``n_i . n_j >= sne.dipole.TAU``) and whose chord stays near both
+    tangent planes (`sne.dipole.CHORD`): the pieces a wrong flip inside the tile's forest
+    would have turned as a whole. Across a thin wall the normals are opposite: no edge."""
+    from . import _core
+    from .dipole import TAU, _chord_ok
+    from .orient import DEFAULT_K
+
+    unit = np.ascontiguousarray(oriented, dtype=np.float32)
+    kk = min(DEFAULT_K if k is None else k, len(pts) - 1)
+    edges, _ = _core.orient_graph(np.ascontiguousarray(pts), unit, kk, 0.0, workers)
+    a, b = edges[:, 0], edges[:, 1]
+    ok = (np.einsum("ij,ij->i", unit[a], unit[b]) >= TAU) & _chord_ok(pts, unit, a, b)
+    return _core.segment_labels(len(pts), np.ascontiguousarray(edges[ok]))
+
+
+def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> dict:
+    """Step 2 for tile `t`: orient its interior, give each component the sample's vote,
+    save `oriented/<t>.bin`. Depends on nothing but the work folder, `plan` and `t`."""
+    from .orient import orient_normals
+    from .tiles import read_part, save_part, tile_points
+
+    folder = _folder(plan.work)
+    workers = threads or -1
+    with open(f"{folder}/sample.json") as fh:
+        meta = json.load(fh)
+    rows, normals = read_part(plan.part_file(t), int(plan.counts[t]))
+    s_rows = np.load(f"{folder}/sample_rows.npy", mmap_mode="r")
+    s_nrm = np.load(f"{folder}/sample_normals.npy", mmap_mode="r")
+    stats = {"components": 0, "flipped_components": 0, "flipped_segments": 0}
+    if meta["exact"]:  # the sample is the whole cloud: each point's own oriented sign
+        mine = np.asarray(s_nrm[np.searchsorted(s_rows, rows)], dtype=np.float32)
+        agree = np.einsum("ij,ij->i", normals, mine)
+        out = np.where((agree < 0)[:, None], -normals, normals)
+        out[~np.isfinite(mine).all(axis=1)] = np.nan
+    else:
+        prow, xyz = tile_points(plan, t)
+        if not np.array_equal(rows, prow):  # pragma: no cover - both come from the same buckets
+            raise RuntimeError(f"tile {t + 1}: its part file does not match its points")
+        p64 = xyz.astype(np.float64)
+        oriented, info = orient_normals(p64, normals, method=spec.method, return_info=True,
+                                        **_orient_kwargs(spec, workers))
+        comp = np.asarray(info["components"])
+        n_comp = int(info["n_components"])
+        s_xyz = np.load(f"{folder}/sample_xyz.npy", mmap_mode="r")
+        # The sample points near the tile (x-y box widened by a few sample spacings; z is not cut).
+        b = plan.boxes[t]
+        margin = 4.0 * meta["spacing"]
+        near = np.flatnonzero((s_xyz[:, 0] >= b[0] - margin) & (s_xyz[:, 0] <= b[1] + margin)
+                              & (s_xyz[:, 1] >= b[2] - margin) & (s_xyz[:, 1] <= b[3] + margin))
+        if near.size < VOTE_K:
+            near = np.arange(len(s_xyz))
+        s_nrm_near = np.asarray(s_nrm[near], dtype=np.float32)
+        ok = np.isfinite(s_nrm_near).all(axis=1)
+        near, s_nrm_near = near[ok], s_nrm_near[ok]
+        keep = comp >= 0
+        vote = np.zeros(len(rows))
+        if near.size and keep.any():
+            vote[keep] = _votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near, workers)
+        total = np.bincount(comp[keep], weights=vote[keep], minlength=n_comp)
+        flip = np.where(total < 0, -1.0, 1.0)
+        turn = np.ones(len(rows))
+        turn[keep] = flip[comp[keep]]
+        out = oriented * turn[:, None].astype(np.float32)
+        n_seg = 0
+        if keep.all() and len(rows) > 1:  # then the segments the sample clearly disagrees with
+            seg = _segments(p64, out, spec.k, workers)
+            v = vote * turn
+            against = np.bincount(seg, weights=v) < -SEGMENT_AGAINST * np.bincount(seg, weights=np.abs(v))
+            against &= np.bincount(seg) >= SEGMENT_MIN
+            out[against[seg]] *= -1.0
+            n_seg = int(np.count_nonzero(against))
+        stats.update(components=n_comp, flipped_components=int(np.count_nonzero(flip < 0)), flipped_segments=n_seg)
+    save_part(oriented_file(plan.work, t), rows, out)
+    return stats
+
+
+def _orient_tile_task(plan, t: int, spec: OrientSpec):
+    """On a Dask worker: `orient_tile` with the worker's thread count."""
+    threads = None
+    try:
+        from distributed import get_worker
+
+        threads = get_worker().state.nthreads
+    except (ImportError, ValueError, AttributeError):
+        pass
+    return orient_tile(plan, t, spec, threads)
+
+
+def orient_tiles(plan, spec: OrientSpec, client=None, threads: int | None = None, log=None) -> dict:
+    """Steps 1 and 2 for every tile without an oriented part yet (a --resume folder keeps
+    them, and the sample, while the spec is the same). Returns the orientation's info."""
+    folder = _folder(plan.work)
+    spec_file = f"{folder}/spec.json"
+    if os.path.exists(spec_file):
+        with open(spec_file) as fh:
+            if json.load(fh) != spec.as_json():
+                shutil.rmtree(folder)  # another orientation: its sample and parts do not apply
+    if not os.path.exists(spec_file):
+        os.makedirs(folder, exist_ok=True)
+        with open(spec_file + ".tmp", "w") as fh:
+            json.dump(spec.as_json(), fh)
+        os.replace(spec_file + ".tmp", spec_file)
+    if os.path.exists(f"{folder}/sample.json"):
+        with open(f"{folder}/sample.json") as fh:
+            meta = json.load(fh)
+    else:
+        meta = _orient_sample(plan, spec, threads, log)
+    n_tiles = len(plan.cells)
+    todo = [t for t in range(n_tiles) if not os.path.exists(oriented_file(plan.work, t))]
+    if todo and log is not None and not meta["exact"]:
+        log(f"orienting {len(todo)} tile{'s' if len(todo) != 1 else ''} by the sample's vote")
+    if client is not None and not meta["exact"]:
+        from .distributed import map_tasks
+
+        results = map_tasks(client, _orient_tile_task, [(plan, t, spec) for t in todo], what="orienting tiles")
+    else:
+        results = [orient_tile(plan, t, spec, threads) for t in todo]
+    return {"orient": spec.method, "orient_sample": int(meta["n"]), "orient_whole": bool(meta["exact"]),
+            "orient_components": sum(r["components"] for r in results),
+            "orient_flipped_components": sum(r["flipped_components"] for r in results)}
