@@ -580,7 +580,9 @@ def orient_normals(
     dipole: auto: after the outward check, choose the signs of the tree's segments by a
         global dipole-field energy (`sne.dipole`; see the module doc); False skips it.
     return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
-    return_info: also return a dict (method used, components, graph size, votes, ...).
+    return_info: also return a dict (method used, components, graph size, votes, ...;
+        mst/auto: `tree_parent` `(N,)` int64, each point's parent row in the spanning forest
+        the signs were propagated over, -1 at the seeds and at rows left out).
     drop_invalid: rows with NaN/inf coordinates or NaN/inf/zero normals raise
         ValueError by default; with True they are left out and get NaN output rows
         (confidence 0).
@@ -701,10 +703,12 @@ def orient_normals(
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)
+        parent = np.take(parent_m, inverse)  # Morton positions of the parents -> rows
+        parent = np.where(parent >= 0, np.take(order, np.maximum(parent, 0)), -1)
         sign = np.where(np.einsum("ij,ij->i", oriented.astype(np.float64), field) < 0, -1.0, 1.0)
         knn_sq_m = mst_info.pop("knn_sq_radius")  # Morton order, for the dipole areas
         mst_info["distance_weight"] = np.asarray(weights, dtype=np.float64)[mst_info.pop("distance_weight_choice")]
-        info.update(method="mst", k=kk, components=labels, **mst_info)
+        info.update(method="mst", k=kk, components=labels, tree_parent=parent, **mst_info)
         if method == "auto":
             # Walled components too: a thin air gap between two objects (stacked boxes) passes
             # the wall test as well, and the rules turn both objects inward; a closed hollow
@@ -756,6 +760,10 @@ def orient_normals(
         comp = np.full(n_input, -1, dtype=np.int64)
         comp[keep] = info["components"]
         info["components"] = comp
+        kept_rows = np.flatnonzero(keep)
+        tree = np.full(n_input, -1, dtype=np.int64)
+        tree[keep] = np.where(info["tree_parent"] >= 0, kept_rows[np.maximum(info["tree_parent"], 0)], -1)
+        info["tree_parent"] = tree
     if o3d_cloud is not None:
         import open3d as o3d
 

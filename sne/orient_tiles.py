@@ -12,23 +12,31 @@ How
        read from the tiles. It is oriented whole by `sne.orient_normals` with the method
        asked for: the spanning forest, the thin-wall rules, and for auto the outward check,
        the dipole step and the split vote, on the sample's own k-NN graph.
-    2. Each tile's interior is oriented by the spanning forest alone (`method="mst"`, the
-       thin-wall rules at full density), which fixes its signs up to one per connected
-       component of the tile's graph. Each such component then takes the sign its points
-       vote for: a point's vote is ``sum_j w_j (n_i . m_j)`` over its `VOTE_K` nearest sample
-       points j (oriented normals m_j), where ``w_j`` falls from 1 to 0 as the chord p_i - p_j
-       leaves j's tangent plane (sine 0 -> `SIDE_LIMIT`): across a thin wall, the other
-       face's sample points, whose normals are opposite, do not vote.
+    2. Each tile's interior is oriented on its own by the same method (the thin-wall rules
+       at full density; for auto also its dipole step), which fixes its signs up to one per
+       connected component of the tile's graph. Each such component then takes the sign its
+       points vote for: a point's vote is ``sum_j w_j (n_i . m_j)`` over its `VOTE_K` nearest
+       sample points j (oriented normals m_j), where ``w_j`` falls from 1 to 0 as the chord
+       p_i - p_j leaves j's tangent plane (sine 0 -> `SIDE_LIMIT`): across a thin wall, the
+       other face's sample points, whose normals are opposite, weigh little or nothing.
+       Then each segment of the tile's spanning forest (the subtrees between its weak or
+       plane-leaving edges, where a wrong flip turns a whole piece) of at least
+       `SEGMENT_MIN` points is turned where the votes against it clearly outweigh those
+       for it (`SEGMENT_AGAINST`), and last each point whose own vote is against it by
+       nearly all its weight (`POINT_AGAINST`).
     When the sample is the whole cloud (N at most the sample size), step 1 is the whole
     cloud's orientation and each point takes its own oriented sign from it (step 2 is
     skipped): the result is `sne.orient_normals` on the whole cloud, up to the float32
     coordinates of the tiles.
 
-What a tile cannot see: where the forest of a tile component is wrong inside (a flip the
-whole cloud's dipole step would repair), the vote cannot fix it, because it turns whole
-components. What the sample cannot see: walls thinner than its spacing (the tiles' own
-thin-wall rules still hold at full density there). Measured against the whole-cloud run in
-bench/RESULTS.md ("Orientation on tiles").
+What neither sees: a wrong flip inside a tile over a piece smaller than `SEGMENT_MIN`
+points or with a split vote stays; walls thinner than the sample's spacing give the sample
+no reliable side (the tiles' own thin-wall rules still hold at full density there).
+Measured against the whole-cloud run in bench/RESULTS.md ("Orientation on tiles").
+
+Memory: the sample's orientation, ``sample x (sne.orient.BYTES_PER_POINT + 48)`` bytes
+(`sample_points_for` sizes it to the limit); a tile's, the same per point of its interior
+(`sne.tiles.tile_points_for(orient_graph=True)` sizes the tiles).
 """
 from __future__ import annotations
 
@@ -52,11 +60,18 @@ _QUERY_CHUNK = 1 << 18  # tile points per vote query (bounds the (chunk, VOTE_K,
 # sample's votes against it outweigh those for it by this share of their total weight.
 # Smaller segments and closer votes keep the tile's own signs: at high noise most segments
 # are small and their votes noisy. 300k points, 30k sample, auto tiles (bench/RESULTS.md,
-# "Orientation on tiles"): box.STL low noise 92.45 % without the step, 93.91 % with these
-# limits; turning every segment down to one point (share 0.3) took ballA med noise from
-# 94.82 to 92.35 % and decimated-max med noise from 93.33 to 90.14 %.
+# "Orientation on tiles"): box.STL low noise 92.45 % without the step, 92.97 % with these
+# limits, gradient density 93.99 -> 95.35 %; turning every segment down to one point
+# (share 0.3, segments of the k-NN graph) took ballA med noise from 94.82 to 92.35 % and
+# decimated-max med noise from 93.33 to 90.14 %.
 SEGMENT_MIN = 50
 SEGMENT_AGAINST = 0.5
+# Then a single point is turned where its own vote is against it by this share of its weight:
+# at high noise a tile's forest is wrong in pieces too small or split to be segments, which
+# the sample, less noisy for its spacing, gets right (300k points, 30k sample: decimated-max
+# high noise 66.51 -> 77.34 %, whole-cloud run 77.60; torus high 76.27 -> 80.53; box.STL low
+# 92.97 -> 95.90); it costs 1-2 points at med noise (ballA 94.79 -> 93.37), less than at 0.5.
+POINT_AGAINST = 0.9
 
 
 class OrientSpec(NamedTuple):
@@ -149,13 +164,15 @@ def _orient_sample(plan, spec: OrientSpec, threads, log) -> dict:
     return meta
 
 
-def _votes(xyz: np.ndarray, oriented: np.ndarray, s_xyz: np.ndarray, s_nrm: np.ndarray, workers: int) -> np.ndarray:
-    """`(m,)` float64: each tile point's vote for its current sign (see the module doc)."""
+def _votes(xyz: np.ndarray, oriented: np.ndarray, s_xyz: np.ndarray, s_nrm: np.ndarray,
+           workers: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each tile point's vote for its current sign, `(m,)` float64 (see the module doc), and
+    the votes' total weight ``sum_j w_j |n_i . m_j|`` `(m,)` (a unanimous vote: +-weight)."""
     from .knn import KDTree
 
     tree = KDTree(s_xyz)
     kk = min(VOTE_K, len(s_xyz))
-    out = np.zeros(len(xyz))
+    out, total = np.zeros(len(xyz)), np.zeros(len(xyz))
     for a in range(0, len(xyz), _QUERY_CHUNK):
         p, n = xyz[a:a + _QUERY_CHUNK].astype(np.float64), oriented[a:a + _QUERY_CHUNK].astype(np.float64)
         d, j = tree.query(p, k=kk, workers=workers)
@@ -163,25 +180,25 @@ def _votes(xyz: np.ndarray, oriented: np.ndarray, s_xyz: np.ndarray, s_nrm: np.n
         chord = p[:, None, :] - s_xyz[j].astype(np.float64)
         sine = np.abs(np.einsum("ckd,ckd->ck", chord, m)) / np.maximum(d, 1e-30)
         w = np.clip(1.0 - sine / SIDE_LIMIT, 0.0, 1.0)
-        out[a:a + _QUERY_CHUNK] = np.einsum("ck,ck->c", w, np.einsum("cd,ckd->ck", n, m))
-    return out
+        c = np.einsum("cd,ckd->ck", n, m)
+        out[a:a + _QUERY_CHUNK] = np.einsum("ck,ck->c", w, c)
+        total[a:a + _QUERY_CHUNK] = np.einsum("ck,ck->c", w, np.abs(c))
+    return out, total
 
 
-def _segments(pts: np.ndarray, oriented: np.ndarray, k: int | None, workers: int) -> np.ndarray:
-    """`(m,)` int64 segment of each point: the components of the k-NN graph's edges whose
-    oriented normals agree (``n_i . n_j >= sne.dipole.TAU``) and whose chord stays near both
-    tangent planes (`sne.dipole.CHORD`): the pieces a wrong flip inside the tile's forest
-    would have turned as a whole. Across a thin wall the normals are opposite: no edge."""
+def _segments(pts: np.ndarray, oriented: np.ndarray, parent: np.ndarray) -> np.ndarray:
+    """`(m,)` int64 segment of each point: the subtrees of the tile's spanning forest
+    `parent` `(m,)` (-1 at roots) left when the edges whose oriented normals disagree
+    (``n_i . n_parent < sne.dipole.TAU``) or whose chord leaves a tangent plane
+    (`sne.dipole.CHORD`) are cut: the pieces a wrong flip inside the forest turned as a
+    whole (`sne.dipole.tree_segments`). Across a thin wall the normals are opposite: cut."""
     from . import _core
-    from .dipole import TAU, _chord_ok
-    from .orient import DEFAULT_K
+    from .dipole import tree_segments
 
-    unit = np.ascontiguousarray(oriented, dtype=np.float32)
-    kk = min(DEFAULT_K if k is None else k, len(pts) - 1)
-    edges, _ = _core.orient_graph(np.ascontiguousarray(pts), unit, kk, 0.0, workers)
-    a, b = edges[:, 0], edges[:, 1]
-    ok = (np.einsum("ij,ij->i", unit[a], unit[b]) >= TAU) & _chord_ok(pts, unit, a, b)
-    return _core.segment_labels(len(pts), np.ascontiguousarray(edges[ok]))
+    child = np.flatnonzero(parent >= 0)
+    agree = np.zeros(len(parent))
+    agree[child] = np.einsum("ij,ij->i", oriented[child], oriented[parent[child]])
+    return tree_segments(_core, parent, agree, pts, oriented)
 
 
 def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> dict:
@@ -197,7 +214,7 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
     rows, normals = read_part(plan.part_file(t), int(plan.counts[t]))
     s_rows = np.load(f"{folder}/sample_rows.npy", mmap_mode="r")
     s_nrm = np.load(f"{folder}/sample_normals.npy", mmap_mode="r")
-    stats = {"components": 0, "flipped_components": 0, "flipped_segments": 0}
+    stats = {"components": 0, "flipped_components": 0, "flipped_segments": 0, "flipped_points": 0}
     if meta["exact"]:  # the sample is the whole cloud: each point's own oriented sign
         mine = np.asarray(s_nrm[np.searchsorted(s_rows, rows)], dtype=np.float32)
         agree = np.einsum("ij,ij->i", normals, mine)
@@ -224,9 +241,10 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
         ok = np.isfinite(s_nrm_near).all(axis=1)
         near, s_nrm_near = near[ok], s_nrm_near[ok]
         keep = comp >= 0
-        vote = np.zeros(len(rows))
+        vote, weight = np.zeros(len(rows)), np.zeros(len(rows))
         if near.size and keep.any():
-            vote[keep] = _votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near, workers)
+            vote[keep], weight[keep] = _votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near,
+                                              workers)
         total = np.bincount(comp[keep], weights=vote[keep], minlength=n_comp)
         flip = np.where(total < 0, -1.0, 1.0)
         turn = np.ones(len(rows))
@@ -234,13 +252,18 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
         out = oriented * turn[:, None].astype(np.float32)
         n_seg = 0
         if keep.all() and len(rows) > 1:  # then the segments the sample clearly disagrees with
-            seg = _segments(p64, out, spec.k, workers)
+            seg = _segments(p64, out, np.asarray(info["tree_parent"]))
             v = vote * turn
-            against = np.bincount(seg, weights=v) < -SEGMENT_AGAINST * np.bincount(seg, weights=np.abs(v))
-            against &= np.bincount(seg) >= SEGMENT_MIN
-            out[against[seg]] *= -1.0
-            n_seg = int(np.count_nonzero(against))
-        stats.update(components=n_comp, flipped_components=int(np.count_nonzero(flip < 0)), flipped_segments=n_seg)
+            seg_against = np.bincount(seg, weights=v) < -SEGMENT_AGAINST * np.bincount(seg, weights=np.abs(v))
+            seg_against &= np.bincount(seg) >= SEGMENT_MIN
+            out[seg_against[seg]] *= -1.0
+            turn[seg_against[seg]] *= -1.0
+            n_seg = int(np.count_nonzero(seg_against))
+        # last, single points whose sample neighbours all but unanimously disagree
+        point_against = vote * turn < -POINT_AGAINST * weight
+        out[point_against] *= -1.0
+        stats.update(components=n_comp, flipped_components=int(np.count_nonzero(flip < 0)), flipped_segments=n_seg,
+                     flipped_points=int(np.count_nonzero(point_against)))
     save_part(oriented_file(plan.work, t), rows, out)
     return stats
 
@@ -285,7 +308,17 @@ def orient_tiles(plan, spec: OrientSpec, client=None, threads: int | None = None
 
         results = map_tasks(client, _orient_tile_task, [(plan, t, spec) for t in todo], what="orienting tiles")
     else:
-        results = [orient_tile(plan, t, spec, threads) for t in todo]
+        from .tiles import TileError, _cell_name
+
+        results = []
+        for t in todo:
+            try:
+                results.append(orient_tile(plan, t, spec, threads))
+            except (KeyboardInterrupt, MemoryError):
+                raise
+            except Exception as exc:  # noqa: BLE001 -- named by tile, one line
+                raise TileError(f"orienting tile {t + 1}/{n_tiles} {_cell_name(plan, t)}: {exc}") from exc
     return {"orient": spec.method, "orient_sample": int(meta["n"]), "orient_whole": bool(meta["exact"]),
             "orient_components": sum(r["components"] for r in results),
-            "orient_flipped_components": sum(r["flipped_components"] for r in results)}
+            **{f"orient_flipped_{what}": sum(r[f"flipped_{what}"] for r in results)
+               for what in ("components", "segments", "points")}}

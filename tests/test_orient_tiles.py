@@ -104,17 +104,39 @@ def test_tiles_whose_own_trees_point_inward_are_turned(objects, tmp_path, monkey
     assert outward(sio.read_cloud(tmp_path / "t.ply").normals, truth) > 0.995
 
 
+def test_single_points_a_tile_got_wrong_are_turned_by_the_sample(objects, tmp_path, monkeypatch):
+    # Every 50th point of each tile turned by its forest: pieces of one point, too small to
+    # be segments (SEGMENT_MIN); their sample neighbours disagree unanimously.
+    path, pts, truth = objects
+    monkeypatch.setattr(ot, "ORIENT_SAMPLE", 3000)
+    real = orient_module.orient_normals
+
+    def speckled(points, normals, method="auto", **kw):
+        out = real(points, normals, method=method, **kw)
+        if kw.get("return_info"):
+            wrong = out[0].copy()
+            wrong[::50] *= -1.0
+            return (wrong, *out[1:])
+        return out
+
+    monkeypatch.setattr(orient_module, "orient_normals", speckled)
+    info = estimate_normals_file(path, tmp_path / "t.ply", "pca", 20, tile_size=1.5, orient="auto")
+    assert info["orient_flipped_points"] >= 0.9 * len(pts) / 50
+    assert outward(sio.read_cloud(tmp_path / "t.ply").normals, truth) > 0.997
+
+
 def brute_votes(xyz, oriented, s_xyz, s_nrm):
     d = np.linalg.norm(xyz[:, None, :] - s_xyz[None], axis=2)
     j = np.argsort(d, axis=1)[:, :ot.VOTE_K]
-    out = np.zeros(len(xyz))
+    out, total = np.zeros(len(xyz)), np.zeros(len(xyz))
     for i in range(len(xyz)):
         for jj in j[i]:
             chord = xyz[i] - s_xyz[jj]
             sine = abs(chord @ s_nrm[jj]) / np.linalg.norm(chord)
             w = max(0.0, 1.0 - sine / ot.SIDE_LIMIT)
             out[i] += w * (oriented[i] @ s_nrm[jj])
-    return out
+            total[i] += w * abs(oriented[i] @ s_nrm[jj])
+    return out, total
 
 
 def test_votes_equal_brute_force():
@@ -124,10 +146,10 @@ def test_votes_equal_brute_force():
     s_nrm /= np.linalg.norm(s_nrm, axis=1, keepdims=True)
     xyz = rng.uniform(-1, 1, (200, 3)).astype(np.float32)
     oriented = rng.standard_normal((200, 3)).astype(np.float32)
-    got = ot._votes(xyz, oriented, s_xyz, s_nrm, 2)
-    ref = brute_votes(xyz.astype(np.float64), oriented.astype(np.float64), s_xyz.astype(np.float64),
-                      s_nrm.astype(np.float64))
-    assert np.allclose(got, ref, atol=1e-6) and (ref != 0).mean() > 0.5
+    got, got_w = ot._votes(xyz, oriented, s_xyz, s_nrm, 2)
+    ref, ref_w = brute_votes(xyz.astype(np.float64), oriented.astype(np.float64), s_xyz.astype(np.float64),
+                             s_nrm.astype(np.float64))
+    assert np.allclose(got, ref, atol=1e-6) and np.allclose(got_w, ref_w, atol=1e-6) and (ref != 0).mean() > 0.5
 
 
 def test_votes_of_a_thin_plates_other_face_count_less():
@@ -143,7 +165,7 @@ def test_votes_of_a_thin_plates_other_face_count_less():
     up, down = np.tile([0, 0, 1.0], (n // 4, 1)), np.tile([0, 0, -1.0], (n // 4, 1))
     s_nrm = np.vstack([up, down]).astype(np.float32)
     q = np.vstack([top[1::4], bottom[1::4]]).astype(np.float32)
-    assert (ot._votes(q, np.vstack([up, down]).astype(np.float32), s_xyz, s_nrm, 1) > 0).mean() > 0.98
+    assert (ot._votes(q, np.vstack([up, down]).astype(np.float32), s_xyz, s_nrm, 1)[0] > 0).mean() > 0.98
     # without the side weight the other face's points cancel or turn many votes (0.41 here)
     d = np.linalg.norm(q[:, None] - s_xyz[None], axis=2)
     nearest = np.argsort(d, axis=1)[:, :ot.VOTE_K]
@@ -227,3 +249,39 @@ def test_bad_orientation_arguments(objects, tmp_path, kwargs, match):
     with pytest.raises((ValueError, TypeError), match=match):
         estimate_normals_file(path, tmp_path / "t.ply", "pca", 20, tile_size=1.5, **kwargs)
     assert not (tmp_path / "t.ply").exists()
+
+
+@pytest.mark.parametrize("drop", [False, True])
+def test_the_reported_spanning_forest_is_one_tree_per_component(drop):
+    # what the tiles cut into segments (info tree_parent)
+    pts, truth = three_objects(3000, seed=2)
+    normals = truth.copy()
+    if drop:
+        normals[::97] = np.nan
+    _, info = sne.orient_normals(pts, normals, method="auto", return_info=True, drop_invalid=drop)
+    parent, comp = info["tree_parent"], info["components"]
+    kept = comp >= 0
+    assert len(parent) == len(pts) and (parent[~kept] == -1).all()
+    roots = np.flatnonzero(kept & (parent < 0))
+    assert len(roots) == info["n_components"] and np.array_equal(np.sort(comp[roots]), np.arange(len(roots)))
+    child = np.flatnonzero(parent >= 0)
+    assert (comp[parent[child]] == comp[child]).all() and kept[parent[child]].all()
+    # no cycles: every point reaches its root within n steps
+    at = np.arange(len(pts))
+    for _ in range(len(pts)):
+        nxt = np.where(parent[at] >= 0, parent[at], at)
+        if np.array_equal(nxt, at):
+            break
+        at = nxt
+    assert (parent[at[kept]] == -1).all() and (comp[at[kept]] == comp[kept]).all()
+
+
+def test_the_models_normals_orient_on_tiles_over_pca(tmp_path, monkeypatch):
+    # method "sne": the tiles orient over PCA normals (guide), as the in-memory run does
+    pts, truth = three_objects(6000, seed=4)
+    path = tmp_path / "in.npy"
+    np.save(path, pts)
+    monkeypatch.setattr(ot, "ORIENT_SAMPLE", 2000)
+    info = estimate_normals_file(path, tmp_path / "t.npy", "sne", tile_size=3.0, orient="auto", threads=2)
+    assert info["tiled"] and not info["orient_whole"] and info["n_tiles"] >= 3
+    assert outward(sio.read_cloud(tmp_path / "t.npy").normals, truth) > 0.99
