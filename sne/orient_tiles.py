@@ -24,14 +24,19 @@ How
        `SEGMENT_MIN` points is turned where the votes against it clearly outweigh those
        for it (`SEGMENT_AGAINST`), and last each point whose own vote is against it by
        nearly all its weight (`POINT_AGAINST`).
+       Except where the tile found thin walls that the sample cannot see: a sample sparser
+       than a wall is thick orients its two faces alike, one of them wrong. A walled tile
+       component that agrees with the sample at the sample's own points (tile points too)
+       less than `WALL_TRUST` keeps all its own signs; the wall rules already turned its
+       wall points away from the other face, outward without a vote.
     When the sample is the whole cloud (N at most the sample size), step 1 is the whole
     cloud's orientation and each point takes its own oriented sign from it (step 2 is
     skipped): the result is `sne.orient_normals` on the whole cloud, up to the float32
     coordinates of the tiles.
 
 What neither sees: a wrong flip inside a tile over a piece smaller than `SEGMENT_MIN`
-points or with a split vote stays; walls thinner than the sample's spacing give the sample
-no reliable side (the tiles' own thin-wall rules still hold at full density there).
+points or with a split vote stays where the sample is not nearly unanimous; a walled
+component the sample cannot judge takes the sign its tile gave it.
 Measured against the whole-cloud run in bench/RESULTS.md ("Orientation on tiles").
 
 Memory: the sample's orientation, ``sample x (sne.orient.BYTES_PER_POINT + 48)`` bytes
@@ -72,6 +77,7 @@ SEGMENT_AGAINST = 0.5
 # high noise 66.51 -> 77.34 %, whole-cloud run 77.60; torus high 76.27 -> 80.53; box.STL low
 # 92.97 -> 95.90); it costs 1-2 points at med noise (ballA 94.79 -> 93.37), less than at 0.5.
 POINT_AGAINST = 0.9
+WALL_TRUST = 0.9  # agreement with the sample at its points that a walled tile component needs for those steps
 
 
 class OrientSpec(NamedTuple):
@@ -214,7 +220,8 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
     rows, normals = read_part(plan.part_file(t), int(plan.counts[t]))
     s_rows = np.load(f"{folder}/sample_rows.npy", mmap_mode="r")
     s_nrm = np.load(f"{folder}/sample_normals.npy", mmap_mode="r")
-    stats = {"components": 0, "flipped_components": 0, "flipped_segments": 0, "flipped_points": 0}
+    stats = {"components": 0, "flipped_components": 0, "flipped_segments": 0, "flipped_points": 0,
+             "doubted_components": 0}
     if meta["exact"]:  # the sample is the whole cloud: each point's own oriented sign
         mine = np.asarray(s_nrm[np.searchsorted(s_rows, rows)], dtype=np.float32)
         agree = np.einsum("ij,ij->i", normals, mine)
@@ -250,17 +257,40 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
         turn = np.ones(len(rows))
         turn[keep] = flip[comp[keep]]
         out = oriented * turn[:, None].astype(np.float32)
+        # Where the tile found thin walls at full density, the sample may be too sparse to
+        # see them: its faces then come out parallel, one of them wrong, and its votes are
+        # no guide. Such a component keeps its own signs unless it agrees with the sample at
+        # the sample's own points (the sample points are tile points).
+        trusted = np.ones(len(rows), dtype=bool)
+        walled = np.asarray(info.get("wall_components", ()), dtype=np.int64)
+        if walled.size:
+            at = np.searchsorted(s_rows, rows)
+            mine = (at < len(s_rows)) & keep
+            mine[mine] = np.asarray(s_rows[at[mine]]) == rows[mine]
+            same = np.einsum("ij,ij->i", out[mine], np.asarray(s_nrm[at[mine]], dtype=np.float32)) > 0
+            n_shared = np.bincount(comp[mine], minlength=n_comp)
+            agree = np.bincount(comp[mine], weights=same, minlength=n_comp) / np.maximum(n_shared, 1)
+            doubt = np.zeros(n_comp, dtype=bool)
+            doubt[walled] = agree[walled] < WALL_TRUST
+            trusted[keep] = ~doubt[comp[keep]]
+            # not even its side: the wall rules turned its wall points away from the other
+            # face, outward without any vote
+            undo = ~trusted & (turn < 0)
+            out[undo] *= -1.0
+            turn[undo] = 1.0
+            flip[doubt] = 1.0
+            stats["doubted_components"] = int(np.count_nonzero(doubt))
         n_seg = 0
         if keep.all() and len(rows) > 1:  # then the segments the sample clearly disagrees with
             seg = _segments(p64, out, np.asarray(info["tree_parent"]))
             v = vote * turn
             seg_against = np.bincount(seg, weights=v) < -SEGMENT_AGAINST * np.bincount(seg, weights=np.abs(v))
-            seg_against &= np.bincount(seg) >= SEGMENT_MIN
+            seg_against &= (np.bincount(seg) >= SEGMENT_MIN) & (np.bincount(seg, weights=~trusted) == 0)
             out[seg_against[seg]] *= -1.0
             turn[seg_against[seg]] *= -1.0
             n_seg = int(np.count_nonzero(seg_against))
         # last, single points whose sample neighbours all but unanimously disagree
-        point_against = vote * turn < -POINT_AGAINST * weight
+        point_against = (vote * turn < -POINT_AGAINST * weight) & trusted
         out[point_against] *= -1.0
         stats.update(components=n_comp, flipped_components=int(np.count_nonzero(flip < 0)), flipped_segments=n_seg,
                      flipped_points=int(np.count_nonzero(point_against)))
@@ -321,4 +351,5 @@ def orient_tiles(plan, spec: OrientSpec, client=None, threads: int | None = None
     return {"orient": spec.method, "orient_sample": int(meta["n"]), "orient_whole": bool(meta["exact"]),
             "orient_components": sum(r["components"] for r in results),
             **{f"orient_flipped_{what}": sum(r[f"flipped_{what}"] for r in results)
-               for what in ("components", "segments", "points")}}
+               for what in ("components", "segments", "points")},
+            "orient_doubted_components": sum(r["doubted_components"] for r in results)}

@@ -125,6 +125,43 @@ def test_single_points_a_tile_got_wrong_are_turned_by_the_sample(objects, tmp_pa
     assert outward(sio.read_cloud(tmp_path / "t.ply").normals, truth) > 0.997
 
 
+def thin_slab(n, rng, half=(0.5, 0.4, 0.005)):
+    """Area-uniform sample of a closed 1 x 0.8 x 0.01 plate with outward normals (as in
+    tests/test_orient.py): at 20k points its faces are ~1.1 spacings apart."""
+    rng = np.random.default_rng(rng)
+    ext = np.asarray(half)
+    faces = [(axis, sign) for axis in range(3) for sign in (-1.0, 1.0)]
+    areas = np.array([4 * np.prod(np.delete(ext, axis)) for axis, _ in faces])
+    pts, nrm = [], []
+    for (axis, sign), m in zip(faces, rng.multinomial(n, areas / areas.sum())):
+        q = rng.uniform(-ext, ext, (m, 3))
+        q[:, axis] = sign * ext[axis]
+        nr = np.zeros((m, 3))
+        nr[:, axis] = sign
+        pts.append(q)
+        nrm.append(nr)
+    return np.vstack(pts), np.vstack(nrm)
+
+
+@pytest.mark.parametrize("tile_size", [10.0, 0.4])
+def test_a_sample_too_sparse_for_a_thin_wall_does_not_turn_it(tmp_path, monkeypatch, tile_size):
+    # The tiles find the plate's walls at full density and orient both faces outward; a 2k
+    # sample (3 spacings) cannot, and half its normals are wrong. Walled components that
+    # disagree with the sample at its own points keep their signs (WALL_TRUST).
+    p, truth = thin_slab(20000, rng=3)
+    path = tmp_path / "plate.npy"
+    np.save(path, p + UTM)
+    whole = estimate_normals_file(path, tmp_path / "w.npy", "pca", orient="auto")
+    assert not whole["tiled"] and outward(sio.read_cloud(tmp_path / "w.npy").normals, truth) > 0.98
+    monkeypatch.setattr(ot, "ORIENT_SAMPLE", 2000)
+    info = estimate_normals_file(path, tmp_path / "t.npy", "pca", orient="auto", tile_size=tile_size)
+    assert info["orient_doubted_components"] >= 1
+    assert outward(sio.read_cloud(tmp_path / "t.npy").normals, truth) > 0.98
+    monkeypatch.setattr(ot, "WALL_TRUST", 0.0)  # trusting the sample: half the plate turned
+    estimate_normals_file(path, tmp_path / "u.npy", "pca", orient="auto", tile_size=tile_size)
+    assert outward(sio.read_cloud(tmp_path / "u.npy").normals, truth) < 0.7
+
+
 def brute_votes(xyz, oriented, s_xyz, s_nrm):
     d = np.linalg.norm(xyz[:, None, :] - s_xyz[None], axis=2)
     j = np.argsort(d, axis=1)[:, :ot.VOTE_K]
