@@ -24,11 +24,15 @@ How
        `SEGMENT_MIN` points is turned where the votes against it clearly outweigh those
        for it (`SEGMENT_AGAINST`), and last each point whose own vote is against it by
        nearly all its weight (`POINT_AGAINST`).
-       Except where the tile found thin walls that the sample cannot see: a sample sparser
-       than a wall is thick orients its two faces alike, one of them wrong. A walled tile
-       component that agrees with the sample at the sample's own points (tile points too)
-       less than `WALL_TRUST` keeps all its own signs; the wall rules already turned its
-       wall points away from the other face, outward without a vote.
+       Two kinds of tile component keep all their own signs instead: (a) where the tile
+       found thin walls that the sample cannot see (a sample sparser than a wall is thick
+       orients its two faces alike, one of them wrong), a walled component that agrees
+       with the sample at the sample's own points (tile points too) less than `WALL_TRUST`;
+       the wall rules already turned its wall points away from the other face; (b) for
+       auto, a component the tile's own outward check decided (a closed surface inside the
+       tile, seen at full density) whose sample vote says the other side; (c) a component
+       wholly inside its tile, away from the sides it shares with other tiles: a whole
+       component of the cloud, oriented as the in-memory run would.
     When the sample is the whole cloud (N at most the sample size), step 1 is the whole
     cloud's orientation and each point takes its own oriented sign from it (step 2 is
     skipped): the result is `sne.orient_normals` on the whole cloud, up to the float32
@@ -48,6 +52,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -207,6 +212,28 @@ def _segments(pts: np.ndarray, oriented: np.ndarray, parent: np.ndarray) -> np.n
     return tree_segments(_core, parent, agree, pts, oriented)
 
 
+def _complete(plan, t: int, xyz: np.ndarray, comp: np.ndarray, keep: np.ndarray, n_comp: int,
+              margin: float) -> np.ndarray:
+    """`(C,)` bool: the tile components with no point within `margin` of a side of tile
+    `t`'s square that another tile's square could touch (sides on the grid's outer edge
+    have no neighbour)."""
+    cell = int(plan.cells[t])
+    cx, cy = cell // plan.ny, cell % plan.ny
+    x0, y0 = plan.lo[0] + cx * plan.size, plan.lo[1] + cy * plan.size
+    near = np.zeros(len(xyz), dtype=bool)
+    x, y = xyz[:, 0].astype(np.float64), xyz[:, 1].astype(np.float64)
+    if cx > 0:
+        near |= x < x0 + margin
+    if cx < plan.nx - 1:
+        near |= x > x0 + plan.size - margin
+    if cy > 0:
+        near |= y < y0 + margin
+    if cy < plan.ny - 1:
+        near |= y > y0 + plan.size - margin
+    touching = np.bincount(comp[keep], weights=near[keep], minlength=n_comp) > 0
+    return ~touching
+
+
 def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> dict:
     """Step 2 for tile `t`: orient its interior, give each component the sample's vote,
     save `oriented/<t>.bin`. Depends on nothing but the work folder, `plan` and `t`."""
@@ -257,11 +284,15 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
         turn = np.ones(len(rows))
         turn[keep] = flip[comp[keep]]
         out = oriented * turn[:, None].astype(np.float32)
-        # Where the tile found thin walls at full density, the sample may be too sparse to
-        # see them: its faces then come out parallel, one of them wrong, and its votes are
-        # no guide. Such a component keeps its own signs unless it agrees with the sample at
-        # the sample's own points (the sample points are tile points).
-        trusted = np.ones(len(rows), dtype=bool)
+        # Two kinds of component keep all their own signs, side included, where the sample
+        # disagrees. (a) Where the tile found thin walls at full density the sample may be
+        # too sparse to see them: its faces then come out parallel, one of them wrong, and
+        # its votes are no guide; such a component needs WALL_TRUST agreement with the
+        # sample at the sample's own points (tile points too). The wall rules have already
+        # turned its wall points away from the other face. (b) A component the tile's own
+        # outward check decided (auto: a closed surface inside the tile, seen at full
+        # density) keeps its side against a sample whose vote says the other.
+        doubt = np.zeros(n_comp, dtype=bool)
         walled = np.asarray(info.get("wall_components", ()), dtype=np.int64)
         if walled.size:
             at = np.searchsorted(s_rows, rows)
@@ -270,16 +301,20 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
             same = np.einsum("ij,ij->i", out[mine], np.asarray(s_nrm[at[mine]], dtype=np.float32)) > 0
             n_shared = np.bincount(comp[mine], minlength=n_comp)
             agree = np.bincount(comp[mine], weights=same, minlength=n_comp) / np.maximum(n_shared, 1)
-            doubt = np.zeros(n_comp, dtype=bool)
             doubt[walled] = agree[walled] < WALL_TRUST
-            trusted[keep] = ~doubt[comp[keep]]
-            # not even its side: the wall rules turned its wall points away from the other
-            # face, outward without any vote
-            undo = ~trusted & (turn < 0)
-            out[undo] *= -1.0
-            turn[undo] = 1.0
-            flip[doubt] = 1.0
-            stats["doubted_components"] = int(np.count_nonzero(doubt))
+        decided = np.asarray(info.get("outward_votes", np.zeros((n_comp, 2)))).sum(axis=1) > 0
+        doubt |= decided & (total < 0)
+        # (c) A component wholly inside its tile (no point within two sample spacings of a
+        # side the tile shares with another) is a whole component of the cloud, oriented
+        # at full density as the in-memory run would: it keeps its signs.
+        doubt |= _complete(plan, t, xyz, comp, keep, n_comp, 2.0 * meta["spacing"])
+        trusted = np.ones(len(rows), dtype=bool)
+        trusted[keep] = ~doubt[comp[keep]]
+        undo = ~trusted & (turn < 0)
+        out[undo] *= -1.0
+        turn[undo] = 1.0
+        flip[doubt] = 1.0
+        stats["doubted_components"] = int(np.count_nonzero(doubt))
         n_seg = 0
         if keep.all() and len(rows) > 1:  # then the segments the sample clearly disagrees with
             seg = _segments(p64, out, np.asarray(info["tree_parent"]))
@@ -341,13 +376,17 @@ def orient_tiles(plan, spec: OrientSpec, client=None, threads: int | None = None
         from .tiles import TileError, _cell_name
 
         results = []
-        for t in todo:
+        for i, t in enumerate(todo):
+            t0 = time.perf_counter()
             try:
                 results.append(orient_tile(plan, t, spec, threads))
             except (KeyboardInterrupt, MemoryError):
                 raise
             except Exception as exc:  # noqa: BLE001 -- named by tile, one line
                 raise TileError(f"orienting tile {t + 1}/{n_tiles} {_cell_name(plan, t)}: {exc}") from exc
+            if log is not None and not meta["exact"]:
+                log(f"oriented tile {i + 1}/{len(todo)} {_cell_name(plan, t)}: {int(plan.counts[t]):,} points, "
+                    f"{time.perf_counter() - t0:.2f} s")
     return {"orient": spec.method, "orient_sample": int(meta["n"]), "orient_whole": bool(meta["exact"]),
             "orient_components": sum(r["components"] for r in results),
             **{f"orient_flipped_{what}": sum(r[f"flipped_{what}"] for r in results)

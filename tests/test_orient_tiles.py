@@ -157,9 +157,34 @@ def test_a_sample_too_sparse_for_a_thin_wall_does_not_turn_it(tmp_path, monkeypa
     info = estimate_normals_file(path, tmp_path / "t.npy", "pca", orient="auto", tile_size=tile_size)
     assert info["orient_doubted_components"] >= 1
     assert outward(sio.read_cloud(tmp_path / "t.npy").normals, truth) > 0.98
-    monkeypatch.setattr(ot, "WALL_TRUST", 0.0)  # trusting the sample: half the plate turned
+    # trusting the sample (and, for the one tile, not keeping a component wholly inside it):
+    # half the plate turned
+    monkeypatch.setattr(ot, "WALL_TRUST", 0.0)
+    monkeypatch.setattr(ot, "_complete", lambda plan, t, xyz, comp, keep, n_comp, margin: np.zeros(n_comp, bool))
     estimate_normals_file(path, tmp_path / "u.npy", "pca", orient="auto", tile_size=tile_size)
     assert outward(sio.read_cloud(tmp_path / "u.npy").normals, truth) < 0.7
+
+
+def test_a_component_wholly_inside_its_tile_keeps_its_signs(objects, tmp_path, monkeypatch):
+    # Tiles 4.5 wide from x = -1: the first sphere (x in [-1, 1]) lies inside the first tile,
+    # the second sphere ([2.2, 3.8]) and the torus ([4.9, 8.1]) straddle borders. A sample
+    # made to point inward everywhere turns the cut ones and leaves the whole one outward.
+    path, pts, truth = objects
+    monkeypatch.setattr(ot, "ORIENT_SAMPLE", 3000)
+    real = orient_module.orient_normals
+
+    def inward_sample(points, normals, method="auto", **kw):
+        out = real(points, normals, method=method, **kw)
+        return out if kw.get("return_info") else -out
+
+    monkeypatch.setattr(orient_module, "orient_normals", inward_sample)
+    info = estimate_normals_file(path, tmp_path / "t.ply", "pca", 20, tile_size=4.5, orient="auto")
+    assert info["n_tiles"] == 3 and info["orient_doubted_components"] >= 1
+    got = sio.read_cloud(tmp_path / "t.ply").normals
+    x = pts[:, 0] - UTM[0]
+    first, second = x < 1.5, (x > 1.5) & (x < 4.5)
+    assert outward(got[first], truth[first]) > 0.99
+    assert outward(got[second], truth[second]) < 0.01
 
 
 def brute_votes(xyz, oriented, s_xyz, s_nrm):
@@ -270,6 +295,7 @@ def test_cli_orients_tiles(objects, tmp_path, capsys, monkeypatch):
     assert main(["estimate", str(path), "-o", str(out), "--method", "pca", "--tile-size", "1.5", "--orient"]) == 0
     err = capsys.readouterr().err
     assert "oriented (auto, by a " in err and "-point sample)" in err and "Traceback" not in err
+    assert "orienting a sample of " in err and "oriented tile 1/" in err
     assert outward(sio.read_cloud(out).normals, truth) > 0.995
 
 
