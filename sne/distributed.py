@@ -71,18 +71,21 @@ def connect(spec: str, timeout: str = "20s"):
     return client, client.close
 
 
+def worker_threads() -> int | None:
+    """The thread count of the Dask worker this runs on (None outside a worker)."""
+    try:
+        from distributed import get_worker
+
+        return get_worker().state.nthreads
+    except (ImportError, ValueError, AttributeError):
+        return None
+
+
 def _tile_task(plan, t: int):
     """On a worker: one tile with the worker's thread count."""
     from . import tiles
 
-    threads = None
-    try:
-        from distributed import get_worker
-
-        threads = get_worker().state.nthreads
-    except (ImportError, ValueError, AttributeError):
-        pass
-    return tiles.run_tile(plan, t, threads)
+    return tiles.run_tile(plan, t, worker_threads())
 
 
 def run_tiles(client, plan, todo, take) -> None:

@@ -131,19 +131,27 @@ def _orient_kwargs(spec: OrientSpec, workers: int) -> dict:
             "drop_invalid": True, "workers": workers}
 
 
+def _tile_normals(plan, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tile `t`'s interior: rows `(m,)` int64, float32 coordinates `(m, 3)` and unoriented
+    normals `(m, 3)` (its points and its part file, row for row)."""
+    from .tiles import read_part, tile_points
+
+    rows, xyz = tile_points(plan, t)
+    prow, normals = read_part(plan.part_file(t), int(plan.counts[t]))
+    if not np.array_equal(rows, prow):  # pragma: no cover - both come from the same buckets
+        raise RuntimeError(f"tile {t + 1}: its part file does not match its points")
+    return rows, xyz, normals
+
+
 def _orient_sample(plan, spec: OrientSpec, threads, log) -> dict:
     """Step 1: read the sample from the tiles, orient it whole, save it (atomically, last)."""
     from .knn import KDTree
     from .orient import orient_normals
-    from .tiles import read_part, tile_points
 
     folder = _folder(plan.work)
     rows_l, xyz_l, nrm_l = [], [], []
     for t in range(len(plan.cells)):
-        rows, xyz = tile_points(plan, t)
-        prow, normals = read_part(plan.part_file(t), int(plan.counts[t]))
-        if not np.array_equal(rows, prow):  # pragma: no cover - both come from the same buckets
-            raise RuntimeError(f"tile {t + 1}: its part file does not match its points")
+        rows, xyz, normals = _tile_normals(plan, t)
         pick = _sampled(rows, plan.n_valid, spec.sample)
         rows_l.append(rows[pick])
         xyz_l.append(xyz[pick])
@@ -217,9 +225,7 @@ def _complete(plan, t: int, xyz: np.ndarray, comp: np.ndarray, keep: np.ndarray,
     """`(C,)` bool: the tile components with no point within `margin` of a side of tile
     `t`'s square that another tile's square could touch (sides on the grid's outer edge
     have no neighbour)."""
-    cell = int(plan.cells[t])
-    cx, cy = cell // plan.ny, cell % plan.ny
-    x0, y0 = plan.lo[0] + cx * plan.size, plan.lo[1] + cy * plan.size
+    cx, cy, x0, y0 = plan.origin(t)
     near = np.zeros(len(xyz), dtype=bool)
     x, y = xyz[:, 0].astype(np.float64), xyz[:, 1].astype(np.float64)
     if cx > 0:
@@ -238,111 +244,103 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
     """Step 2 for tile `t`: orient its interior, give each component the sample's vote,
     save `oriented/<t>.bin`. Depends on nothing but the work folder, `plan` and `t`."""
     from .orient import orient_normals
-    from .tiles import read_part, save_part, tile_points
+    from .tiles import read_part, save_part
 
     folder = _folder(plan.work)
     workers = threads or -1
     with open(f"{folder}/sample.json") as fh:
         meta = json.load(fh)
-    rows, normals = read_part(plan.part_file(t), int(plan.counts[t]))
     s_rows = np.load(f"{folder}/sample_rows.npy", mmap_mode="r")
     s_nrm = np.load(f"{folder}/sample_normals.npy", mmap_mode="r")
     stats = {"components": 0, "flipped_components": 0, "flipped_segments": 0, "flipped_points": 0,
              "doubted_components": 0}
     if meta["exact"]:  # the sample is the whole cloud: each point's own oriented sign
+        rows, normals = read_part(plan.part_file(t), int(plan.counts[t]))
         mine = np.asarray(s_nrm[np.searchsorted(s_rows, rows)], dtype=np.float32)
         agree = np.einsum("ij,ij->i", normals, mine)
         out = np.where((agree < 0)[:, None], -normals, normals)
         out[~np.isfinite(mine).all(axis=1)] = np.nan
-    else:
-        prow, xyz = tile_points(plan, t)
-        if not np.array_equal(rows, prow):  # pragma: no cover - both come from the same buckets
-            raise RuntimeError(f"tile {t + 1}: its part file does not match its points")
-        p64 = xyz.astype(np.float64)
-        oriented, info = orient_normals(p64, normals, method=spec.method, return_info=True,
-                                        **_orient_kwargs(spec, workers))
-        comp = np.asarray(info["components"])
-        n_comp = int(info["n_components"])
-        s_xyz = np.load(f"{folder}/sample_xyz.npy", mmap_mode="r")
-        # The sample points near the tile (x-y box widened by a few sample spacings; z is not cut).
-        b = plan.boxes[t]
-        margin = 4.0 * meta["spacing"]
-        near = np.flatnonzero((s_xyz[:, 0] >= b[0] - margin) & (s_xyz[:, 0] <= b[1] + margin)
-                              & (s_xyz[:, 1] >= b[2] - margin) & (s_xyz[:, 1] <= b[3] + margin))
-        if near.size < VOTE_K:
-            near = np.arange(len(s_xyz))
-        s_nrm_near = np.asarray(s_nrm[near], dtype=np.float32)
-        ok = np.isfinite(s_nrm_near).all(axis=1)
-        near, s_nrm_near = near[ok], s_nrm_near[ok]
-        keep = comp >= 0
-        vote, weight = np.zeros(len(rows)), np.zeros(len(rows))
-        if near.size and keep.any():
-            vote[keep], weight[keep] = _votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near,
-                                              workers)
-        total = np.bincount(comp[keep], weights=vote[keep], minlength=n_comp)
-        flip = np.where(total < 0, -1.0, 1.0)
-        turn = np.ones(len(rows))
-        turn[keep] = flip[comp[keep]]
-        out = oriented * turn[:, None].astype(np.float32)
-        # Two kinds of component keep all their own signs, side included, where the sample
-        # disagrees. (a) Where the tile found thin walls at full density the sample may be
-        # too sparse to see them: its faces then come out parallel, one of them wrong, and
-        # its votes are no guide; such a component needs WALL_TRUST agreement with the
-        # sample at the sample's own points (tile points too). The wall rules have already
-        # turned its wall points away from the other face. (b) A component the tile's own
-        # outward check decided (auto: a closed surface inside the tile, seen at full
-        # density) keeps its side against a sample whose vote says the other.
-        doubt = np.zeros(n_comp, dtype=bool)
-        walled = np.asarray(info.get("wall_components", ()), dtype=np.int64)
-        if walled.size:
-            at = np.searchsorted(s_rows, rows)
-            mine = (at < len(s_rows)) & keep
-            mine[mine] = np.asarray(s_rows[at[mine]]) == rows[mine]
-            same = np.einsum("ij,ij->i", out[mine], np.asarray(s_nrm[at[mine]], dtype=np.float32)) > 0
-            n_shared = np.bincount(comp[mine], minlength=n_comp)
-            agree = np.bincount(comp[mine], weights=same, minlength=n_comp) / np.maximum(n_shared, 1)
-            doubt[walled] = agree[walled] < WALL_TRUST
-        decided = np.asarray(info.get("outward_votes", np.zeros((n_comp, 2)))).sum(axis=1) > 0
-        doubt |= decided & (total < 0)
-        # (c) A component wholly inside its tile (no point within two sample spacings of a
-        # side the tile shares with another) is a whole component of the cloud, oriented
-        # at full density as the in-memory run would: it keeps its signs.
-        doubt |= _complete(plan, t, xyz, comp, keep, n_comp, 2.0 * meta["spacing"])
-        trusted = np.ones(len(rows), dtype=bool)
-        trusted[keep] = ~doubt[comp[keep]]
-        undo = ~trusted & (turn < 0)
-        out[undo] *= -1.0
-        turn[undo] = 1.0
-        flip[doubt] = 1.0
-        stats["doubted_components"] = int(np.count_nonzero(doubt))
-        n_seg = 0
-        if keep.all() and len(rows) > 1:  # then the segments the sample clearly disagrees with
-            seg = _segments(p64, out, np.asarray(info["tree_parent"]))
-            v = vote * turn
-            seg_against = np.bincount(seg, weights=v) < -SEGMENT_AGAINST * np.bincount(seg, weights=np.abs(v))
-            seg_against &= (np.bincount(seg) >= SEGMENT_MIN) & (np.bincount(seg, weights=~trusted) == 0)
-            out[seg_against[seg]] *= -1.0
-            turn[seg_against[seg]] *= -1.0
-            n_seg = int(np.count_nonzero(seg_against))
-        # last, single points whose sample neighbours all but unanimously disagree
-        point_against = (vote * turn < -POINT_AGAINST * weight) & trusted
-        out[point_against] *= -1.0
-        stats.update(components=n_comp, flipped_components=int(np.count_nonzero(flip < 0)), flipped_segments=n_seg,
-                     flipped_points=int(np.count_nonzero(point_against)))
-    save_part(oriented_file(plan.work, t), rows, out)
+        save_part(oriented_file(plan.work, t), rows, out)
+        return stats
+
+    rows, xyz, normals = _tile_normals(plan, t)
+    p64 = xyz.astype(np.float64)
+    oriented, info = orient_normals(p64, normals, method=spec.method, return_info=True,
+                                    **_orient_kwargs(spec, workers))
+    comp = np.asarray(info["components"])
+    n_comp = int(info["n_components"])
+    keep = comp >= 0
+    s_xyz = np.load(f"{folder}/sample_xyz.npy", mmap_mode="r")
+    # The sample points near the tile (x-y box widened by a few sample spacings; z is not cut).
+    b = plan.boxes[t]
+    margin = 4.0 * meta["spacing"]
+    near = np.flatnonzero((s_xyz[:, 0] >= b[0] - margin) & (s_xyz[:, 0] <= b[1] + margin)
+                          & (s_xyz[:, 1] >= b[2] - margin) & (s_xyz[:, 1] <= b[3] + margin))
+    if near.size < VOTE_K:
+        near = np.arange(len(s_xyz))
+    s_nrm_near = np.asarray(s_nrm[near], dtype=np.float32)
+    ok = np.isfinite(s_nrm_near).all(axis=1)
+    near, s_nrm_near = near[ok], s_nrm_near[ok]
+    vote, weight = np.zeros(len(rows)), np.zeros(len(rows))
+    if near.size and keep.any():
+        vote[keep], weight[keep] = _votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near, workers)
+    # `turn` (m,): each point's sign relative to the tile's own orientation, step by step.
+    total = np.bincount(comp[keep], weights=vote[keep], minlength=n_comp)
+    flip = np.where(total < 0, -1.0, 1.0)
+    turn = np.ones(len(rows))
+    turn[keep] = flip[comp[keep]]
+
+    # Three kinds of component keep all their own signs, side included, where the sample
+    # disagrees. (a) Where the tile found thin walls at full density the sample may be too
+    # sparse to see them: its faces then come out parallel, one of them wrong, and its votes
+    # are no guide; such a component needs WALL_TRUST agreement with the sample at the
+    # sample's own points (tile points too). The wall rules have already turned its wall
+    # points away from the other face. (b) A component the tile's own outward check decided
+    # (auto: a closed surface inside the tile, seen at full density) keeps its side against a
+    # sample whose vote says the other. (c) A component wholly inside its tile (no point within
+    # two sample spacings of a side the tile shares with another) is a whole component of
+    # the cloud, oriented at full density as the in-memory run would.
+    doubt = np.zeros(n_comp, dtype=bool)
+    walled = np.asarray(info.get("wall_components", ()), dtype=np.int64)
+    if walled.size:
+        at = np.searchsorted(s_rows, rows)
+        mine = (at < len(s_rows)) & keep
+        mine[mine] = np.asarray(s_rows[at[mine]]) == rows[mine]
+        now = oriented[mine] * turn[mine, None].astype(np.float32)
+        same = np.einsum("ij,ij->i", now, np.asarray(s_nrm[at[mine]], dtype=np.float32)) > 0
+        n_shared = np.bincount(comp[mine], minlength=n_comp)
+        agree = np.bincount(comp[mine], weights=same, minlength=n_comp) / np.maximum(n_shared, 1)
+        doubt[walled] = agree[walled] < WALL_TRUST
+    decided = np.asarray(info.get("outward_votes", np.zeros((n_comp, 2)))).sum(axis=1) > 0
+    doubt |= decided & (total < 0)
+    doubt |= _complete(plan, t, xyz, comp, keep, n_comp, 2.0 * meta["spacing"])
+    trusted = np.ones(len(rows), dtype=bool)
+    trusted[keep] = ~doubt[comp[keep]]
+    turn[~trusted] = 1.0
+
+    n_seg = 0
+    if keep.all() and len(rows) > 1:  # then the segments the sample clearly disagrees with
+        seg = _segments(p64, oriented * turn[:, None].astype(np.float32), np.asarray(info["tree_parent"]))
+        v = vote * turn
+        seg_against = np.bincount(seg, weights=v) < -SEGMENT_AGAINST * np.bincount(seg, weights=np.abs(v))
+        seg_against &= (np.bincount(seg) >= SEGMENT_MIN) & (np.bincount(seg, weights=~trusted) == 0)
+        turn[seg_against[seg]] *= -1.0
+        n_seg = int(np.count_nonzero(seg_against))
+    # last, single points whose sample neighbours all but unanimously disagree
+    point_against = (vote * turn < -POINT_AGAINST * weight) & trusted
+    turn[point_against] *= -1.0
+    stats.update(components=n_comp, flipped_components=int(np.count_nonzero((flip < 0) & ~doubt)),
+                 flipped_segments=n_seg, flipped_points=int(np.count_nonzero(point_against)),
+                 doubted_components=int(np.count_nonzero(doubt)))
+    save_part(oriented_file(plan.work, t), rows, oriented * turn[:, None].astype(np.float32))
     return stats
 
 
 def _orient_tile_task(plan, t: int, spec: OrientSpec):
     """On a Dask worker: `orient_tile` with the worker's thread count."""
-    threads = None
-    try:
-        from distributed import get_worker
+    from .distributed import worker_threads
 
-        threads = get_worker().state.nthreads
-    except (ImportError, ValueError, AttributeError):
-        pass
-    return orient_tile(plan, t, spec, threads)
+    return orient_tile(plan, t, spec, worker_threads())
 
 
 def orient_tiles(plan, spec: OrientSpec, client=None, threads: int | None = None, log=None) -> dict:

@@ -712,6 +712,12 @@ class TilePlan(NamedTuple):
     #: ranges (`bucket_range`: one file per range); None: one file per bucket cell
     ranges: np.ndarray | None = None
 
+    def origin(self, t: int) -> tuple[int, int, float, float]:
+        """Tile `t`'s column, row and its square's lower x-y corner (internal units)."""
+        cell = int(self.cells[t])
+        cx, cy = cell // self.ny, cell % self.ny
+        return cx, cy, self.lo[0] + cx * self.size, self.lo[1] + cy * self.size
+
     def cell_file(self, sub: int) -> str:
         return f"{self.work}/cells/{int(sub)}.bin"
 
@@ -810,8 +816,7 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
     t0 = time.perf_counter()
     cell = int(plan.cells[t])
     workers = threads or -1
-    cx, cy = cell // plan.ny, cell % plan.ny
-    x0, y0 = plan.lo[0] + cx * plan.size, plan.lo[1] + cy * plan.size
+    cx, cy, x0, y0 = plan.origin(t)
     b = plan.boxes[t]  # the square, widened to the points' box as TileGrid.square does
     box = np.array([min(x0, b[0]), max(x0 + plan.size, b[1]), min(y0, b[2]), max(y0 + plan.size, b[3])])
     if plan.reach_k == 0:
@@ -858,12 +863,8 @@ def run_tile(plan: TilePlan, t: int, threads: int | None = None, model=None) -> 
                       h * plan.scale, n_patches, time.perf_counter() - t0)
 
 
-def _save_part(plan: TilePlan, res: TileResult) -> None:
-    save_part(plan.part_file(res.t), res.rows, res.normals)
-
-
 def read_part(path: str, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """A whole part file (`_save_part`): `(m,)` int64 rows, ascending, and `(m, 3)` float32."""
+    """A whole part file (`save_part`): `(m,)` int64 rows, ascending, and `(m, 3)` float32."""
     with open(path, "rb") as fh:
         rows = np.fromfile(fh, dtype="<i8", count=m)
         normals = np.fromfile(fh, dtype="<f4", count=3 * m).reshape(m, 3)
@@ -1563,7 +1564,7 @@ def _run_tiles(plan: TilePlan, client, model, threads, progress) -> dict:
 
     def take(res: TileResult):
         nonlocal number, done_pts
-        _save_part(plan, res)
+        save_part(plan.part_file(res.t), res.rows, res.normals)
         number += 1
         done_pts += int(res.rows.size)
         stats["halo_max"] = max(stats["halo_max"], res.halo)

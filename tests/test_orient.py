@@ -8,6 +8,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
+from synthetic import thin_slab
 
 import sne
 from sne import _core
@@ -113,7 +114,7 @@ def test_guide_transfer_votes_only_over_in_plane_neighbours():
     from sne import _core
     from sne.orient import _transfer_signs
 
-    p, truth = _thin_slab(20000, rng=30)
+    p, truth = thin_slab(20000, rng=30)
     unit = truth.astype(np.float64)
     guide = unit.copy()
     patch = (np.abs(p[:, 2]) > 0.004) & (np.linalg.norm(p[:, :2], axis=1) < 0.15)
@@ -278,25 +279,6 @@ def test_flat_faced_cad_shape_orients_outward_without_extra_work():
     assert t_box < 5 * t_sph, (t_box, t_sph)
 
 
-def _thin_slab(n, rng, half=(0.5, 0.4, 0.005)):
-    """Area-uniform sample of a closed 1 x 0.8 x 0.01 plate with outward normals: at n = 20k
-    its two large faces are ~1.1 sample spacings apart, inside each other's k-neighbourhoods."""
-    rng = np.random.default_rng(rng)
-    ext = np.asarray(half)
-    faces = [(axis, sign) for axis in range(3) for sign in (-1.0, 1.0)]
-    areas = np.array([4 * np.prod(np.delete(ext, axis)) for axis, _ in faces])
-    counts = rng.multinomial(n, areas / areas.sum())
-    pts, nrm = [], []
-    for (axis, sign), m in zip(faces, counts):
-        q = rng.uniform(-ext, ext, (m, 3))
-        q[:, axis] = sign * ext[axis]
-        nr = np.zeros((m, 3))
-        nr[:, axis] = sign
-        pts.append(q)
-        nrm.append(nr)
-    return np.vstack(pts).astype(np.float32), np.vstack(nrm).astype(np.float32)
-
-
 def _thin_shell(n, rng, radius=1.0, thickness=0.02):
     """A hollow ball: spheres of radius 1 and 0.98, outward normals (the inner one's point
     into the cavity, away from the material)."""
@@ -320,7 +302,7 @@ def test_thin_walls_orient_outward(shape):
     if shape == "shell":
         p, truth = _thin_shell(20000, rng=31)
     else:
-        p, truth = _thin_slab(20000, rng=30, half=(0.5, 0.4, 0.005 if shape == "slab" else 0.0099))
+        p, truth = thin_slab(20000, rng=30, half=(0.5, 0.4, 0.005 if shape == "slab" else 0.0099))
     for n in (_random_signs(truth, seed=32), classical_normals(p, "pca", k=30)):
         out, info = sne.orient_normals(p, n, return_info=True)
         assert info["n_wall_points"] > 0.1 * len(p) and len(info["wall_components"]) == 1
@@ -452,7 +434,7 @@ def test_two_touching_balls_are_each_outward(monkeypatch):
 
 def test_thin_walls_have_few_seams():
     # The other side of the same test: a real thin plate and a hollow ball keep their walls.
-    for p, _ in (_thin_slab(20000, rng=30), _thin_shell(20000, rng=31)):
+    for p, _ in (thin_slab(20000, rng=30), _thin_shell(20000, rng=31)):
         n = classical_normals(p, "pca", k=30)
         _, info = sne.orient_normals(p, n, method="mst", return_info=True)
         assert len(info["wall_components"]) == 1 and len(info["double_surface_components"]) == 0
@@ -478,7 +460,7 @@ def test_points_beside_thin_walls_point_away_from_their_centroid():
     # than 0.15 of the neighbourhood radius must point away from it.
     from sne import _core
 
-    p, truth = _thin_slab(3000, rng=50, half=(0.5, 0.4, 0.015))
+    p, truth = thin_slab(3000, rng=50, half=(0.5, 0.4, 0.015))
     n = classical_normals(p, "pca", k=30).astype(np.float32)
     out, _, labels, _, info = _core.orient_mst(p, n, 10, [0.0], 1, True)
     assert len(info["wall_components"]) == 1 and info["n_centroid_components"] == 1
@@ -499,7 +481,7 @@ def test_thin_walls_of_a_large_cloud_are_found_on_a_sample(monkeypatch):
     # test sees its other side nowhere (58 wall points), the 10k sample (1.1 spacings) does.
     import sne.orient as orient_mod
 
-    p, truth = _thin_slab(60000, rng=40, half=(0.5, 0.4, 0.008))
+    p, truth = thin_slab(60000, rng=40, half=(0.5, 0.4, 0.008))
     p = p + np.random.default_rng(41).normal(0, 0.0008, p.shape).astype(np.float32)
     n = classical_normals(p, "pca", k=30)
     out, info = sne.orient_normals(p, n, return_info=True)
@@ -673,7 +655,7 @@ def _wall_thresholds_reference(p, nr, k_near=16, k_far=24):
 
 def test_wall_thresholds_match_numpy():
     # A thin slab (walls everywhere but the rim) beside a noisy sphere (no walls).
-    ps, ts = _thin_slab(1500, rng=40, half=(0.5, 0.4, 0.01))
+    ps, ts = thin_slab(1500, rng=40, half=(0.5, 0.4, 0.01))
     pb, tb = sample_analytic("sphere", 1500, rng=41)
     pb = pb * 0.3 + np.float32([2.0, 0.0, 0.0]) + np.random.default_rng(42).normal(0, 0.003, pb.shape).astype(np.float32)
     p = np.vstack([ps, pb]).astype(np.float32)
@@ -747,7 +729,7 @@ def test_several_distance_weights_keep_the_least_contradicted_tree_per_component
 def test_disagreement_leaves_out_the_edges_across_a_thin_wall():
     # A plate thinner than the k-neighbourhood: outward normals on its two sides point apart
     # across the crossing edges by design, and those must not count against a tree.
-    p, truth = _thin_slab(20000, rng=30)
+    p, truth = thin_slab(20000, rng=30)
     n = _random_signs(truth, seed=33)
     k = 10
     out, _, labels, _, info = _core.orient_mst(p, n, k, [0.0, 0.1], 2, True)
@@ -946,7 +928,7 @@ def test_estimate_sensor_fields_errors(tmp_path, capsys):
 def test_wall_hint_is_checked_and_only_fills_gaps():
     from sne import _core
 
-    p, truth = _thin_slab(20000, rng=30)
+    p, truth = thin_slab(20000, rng=30)
     n = classical_normals(p, "pca", k=30).astype(np.float32)
     with pytest.raises(ValueError, match="wall_hint"):
         _core.orient_mst(p, n, 10, [0.0], 1, True, np.zeros(3, np.float32))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic import thin_slab
 
 import sne
 import sne.orient as orient_module
@@ -46,6 +47,20 @@ def three_objects(n, seed=0):
 
 def outward(normals, truth) -> float:
     return float(np.mean(np.einsum("ij,ij->i", normals, truth) > 0))
+
+
+def alter_orientation(monkeypatch, on_tiles=None, on_sample=None):
+    """`sne.orient_normals` with its output changed by `on_tiles(normals)` in the tiles'
+    calls (they ask for info) and by `on_sample(normals)` in the sample's."""
+    real = orient_module.orient_normals
+
+    def altered(points, normals, method="auto", **kw):
+        out = real(points, normals, method=method, **kw)
+        if kw.get("return_info"):
+            return out if on_tiles is None else (on_tiles(out[0]), *out[1:])
+        return out if on_sample is None else on_sample(out)
+
+    monkeypatch.setattr(orient_module, "orient_normals", altered)
 
 
 @pytest.fixture(scope="module")
@@ -90,15 +105,7 @@ def test_tiles_whose_own_trees_point_inward_are_turned(objects, tmp_path, monkey
     # sample's vote turns every component back.
     path, pts, truth = objects
     monkeypatch.setattr(ot, "ORIENT_SAMPLE", 3000)
-    real = orient_module.orient_normals
-
-    def inward(points, normals, method="auto", **kw):
-        out = real(points, normals, method=method, **kw)
-        if kw.get("return_info"):  # the tiles' call (the sample's asks for no info)
-            return (-out[0], *out[1:])
-        return out
-
-    monkeypatch.setattr(orient_module, "orient_normals", inward)
+    alter_orientation(monkeypatch, on_tiles=lambda n: -n)
     info = estimate_normals_file(path, tmp_path / "t.ply", "pca", 20, tile_size=1.5, orient="auto")
     assert info["orient_flipped_components"] >= info["n_tiles"]
     assert outward(sio.read_cloud(tmp_path / "t.ply").normals, truth) > 0.995
@@ -109,38 +116,15 @@ def test_single_points_a_tile_got_wrong_are_turned_by_the_sample(objects, tmp_pa
     # be segments (SEGMENT_MIN); their sample neighbours disagree unanimously.
     path, pts, truth = objects
     monkeypatch.setattr(ot, "ORIENT_SAMPLE", 3000)
-    real = orient_module.orient_normals
+    def speckled(n):
+        wrong = n.copy()
+        wrong[::50] *= -1.0
+        return wrong
 
-    def speckled(points, normals, method="auto", **kw):
-        out = real(points, normals, method=method, **kw)
-        if kw.get("return_info"):
-            wrong = out[0].copy()
-            wrong[::50] *= -1.0
-            return (wrong, *out[1:])
-        return out
-
-    monkeypatch.setattr(orient_module, "orient_normals", speckled)
+    alter_orientation(monkeypatch, on_tiles=speckled)
     info = estimate_normals_file(path, tmp_path / "t.ply", "pca", 20, tile_size=1.5, orient="auto")
     assert info["orient_flipped_points"] >= 0.9 * len(pts) / 50
     assert outward(sio.read_cloud(tmp_path / "t.ply").normals, truth) > 0.997
-
-
-def thin_slab(n, rng, half=(0.5, 0.4, 0.005)):
-    """Area-uniform sample of a closed 1 x 0.8 x 0.01 plate with outward normals (as in
-    tests/test_orient.py): at 20k points its faces are ~1.1 spacings apart."""
-    rng = np.random.default_rng(rng)
-    ext = np.asarray(half)
-    faces = [(axis, sign) for axis in range(3) for sign in (-1.0, 1.0)]
-    areas = np.array([4 * np.prod(np.delete(ext, axis)) for axis, _ in faces])
-    pts, nrm = [], []
-    for (axis, sign), m in zip(faces, rng.multinomial(n, areas / areas.sum())):
-        q = rng.uniform(-ext, ext, (m, 3))
-        q[:, axis] = sign * ext[axis]
-        nr = np.zeros((m, 3))
-        nr[:, axis] = sign
-        pts.append(q)
-        nrm.append(nr)
-    return np.vstack(pts), np.vstack(nrm)
 
 
 @pytest.mark.parametrize("tile_size", [10.0, 0.4])
@@ -148,7 +132,7 @@ def test_a_sample_too_sparse_for_a_thin_wall_does_not_turn_it(tmp_path, monkeypa
     # The tiles find the plate's walls at full density and orient both faces outward; a 2k
     # sample (3 spacings) cannot, and half its normals are wrong. Walled components that
     # disagree with the sample at its own points keep their signs (WALL_TRUST).
-    p, truth = thin_slab(20000, rng=3)
+    p, truth = thin_slab(20000, rng=3, dtype=np.float64)
     path = tmp_path / "plate.npy"
     np.save(path, p + UTM)
     whole = estimate_normals_file(path, tmp_path / "w.npy", "pca", orient="auto")
@@ -171,13 +155,7 @@ def test_a_component_wholly_inside_its_tile_keeps_its_signs(objects, tmp_path, m
     # made to point inward everywhere turns the cut ones and leaves the whole one outward.
     path, pts, truth = objects
     monkeypatch.setattr(ot, "ORIENT_SAMPLE", 3000)
-    real = orient_module.orient_normals
-
-    def inward_sample(points, normals, method="auto", **kw):
-        out = real(points, normals, method=method, **kw)
-        return out if kw.get("return_info") else -out
-
-    monkeypatch.setattr(orient_module, "orient_normals", inward_sample)
+    alter_orientation(monkeypatch, on_sample=lambda n: -n)
     info = estimate_normals_file(path, tmp_path / "t.ply", "pca", 20, tile_size=4.5, orient="auto")
     assert info["n_tiles"] == 3 and info["orient_doubted_components"] >= 1
     got = sio.read_cloud(tmp_path / "t.ply").normals

@@ -424,20 +424,16 @@ def _tiled_from_file(args: argparse.Namespace, inp: Path) -> bool:
         return True
     limit = parse_memory(args.memory_limit) if args.memory_limit is not None else default_memory_limit()
     size = inp.stat().st_size
-    # mst and auto without a given sensor position build the k-NN graph and trees
-    graph = args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None)
-    if whole_cloud_bytes(0, args.method, size) > limit and not graph:
+    if whole_cloud_bytes(0, args.method, size) > limit:
         return True
     n = file_points_hint(inp, size)
-    need = whole_cloud_bytes(n, args.method, size)
-    if graph:
-        need_graph = whole_cloud_bytes(n, args.method, size, orient_graph=True)
-        if need_graph <= limit:
-            return False
-        if args.orient == "auto" and _file_sensor(args, inp) is not None:
-            return need > limit  # auto turns the normals towards the file's sensor positions: no graph
-        return True
-    return need > limit
+    # mst and auto without a given sensor position build the k-NN graph and trees (auto
+    # with the file's own sensor positions turns the normals towards them: no graph)
+    graph = args.orient == "mst" or (args.orient == "auto" and args.viewpoint is None)
+    if graph and whole_cloud_bytes(n, args.method, size, orient_graph=True) > limit:
+        if args.orient == "mst" or _file_sensor(args, inp) is None:
+            return True
+    return whole_cloud_bytes(n, args.method, size) > limit
 
 
 def _file_sensor(args: argparse.Namespace, inp: Path):
