@@ -131,7 +131,8 @@ def main():
                     n = classical_normals(p, "pca", k=30).astype(np.float32)
                     auto, unchecked, plain, info = orient_ways(p, n)
                     kind = "pair" if cloud.startswith("pair") else "double" if cloud.startswith("double") else "ordinary"
-                    if not len(info["wall_seam_rate"]) and kind != "pair":
+                    if not len(info["wall_seam_rate"]) and not len(info.get("noisy_wall_components", [])) \
+                            and kind != "pair":
                         continue  # no walled component: all three are the plain tree
                     o3 = open3d_orient(p, n, 10, args.o3d_timeout)[0] if kind != "ordinary" else None
                     score = outward if kind == "pair" else consistent

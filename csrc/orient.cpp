@@ -70,6 +70,9 @@ struct Graph {
   // Thin walls: per point, (p - c) . n / d, c the centroid of the point and its
   // kCentroidK nearest, d the distance to the last of them (0 where undefined), and d.
   std::vector<float> centroid_side, centroid_radius;
+  // Thin walls: the bimodality probes (wall_bimodality), rows and scores.
+  std::vector<int64_t> probe_rows;
+  std::vector<double> probe_score;
 };
 
 constexpr float kInlierReach = 10.0f;
@@ -87,7 +90,7 @@ constexpr float kInlierReach = 10.0f;
 constexpr size_t kWallNear = 16;
 constexpr size_t kWallFar = 24;
 constexpr size_t kWallMinGroup = 3;
-constexpr double kWallMinZ = 6.0;
+constexpr double kWallMinZ = 6.0;  // the default; orient_mst(wall_z=) for noisy walls
 constexpr double kWallMinSeparation = 0.2;
 constexpr double kWallMinCluster = 0.2;
 constexpr float kWallParallel = 0.8;  // |n_i . n_j| of the far group's points, >= (37 deg)
@@ -124,10 +127,9 @@ void check_cloud(const farray& pts, const farray& nrm) {
 // LeafTree (leaftree.h) builds in parallel and searches a leaf's points together;
 // the nanoflann tree's single-threaded build and one-query-at-a-time search made
 // this kNN the part of orient_mst that grew fastest with n (14x from 100k to 1M).
-std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
+std::vector<uint32_t> knn_rows(const LeafTree& tree, size_t n, size_t k, int nw) {
   std::vector<uint32_t> nb(n * k);
   const size_t kq = k + 1;
-  LeafTree tree(p, n, nw);
   const uint32_t* id = tree.ids();
   parallel_for(tree.leaves(), nw, 16, [&](size_t lb, size_t le) {
     LeafTree::Batch b;
@@ -154,12 +156,16 @@ std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
   return nb;
 }
 
+std::vector<uint32_t> knn_rows(const float* p, size_t n, size_t k, int nw) {
+  return knn_rows(LeafTree(p, n, nw), n, k, nw);
+}
+
 // Wall thresholds (Graph::wall) from k-NN rows of width kr (kr >= kWallFar, or all the
 // cloud has): the wall test at kWallNear neighbours, and where it fails at kWallFar
 // (a wall 2-3 spacings thick has its other side beyond the 16 nearest); see the
 // constants above.
 std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, size_t kr,
-                                   const std::vector<uint32_t>& nb, int nw) {
+                                   const std::vector<uint32_t>& nb, int nw, double min_z = kWallMinZ) {
   const float nan = std::numeric_limits<float>::quiet_NaN();
   std::vector<float> thr(n, nan);
   const size_t k_near = std::min(kWallNear, kr), k_far = std::min(kWallFar, kr);
@@ -207,7 +213,7 @@ std::vector<float> wall_thresholds(const float* p, const float* nr, size_t n, si
           best_sep = mr - ml;
         }
       }
-      if (!(best > kWallMinZ && best_sep > kWallMinSeparation * dk)) return nan;
+      if (!(best > min_z && best_sep > kWallMinSeparation * dk)) return nan;
       const double split = 0.5 * (o[best_s - 1] + o[best_s]);
       // The other side of a wall is parallel; a crease's other face is not (sharp
       // normals turn there, and its offsets can pass for a second group).
@@ -271,16 +277,162 @@ std::vector<float> centroid_sides(const float* p, const float* nr, size_t n, siz
   return side;
 }
 
+// Noisy thin walls (policy: sne/orient.py, _noisy_wall_components). Where noise blurs a
+// wall's two sides together, the 2-means split of 16-24 raw offsets falls short of the wall
+// test, but over more neighbours the residuals of their offsets off a fitted quadric are still
+// bimodal (a wall's two sides), where one noisy sheet gives one Gaussian. For each point of
+// `probes` leaves of the LeafTree, spread evenly over the cloud (the leaves' order is
+// spatially coherent, a leaf 8-16 points): its neighbourhood (itself and its k nearest others), the offsets o along
+// its normal, the least-squares quadric o ~ c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2 in its
+// tangent frame (u, v over the distance r to the last neighbour), and the 2-means split of the
+// residuals (least within-group sum of squares, groups of >= kWallMinGroup). The result is
+// the separation of the two groups' means in pooled deviations, or 0 where they are closer
+// than min_separation * r or fewer than half of the far group's normals (the group the point
+// is not in) are parallel to its own (|cos| >= kWallParallel; a crease's other face is not).
+// rows (M,): the probed points; score (M,): their separations.
+void wall_bimodality(const LeafTree& tree, const float* P, const float* N, size_t n, size_t probes, size_t k,
+                     double min_separation, int nw, std::vector<int64_t>& rows, std::vector<double>& score) {
+    const uint32_t* id = tree.ids();
+    const size_t L = tree.leaves();
+    const size_t M = std::min(probes, L);
+    std::vector<size_t> first(M + 1, 0);  // probe s covers output rows first[s] .. first[s + 1]
+    for (size_t s = 0; s < M; ++s) {
+      const size_t j = std::min(L - 1, static_cast<size_t>((double(s) + 0.5) * double(L) / double(M)));
+      first[s + 1] = first[s] + (j + 1 < L ? tree.leaf_begin(j + 1) : n) - tree.leaf_begin(j);
+    }
+    rows.resize(first[M]);
+    score.assign(first[M], 0.0);
+    const size_t K = k + 1, kq = k + 1;
+    parallel_for(M, nw, 8, [&](size_t lo, size_t hi) {
+      LeafTree::Batch b;
+      std::vector<uint32_t> nb(K);
+      std::vector<double> o(K), uu(K), vv(K), res(K), sorted(K), c1(K + 1), c2(K + 1);
+      std::vector<size_t> order(K);
+      for (size_t s = lo; s < hi; ++s) {
+        const size_t j = std::min(L - 1, static_cast<size_t>((double(s) + 0.5) * double(L) / double(M)));
+        tree.search_leaf(j, kq, b);
+        for (size_t lane = 0; lane < b.m; ++lane) {
+        const size_t out = first[s] + lane;
+        const size_t i = id[tree.leaf_begin(j) + lane];
+        rows[out] = static_cast<int64_t>(i);
+        const uint32_t* pos = b.pos(lane);
+        nb[0] = static_cast<uint32_t>(i);
+        size_t t = 1;
+        for (size_t r = 0; r < kq && t < K; ++r)
+          if (id[pos[r]] != i) nb[t++] = id[pos[r]];
+        if (t < K) continue;  // fewer than k others (duplicates of i fill the tree)
+        const double nx = N[3 * i], ny = N[3 * i + 1], nz = N[3 * i + 2];
+        // tangent frame: u = n x helper, v = n x u (the reference's construction)
+        const double hx = std::fabs(nx) < 0.9 ? 1.0 : 0.0, hy = std::fabs(nx) < 0.9 ? 0.0 : 1.0;
+        double ux = ny * 0.0 - nz * hy, uy = nz * hx - nx * 0.0, uz = nx * hy - ny * hx;
+        const double ul = std::sqrt(ux * ux + uy * uy + uz * uz);
+        ux /= ul, uy /= ul, uz /= ul;
+        const double vx = ny * uz - nz * uy, vy = nz * ux - nx * uz, vz = nx * uy - ny * ux;
+        const double px = P[3 * i], py = P[3 * i + 1], pz = P[3 * i + 2];
+        const float* pl = P + 3 * size_t(nb[K - 1]);
+        const double r = std::sqrt((pl[0] - px) * (pl[0] - px) + (pl[1] - py) * (pl[1] - py) + (pl[2] - pz) * (pl[2] - pz));
+        const double scale = std::max(r, 1e-30);
+        double A[6][6] = {}, rhs[6] = {};
+        for (size_t q = 0; q < K; ++q) {
+          const float* pj = P + 3 * size_t(nb[q]);
+          const double dx = double(pj[0]) - px, dy = double(pj[1]) - py, dz = double(pj[2]) - pz;
+          uu[q] = (dx * ux + dy * uy + dz * uz) / scale;
+          vv[q] = (dx * vx + dy * vy + dz * vz) / scale;
+          o[q] = dx * nx + dy * ny + dz * nz;
+          const double f[6] = {1.0, uu[q], vv[q], uu[q] * uu[q], uu[q] * vv[q], vv[q] * vv[q]};
+          for (int a = 0; a < 6; ++a) {
+            rhs[a] += f[a] * o[q];
+            for (int c = 0; c <= a; ++c) A[a][c] += f[a] * f[c];
+          }
+        }
+        // Cholesky of the (regularised) normal equations, then the two triangular solves
+        double Lm[6][6] = {};
+        bool ok = true;
+        for (int a = 0; a < 6 && ok; ++a) {
+          for (int c = 0; c <= a; ++c) {
+            double sum = A[a][c] + (a == c ? 1e-9 : 0.0);
+            for (int e = 0; e < c; ++e) sum -= Lm[a][e] * Lm[c][e];
+            if (a == c) {
+              if (!(sum > 0)) ok = false;
+              else Lm[a][a] = std::sqrt(sum);
+            } else {
+              Lm[a][c] = sum / Lm[c][c];
+            }
+          }
+        }
+        if (!ok) continue;
+        double y[6], coef[6];
+        for (int a = 0; a < 6; ++a) {
+          double sum = rhs[a];
+          for (int e = 0; e < a; ++e) sum -= Lm[a][e] * y[e];
+          y[a] = sum / Lm[a][a];
+        }
+        for (int a = 5; a >= 0; --a) {
+          double sum = y[a];
+          for (int e = a + 1; e < 6; ++e) sum -= Lm[e][a] * coef[e];
+          coef[a] = sum / Lm[a][a];
+        }
+        for (size_t q = 0; q < K; ++q)
+          res[q] = o[q] - (coef[0] + coef[1] * uu[q] + coef[2] * vv[q] + coef[3] * uu[q] * uu[q] +
+                           coef[4] * uu[q] * vv[q] + coef[5] * vv[q] * vv[q]);
+        for (size_t q = 0; q < K; ++q) order[q] = q;
+        std::stable_sort(order.begin(), order.end(), [&](size_t a, size_t c) { return res[a] < res[c]; });
+        c1[0] = c2[0] = 0;
+        size_t self_rank = 0;
+        for (size_t q = 0; q < K; ++q) {
+          sorted[q] = res[order[q]];
+          if (order[q] == 0) self_rank = q;
+          c1[q + 1] = c1[q] + sorted[q];
+          c2[q + 1] = c2[q] + sorted[q] * sorted[q];
+        }
+        double best_ss = std::numeric_limits<double>::infinity(), best_sep = 0;
+        size_t cut = 0;
+        for (size_t c = kWallMinGroup; c + kWallMinGroup <= K; ++c) {
+          const double ml = c1[c] / double(c), mr = (c1[K] - c1[c]) / double(K - c);
+          const double ss = (c2[c] - double(c) * ml * ml) + (c2[K] - c2[c] - double(K - c) * mr * mr);
+          if (ss < best_ss) {
+            best_ss = ss;
+            best_sep = mr - ml;
+            cut = c;
+          }
+        }
+        if (cut == 0 || !(best_sep >= min_separation * r)) continue;
+        const bool self_low = self_rank < cut;
+        size_t far = 0, parallel = 0;
+        for (size_t q = 0; q < K; ++q) {
+          if ((q < cut) == self_low) continue;  // sorted position q in the point's own group
+          const float* nj = N + 3 * size_t(nb[order[q]]);
+          ++far;
+          parallel += std::fabs(nx * nj[0] + ny * nj[1] + nz * nj[2]) >= kWallParallel;
+        }
+        if (2 * parallel < far) continue;
+        score[out] = best_sep / std::sqrt(std::max(best_ss / double(K - 2), 1e-300));
+        }
+      }
+    });
+}
+
+// The bimodality probes orient_mst(thin_walls) runs on its graph's tree (info
+// "bimodality_rows", "bimodality"): ~150 leaves, about 1800 points, a few ms at any size.
+constexpr size_t kProbeLeaves = 150;
+constexpr size_t kProbeK = 48;
+constexpr double kProbeSeparation = 0.15;
+
 // Symmetrised graph: edge {i, j} for j in knn(i), kept once -- by the smaller
 // index when the relation is mutual, else by the point that lists the other.
 // Edges come out in a deterministic order (by i, then neighbour rank).
-Graph build_graph(const float* p, const float* nr, size_t n, size_t k, int nw, bool walls = false) {
+Graph build_graph(const float* p, const float* nr, size_t n, size_t k, int nw, bool walls = false,
+                  double wall_z = kWallMinZ) {
   std::vector<uint32_t> nb;
   std::vector<float> wall, side, side_radius;
+  std::vector<int64_t> probe_rows;
+  std::vector<double> probe_score;
   if (walls) {  // the wall test looks at up to kWallFar neighbours (or k, if more); the graph at k
     const size_t kw = std::min(std::max(k, kWallFar), n - 1);
-    std::vector<uint32_t> wide = knn_rows(p, n, kw, nw);
-    wall = wall_thresholds(p, nr, n, kw, wide, nw);
+    const LeafTree tree(p, n, nw);
+    std::vector<uint32_t> wide = knn_rows(tree, n, kw, nw);
+    if (n > kProbeK) wall_bimodality(tree, p, nr, n, kProbeLeaves, kProbeK, kProbeSeparation, nw, probe_rows, probe_score);
+    wall = wall_thresholds(p, nr, n, kw, wide, nw, wall_z);
     // Only where the test found walls (the rule runs in walled components only); hints
     // from a sample come later, and their components' walls are too thick for the rule.
     if (std::any_of(wall.begin(), wall.end(), [](float t) { return !std::isnan(t); }))
@@ -342,6 +494,8 @@ Graph build_graph(const float* p, const float* nr, size_t n, size_t k, int nw, b
   g.wall = std::move(wall);
   g.centroid_side = std::move(side);
   g.centroid_radius = std::move(side_radius);
+  g.probe_rows = std::move(probe_rows);
+  g.probe_score = std::move(probe_score);
   g.a.resize(E);
   g.b.resize(E);
   g.cost.resize(E);
@@ -540,13 +694,14 @@ void disagreement(const Graph& g, const float* o, const int64_t* label, const st
 }
 
 py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::vector<float>& distance_weights,
-                     int workers, bool thin_walls, std::optional<farray> wall_hint) {
+                     int workers, bool thin_walls, std::optional<farray> wall_hint, double wall_z) {
   check_cloud(pts, nrm);
   const size_t n = static_cast<size_t>(pts.shape(0));
   if (wall_hint) require_shape(*wall_hint, "wall_hint", {static_cast<py::ssize_t>(n)});
   const float* hint = wall_hint && thin_walls ? wall_hint->data() : nullptr;
   if (k < 1 || (n > 1 && k >= n)) throw std::invalid_argument("k must be in [1, n_points - 1], got " + std::to_string(k));
   if (distance_weights.empty()) throw std::invalid_argument("distance_weights must not be empty");
+  if (!(wall_z > 0) || !std::isfinite(wall_z)) throw std::invalid_argument("wall_z must be finite and > 0");
   for (const float w : distance_weights)
     if (!(w >= 0) || !std::isfinite(w)) throw std::invalid_argument("distance_weights must be finite and >= 0");
   const size_t W = distance_weights.size();
@@ -571,6 +726,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
   float median_knn_radius = 0;
   float inlier_lo[3] = {P[0], P[1], P[2]}, inlier_hi[3] = {P[0], P[1], P[2]};
   std::vector<int64_t> wall_components;
+  std::vector<int64_t> probe_rows;  // thin walls: the bimodality probes (wall_bimodality)
+  std::vector<double> probe_score;
   std::vector<int64_t> choice;    // per component, the index of the weight whose tree it kept
   std::vector<double> contradiction;  // (W, C) disagreement() of each weight's orientation
   std::vector<float> first;  // the first weight's orientation, kept where walled components chose another
@@ -582,7 +739,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
     py::gil_scoped_release release;
     Graph g;
     if (n > 1) {
-      g = build_graph(P, N, n, k, nw, thin_walls);
+      g = build_graph(P, N, n, k, nw, thin_walls, wall_z);
       if (thin_walls) {
         for (size_t i = 0; i < n; ++i) {
           ws[i] = std::isnan(g.wall[i]) ? 0 : 1;
@@ -597,6 +754,8 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       std::copy(g.inlier_hi, g.inlier_hi + 3, inlier_hi);
     }
     n_edges = g.cost.size();
+    probe_rows = std::move(g.probe_rows);
+    probe_score = std::move(g.probe_score);
     median_knn_radius = g.median_knn_radius;
     if (n > 1) std::copy(g.knn_sq.begin(), g.knn_sq.end(), knn_sq.mutable_data());
     else if (n == 1) knn_sq.mutable_data()[0] = 0.0f;
@@ -994,6 +1153,12 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
       std::memcpy(wc.mutable_data(), wall_components.data(), wall_components.size() * sizeof(int64_t));
     info["wall_components"] = wc;
     info["wall_source"] = wall_source;
+    py::array_t<int64_t> pr(static_cast<py::ssize_t>(probe_rows.size()));
+    py::array_t<double> ps(static_cast<py::ssize_t>(probe_score.size()));
+    std::copy(probe_rows.begin(), probe_rows.end(), pr.mutable_data());
+    std::copy(probe_score.begin(), probe_score.end(), ps.mutable_data());
+    info["bimodality_rows"] = pr;
+    info["bimodality"] = ps;
     bool other = false;
     for (const int64_t c : wall_components) other = other || choice[size_t(c)] != 0;
     if (other) {
@@ -1005,11 +1170,34 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
   return py::make_tuple(out, conf, label, parent, info);
 }
 
+py::tuple orient_wall_bimodality(const farray& pts, const farray& nrm, size_t probes, size_t k,
+                                 double min_separation, int workers) {
+  check_cloud(pts, nrm);
+  const size_t n = static_cast<size_t>(pts.shape(0));
+  if (k < 2 * kWallMinGroup || k >= n) throw std::invalid_argument("k must be in [6, n_points - 1], got " + std::to_string(k));
+  if (probes < 1) throw std::invalid_argument("probes must be >= 1");
+  require_coordinates(pts.data(), n, "points");
+  const int nw = resolve_workers(workers);
+  std::vector<int64_t> rows;
+  std::vector<double> score;
+  {
+    py::gil_scoped_release release;
+    LeafTree tree(pts.data(), n, nw);
+    wall_bimodality(tree, pts.data(), nrm.data(), n, probes, k, min_separation, nw, rows, score);
+  }
+  py::array_t<int64_t> r_out(static_cast<py::ssize_t>(rows.size()));
+  py::array_t<double> z_out(static_cast<py::ssize_t>(rows.size()));
+  std::copy(rows.begin(), rows.end(), r_out.mutable_data());
+  std::copy(score.begin(), score.end(), z_out.mutable_data());
+  return py::make_tuple(r_out, z_out);
+}
+
 // The wall thresholds alone (for tests and diagnostics): (N,) float32, NaN off walls.
-py::array_t<float> orient_walls(const farray& pts, const farray& nrm, int workers) {
+py::array_t<float> orient_walls(const farray& pts, const farray& nrm, int workers, double wall_z) {
   check_cloud(pts, nrm);
   const size_t n = static_cast<size_t>(pts.shape(0));
   if (n < 2) throw std::invalid_argument("points: need at least 2");
+  if (!(wall_z > 0) || !std::isfinite(wall_z)) throw std::invalid_argument("wall_z must be finite and > 0");
   const size_t k = std::min(kWallFar, n - 1);
   require_coordinates(pts.data(), n, "points");
   const int nw = resolve_workers(workers);
@@ -1017,7 +1205,7 @@ py::array_t<float> orient_walls(const farray& pts, const farray& nrm, int worker
   {
     py::gil_scoped_release release;
     const std::vector<uint32_t> nb = knn_rows(pts.data(), n, k, nw);
-    const std::vector<float> w = wall_thresholds(pts.data(), nrm.data(), n, k, nb, nw);
+    const std::vector<float> w = wall_thresholds(pts.data(), nrm.data(), n, k, nb, nw, wall_z);
     std::memcpy(out.mutable_data(), w.data(), n * sizeof(float));
   }
   return out;
@@ -1147,7 +1335,7 @@ void register_orient(py::module_& m) {
         "each undirected edge once, cost 1 - |n_i.n_j| + distance_weight * d / mean(d)");
   m.def("orient_mst", &orient_mst, py::arg("points"), py::arg("normals"), py::arg("k"),
         py::arg("distance_weights"), py::arg("workers"), py::arg("thin_walls") = false,
-        py::arg("wall_hint") = py::none(),
+        py::arg("wall_hint") = py::none(), py::arg("wall_z") = kWallMinZ,
         "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
         "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): "
         "Hoppe MST sign propagation per component, one forest per distance weight (edge cost "
@@ -1157,12 +1345,23 @@ void register_orient(py::module_& m) {
         "thin_walls: wall points seed their components and wall-crossing edges flip the sign; "
         "wall_hint (N,) float32: wall thresholds found elsewhere (NaN: none), used where this test finds none "
         "(info wall_source (N,) uint8: 0 no wall point, 1 found by this test, 2 from wall_hint; "
+        "bimodality_rows (M,) int64, bimodality (M,) float64: orient_wall_bimodality's probes, ~150 leaves "
+        "at k=48, on the graph's own kd-tree; "
         "wall_first_oriented (N,3) float32: the first weight's orientation, present where a walled component "
-        "kept another weight's)");
+        "kept another weight's); wall_z: the wall test's separation in pooled deviations (default 6; lower "
+        "finds walls blurred by noise)");
+  m.def("orient_wall_bimodality", &orient_wall_bimodality, py::arg("points"), py::arg("normals"),
+        py::arg("probes"), py::arg("k"), py::arg("min_separation"), py::arg("workers"),
+        "(N,3), (N,3) unit -> (rows (M,) int64, score (M,) float64), M = min(probes, leaves): for one point "
+        "of each of `probes` kd-tree leaves spread over the cloud, the 2-means separation (pooled deviations) "
+        "of the residuals of its k nearest and itself off a quadric fit to their offsets along its normal; 0 "
+        "where the groups are closer than min_separation x the k-th neighbour distance or the far group is "
+        "not mostly parallel");
   m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
+        py::arg("wall_z") = kWallMinZ,
         "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "
         "side of a thin wall from the other (the far side has its sign), NaN where the point is no wall "
-        "point; the test orient_mst(thin_walls=True) runs (16, then 24 neighbours)");
+        "point; the test orient_mst(thin_walls=True) runs (16, then 24 neighbours), at wall_z pooled deviations");
   m.def("orient_outward_votes", &orient_outward_votes, py::arg("points"), py::arg("normals"),
         py::arg("labels"), py::arg("n_components"), py::arg("cell"), py::arg("dilate"),
         py::arg("max_steps"), py::arg("workers"),

@@ -86,6 +86,19 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     other and the grid abstains. Other components are oriented exactly as without the
     option. Walls thinner than about 2-3 noise
     deviations are not told apart (measured in bench/RESULTS.md, Orientation).
+    Noisy walls: with noise a third of the wall's thickness, the sides' offsets blur
+    together over 16-24 neighbours and the test (6 pooled deviations) finds few wall
+    points, but over 48 neighbours the residuals of the offsets off a fitted quadric are
+    still two groups (`_core.orient_wall_bimodality`, ~1800 probes on the graph's kd-tree).
+    A component whose probes' median separation reaches 3.3 deviations (one noisy sheet:
+    ~2.8) is oriented again with the wall test at 3.5 and keeps that result if it is walled
+    there and its seam rate (below) is under 5 % (round.stl at 10k points, low noise: 53.5
+    -> 95.8 %; walled components found at 6 gain too, box.STL 93.8 -> 95.2 %). Info:
+    `wall_bimodality` (per component, NaN where not judged), `noisy_wall_components`.
+    A cloud with a wall sample (below) also runs the probes on the sample; where they reach
+    the gate, the sample's walls found at 3.5 go to every component they reach on 10 % of
+    its points, the cloud's own test staying at 6 (round.stl at 100k points, low noise: 53.4
+    -> 93.1 %).
     After the tree, where a walled component's walls are thinner than a 10-neighbourhood
     (the median wall threshold, about half the wall's thickness, under the distance to
     the 10th neighbour), its points that are not wall points but whose neighbourhood
@@ -184,6 +197,25 @@ _SEAM_CHORD = 0.2  # and whose chord stays this close to both tangent planes (sn
 _SEAM_MAX = 0.02
 _SEAM_MIN_EDGES = 200  # fewer coplanar edges: no verdict, the walls stand
 _SEAM_CHUNK = 1 << 19  # graph edges per step of the seam count
+# Noisy thin walls: where the noise is a third of the wall's thickness (round.stl at 10k
+# points and 0.12 % noise: 0.005 thick, the sides' offsets 3.3 deviations apart), the 2-means
+# split of 16-24 offsets falls short of the wall test's 6 deviations and no wall is found
+# (53 % consistent). Over 48 neighbours the residuals of the offsets off a quadric are still
+# bimodal (orient_mst's `bimodality` probes: 0 where the groups are closer than 0.15 x the
+# neighbourhood radius or the far group is not mostly parallel, as at a crease). Their median
+# per component, at 10k points over the 336 test/val/train clouds of bench/RESULTS.md
+# ("Noisy thin walls"): 3.62 on that cloud, 4.2-9.5 on the clouds walled already, at most
+# 2.83 on every other cloud but chair_model's (a soup of 12,747 bodies, 3.06-3.34), the null
+# of one Gaussian sheet ~2.78. A component at _NOISY_GATE or more is oriented again with the
+# wall test at _NOISY_WALL_Z, and keeps that if walled there with a seam rate under
+# _SEAM_MAX_NOISY (noise adds seams: 3.0 % on that cloud); double surfaces are left out.
+_PROBE_LEAVES, _PROBE_K, _PROBE_SEPARATION = 150, 48, 0.15  # as orient_mst's probes
+_DEFAULT_WALL_Z = 6.0  # the wall test's threshold (orient_mst's kWallMinZ)
+_WALL_SHARE = 0.1  # of a component's points wall points, for the wall rules (orient_mst's kWallMinShare)
+_NOISY_MIN_PROBES = 100  # of the ~1800 probes: a component of ~6 % of the cloud
+_NOISY_GATE = 3.3
+_NOISY_WALL_Z = 3.5
+_SEAM_MAX_NOISY = 0.05
 # Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
 _SPLIT_SHARE = 0.2
 _SPLIT_MIN_PIECE = 20  # smaller tree pieces do not decide on their own votes
@@ -368,12 +400,13 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
 
 
 def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int):
-    """`(hint, sample)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on a random
-    `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point is a wall
-    point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
+    """`(hint, sample, noisy_hint)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on
+    a random `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point
+    is a wall point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
     moves by the point's offset and turns with its normal's sign; sample: `(indices
-    (WALL_SAMPLE,) int64 sorted, their normals (WALL_SAMPLE, 3) float32)`. `(None, None)` when
-    the sample has no walls."""
+    (WALL_SAMPLE,) int64 sorted, their normals (WALL_SAMPLE, 3) float32)`; noisy_hint: the same from the wall test at
+    `_NOISY_WALL_Z` where the sample's bimodality probes reach `_NOISY_GATE` (noisy walls, see the constants), else
+    None. `(None, None, None)` when the sample has no walls at either test."""
     from .classical import classical_normals
 
     m = pts.shape[0]
@@ -383,20 +416,25 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int)
     # smooth as the wall test expects at that spacing (with the cloud's k=30 normals of 100k
     # points it found 432 wall points on box.STL low noise, with these 4851).
     sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
-    sn = np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32)
-    th = core.orient_walls(sp, np.ascontiguousarray(sn), nthreads)
-    if not np.isfinite(th).any():
-        return None, None
+    sn = np.ascontiguousarray(np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32))
+    _, score = core.orient_wall_bimodality(sp, sn, _PROBE_LEAVES, _PROBE_K, _PROBE_SEPARATION, nthreads)
+    noisy = len(score) >= _NOISY_MIN_PROBES and float(np.median(score)) >= _NOISY_GATE
+    tests = [core.orient_walls(sp, sn, nthreads)] + ([core.orient_walls(sp, sn, nthreads, _NOISY_WALL_Z)] if noisy else [])
+    if not any(np.isfinite(th).any() for th in tests):
+        return None, None, None
     _, near = core.KDTree(sp, 16).query(pts, 1, nthreads)
     near = np.asarray(near, dtype=np.int64).reshape(-1)
-    t = th[near].astype(np.float64)
     ns = sn[near].astype(np.float64)
     cos = np.einsum("ij,ij->i", normals.astype(np.float64), ns)
     off = np.einsum("ij,ij->i", pts.astype(np.float64) - pts[pick][near], ns)
-    ok = np.isfinite(t) & (np.abs(cos) >= 0.8) & (off * np.sign(t) < _WALL_SAME_SIDE * np.abs(t))
-    hint = np.full(m, np.nan, dtype=np.float32)
-    hint[ok] = (np.sign(cos[ok]) * (t[ok] - off[ok])).astype(np.float32)
-    return hint, (pick, sn)
+    hints = []
+    for th in tests:
+        t = th[near].astype(np.float64)
+        ok = np.isfinite(t) & (np.abs(cos) >= 0.8) & (off * np.sign(t) < _WALL_SAME_SIDE * np.abs(t))
+        hint = np.full(m, np.nan, dtype=np.float32)
+        hint[ok] = (np.sign(cos[ok]) * (t[ok] - off[ok])).astype(np.float32)
+        hints.append(hint)
+    return hints[0], (pick, sn), (hints[1] if noisy else None)
 
 
 def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -447,7 +485,8 @@ def _coplanar_edges(pts: np.ndarray, unit: np.ndarray, a: np.ndarray, b: np.ndar
 
 
 def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
-                walled: np.ndarray, n_comp: int, k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
+                walled: np.ndarray, n_comp: int, k: int, workers: int,
+                limit: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per walled component (`walled` `(W,)` int64 labels): the seam rate `(W,)` float64, the
     share of its coplanar, parallel k-NN edges whose oriented normals are opposite, and the
     bool mask `(W,)` of the components whose rate marks a double surface, not a wall."""
@@ -470,19 +509,20 @@ def _wall_seams(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, l
         seams += np.bincount(lab, weights=seam, minlength=n_comp)
     count, seams = count[walled], seams[walled]
     rate = seams / np.maximum(count, 1)
-    return rate, (count >= _SEAM_MIN_EDGES) & (rate > _SEAM_MAX)
+    return rate, (count >= _SEAM_MIN_EDGES) & (rate > (_SEAM_MAX if limit is None else limit))
 
 
 def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarray, labels: np.ndarray,
                      walled: np.ndarray, n_comp: int, source: np.ndarray, sample,
-                     k: int, workers: int) -> tuple[np.ndarray, np.ndarray]:
+                     k: int, workers: int, limit: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """`_wall_seams` at the scale the walls were found at. A component whose wall points came
     mostly from the sample (`source` 2: walls a few of the cloud's spacings thick) is judged on
     the sample (`_sample_wall_hint`'s `(indices, normals)` or None), with its own normals signed by the
     cloud's orientation there: the 10k-point spacing and the smoother normals the seam limit
     was measured with. The seams of two scans that cross are a line, so over the cloud's
     denser graph their share falls with the density (a 300k-point double ball with an
-    8-spacing gap: 1.2 %, 6.9 % on the sample)."""
+    8-spacing gap: 1.2 %, 6.9 % on the sample). `limit`: the largest seam rate of a wall (default
+    `_SEAM_MAX`)."""
     rate = np.zeros(len(walled))
     double = np.zeros(len(walled), dtype=bool)
     by_sample = np.zeros(len(walled), dtype=bool)
@@ -496,12 +536,67 @@ def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarr
         pick, sn = pick[sure], sample_normals[sure]
         signed = (sn * np.where(along[sure] < 0, -1.0, 1.0)[:, None]).astype(np.float32)
         r, d = _wall_seams(core, np.ascontiguousarray(pts[pick]), np.ascontiguousarray(sn), signed, labels[pick],
-                           walled, n_comp, k, workers)
+                           walled, n_comp, k, workers, limit)
         rate[by_sample], double[by_sample] = r[by_sample], d[by_sample]
     if not by_sample.all():
-        r, d = _wall_seams(core, pts, unit, oriented, labels, walled, n_comp, k, workers)
+        r, d = _wall_seams(core, pts, unit, oriented, labels, walled, n_comp, k, workers, limit)
         rate[~by_sample], double[~by_sample] = r[~by_sample], d[~by_sample]
     return rate, double
+
+
+def _noisy_wall_components(labels: np.ndarray, candidates: np.ndarray, probe_rows: np.ndarray,
+                           probe_score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Of the component labels `candidates` `(C',)`, those whose bimodality probes
+    (orient_mst's info `bimodality_rows` `(M,)` int64 and `bimodality` `(M,)` float64, see
+    `_core.orient_wall_bimodality`) have a median of at least `_NOISY_GATE`, over at least
+    `_NOISY_MIN_PROBES` probes; and every candidate's median `(C',)` (NaN: too few probes)."""
+    at = labels[probe_rows]
+    medians = np.full(len(candidates), np.nan)
+    for i, c in enumerate(candidates):
+        score = probe_score[at == c]
+        if len(score) >= _NOISY_MIN_PROBES:
+            medians[i] = float(np.median(score))
+    return candidates[medians >= _NOISY_GATE], medians
+
+
+def _noisy_walls(core, pts: np.ndarray, unit: np.ndarray, k: int, weights, workers: int, hint, noisy_hint, sample,
+                 labels: np.ndarray, n_comp: int, probe_rows: np.ndarray, probe_score: np.ndarray,
+                 doubles: np.ndarray):
+    """The second wall test (see the constants above), over the points `pts` `(M, 3)` and
+    normals `unit` `(M, 3)` orient_mst ran on, with its `labels` `(M,)`. Candidates: the
+    components that are no double surface (`doubles`), whose bimodality probes
+    (`probe_rows` `(P,)`, `probe_score` `(P,)`) reach `_NOISY_GATE`, or that `noisy_hint`
+    (`_sample_wall_hint`'s, None: no noisy walls on the sample) reaches on `_WALL_SHARE` of
+    their points. They are oriented again (the wall test at `_NOISY_WALL_Z` where the
+    cloud's probes decided, else at the default with the sample's noisy walls) and kept
+    where walled with a seam rate under `_SEAM_MAX_NOISY`. Returns the probes' median per
+    component `(C,)` (NaN where not judged), the kept components `(T,)` int64, and the
+    second run's `(oriented, confidence, parent, info)` (None if it did not run)."""
+    cand = np.setdiff1d(np.arange(n_comp), doubles)
+    noisy, medians = _noisy_wall_components(labels, cand, probe_rows, probe_score)
+    per_component = np.full(n_comp, np.nan)
+    per_component[cand] = medians
+    # Where the sample found noisy walls, it carries them and the cloud's own test keeps its
+    # threshold: at the cloud's finer spacing the looser test turned density variants'
+    # regions (100k points, round.stl gradient 99.4 -> 97.9 %, box.STL 93.2 -> 92.5 %).
+    wall_z = _NOISY_WALL_Z if noisy_hint is None else _DEFAULT_WALL_Z
+    if noisy_hint is not None:
+        hinted = np.bincount(labels, weights=np.isfinite(noisy_hint), minlength=n_comp)
+        sizes = np.bincount(labels, minlength=n_comp)
+        noisy = np.union1d(noisy, cand[hinted[cand] >= _WALL_SHARE * sizes[cand]])
+    none = np.zeros(0, dtype=np.int64)
+    if not len(noisy):
+        return per_component, none, None
+    o2, c2, l2, p2, info2 = core.orient_mst(pts, unit, k, weights, workers, True,
+                                            hint if noisy_hint is None else noisy_hint, wall_z)
+    if not np.array_equal(l2, labels):  # pragma: no cover - the graph is the same
+        raise RuntimeError("orient_mst: components differ between runs over one graph")
+    take = np.intersect1d(noisy, info2["wall_components"])
+    if len(take):
+        _, double = _double_surfaces(core, pts, unit, info2.get("wall_first_oriented", o2), l2, take, n_comp,
+                                     info2["wall_source"], sample, k, workers, _SEAM_MAX_NOISY)
+        take = take[~double]
+    return per_component, take.astype(np.int64), (o2, c2, p2, info2)
 
 
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
@@ -675,8 +770,8 @@ def orient_normals(
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
         pts_m = np.take(pts, order, axis=0)
-        hint, wall_sample = (_sample_wall_hint(_core, pts_m, unit32, nthreads) if thin_walls and m > 2 * WALL_SAMPLE
-                          else (None, None))
+        hint, wall_sample, noisy_hint = (_sample_wall_hint(_core, pts_m, unit32, nthreads)
+                                         if thin_walls and m > 2 * WALL_SAMPLE else (None, None, None))
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
             pts_m, unit32, kk, weights, nthreads, bool(thin_walls), hint)
         walled = mst_info.get("wall_components")
@@ -699,6 +794,20 @@ def orient_normals(
                 for key in ("distance_weight_choice", "disagreement"):
                     mst_info[key][..., walled[double]] = plain_info[key][..., walled[double]]
                 walled = walled[~double]
+                mst_info["wall_components"] = walled
+        probe_rows, probe_score = mst_info.pop("bimodality_rows", None), mst_info.pop("bimodality", None)
+        if walled is not None:
+            medians, take, rerun = _noisy_walls(_core, pts_m, unit32, kk, weights, nthreads, hint, noisy_hint,
+                                                wall_sample, labels_m, int(mst_info["n_components"]), probe_rows,
+                                                probe_score, info["double_surface_components"])
+            info.update(wall_bimodality=medians, noisy_wall_components=take)
+            if len(take):  # those components as the looser wall test oriented them
+                o2, c2, p2, info2 = rerun
+                redo = np.isin(labels_m, take)
+                oriented_m[redo], conf_m[redo], parent_m[redo] = o2[redo], c2[redo], p2[redo]
+                for key in ("distance_weight_choice", "disagreement"):
+                    mst_info[key][..., take] = info2[key][..., take]
+                walled = np.union1d(walled, take)
                 mst_info["wall_components"] = walled
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
