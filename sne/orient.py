@@ -92,8 +92,9 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     still two groups (`_core.orient_wall_bimodality`, ~1800 probes on the graph's kd-tree).
     A component whose probes' median separation reaches 3.3 deviations (one noisy sheet:
     ~2.8) is oriented again with the wall test at 3.5 and keeps that result if it is walled
-    there and its seam rate (below) is under 5 % (round.stl at 10k points, low noise: 53.5
-    -> 95.8 %; walled components found at 6 gain too, box.STL 93.8 -> 95.2 %). Info:
+    there and its seam rate (below) is under 5 %, 2 % for a component the first seam check
+    took for a double surface (round.stl at 10k points, low noise: 53.5 -> 95.8 %; walled
+    components found at 6 gain too, box.STL 93.8 -> 95.2 %). Info:
     `wall_bimodality` (per component, NaN where not judged), `noisy_wall_components`.
     A cloud with a wall sample (below) also runs the probes on the sample; where they reach
     the gate, the sample's walls found at 3.5 go to every component they reach on 10 % of
@@ -208,7 +209,10 @@ _SEAM_CHUNK = 1 << 19  # graph edges per step of the seam count
 # 2.83 on every other cloud but chair_model's (a soup of 12,747 bodies, 3.06-3.34), the null
 # of one Gaussian sheet ~2.78. A component at _NOISY_GATE or more is oriented again with the
 # wall test at _NOISY_WALL_Z, and keeps that if walled there with a seam rate under
-# _SEAM_MAX_NOISY (noise adds seams: 3.0 % on that cloud); double surfaces are left out.
+# _SEAM_MAX_NOISY (noise adds seams: 3.0 % on that cloud), or under _SEAM_MAX where the first
+# seam check took it for a double surface: at 5 % two gap-2 double balls were walled again
+# (100 -> 51 %), at 2 % none of the 159 double surfaces, while the tray's blurred walls,
+# rejected at 6 (12.5 % seams), pass at 3.5 (1.2 %: 51 -> 98 %).
 _PROBE_LEAVES, _PROBE_K, _PROBE_SEPARATION = 150, 48, 0.15  # as orient_mst's probes
 _DEFAULT_WALL_Z = 6.0  # the wall test's threshold (orient_mst's kWallMinZ)
 _WALL_SHARE = 0.1  # of a component's points wall points, for the wall rules (orient_mst's kWallMinShare)
@@ -564,15 +568,16 @@ def _noisy_walls(core, pts: np.ndarray, unit: np.ndarray, k: int, weights, worke
                  doubles: np.ndarray):
     """The second wall test (see the constants above), over the points `pts` `(M, 3)` and
     normals `unit` `(M, 3)` orient_mst ran on, with its `labels` `(M,)`. Candidates: the
-    components that are no double surface (`doubles`), whose bimodality probes
-    (`probe_rows` `(P,)`, `probe_score` `(P,)`) reach `_NOISY_GATE`, or that `noisy_hint`
-    (`_sample_wall_hint`'s, None: no noisy walls on the sample) reaches on `_WALL_SHARE` of
-    their points. They are oriented again (the wall test at `_NOISY_WALL_Z` where the
-    cloud's probes decided, else at the default with the sample's noisy walls) and kept
-    where walled with a seam rate under `_SEAM_MAX_NOISY`. Returns the probes' median per
+    components whose bimodality probes (`probe_rows` `(P,)`, `probe_score` `(P,)`) reach
+    `_NOISY_GATE`, or that `noisy_hint` (`_sample_wall_hint`'s, None: no noisy walls on the
+    sample) reaches on `_WALL_SHARE` of their points. They are oriented again (the wall test
+    at `_NOISY_WALL_Z` where the cloud's probes decided, else at the default with the
+    sample's noisy walls) and kept where walled with a seam rate under `_SEAM_MAX_NOISY`, or
+    under `_SEAM_MAX` for those the first check took for double surfaces (`doubles`
+    `(D,)`). Returns the probes' median per
     component `(C,)` (NaN where not judged), the kept components `(T,)` int64, and the
     second run's `(oriented, confidence, parent, info)` (None if it did not run)."""
-    cand = np.setdiff1d(np.arange(n_comp), doubles)
+    cand = np.arange(n_comp)
     noisy, medians = _noisy_wall_components(labels, cand, probe_rows, probe_score)
     per_component = np.full(n_comp, np.nan)
     per_component[cand] = medians
@@ -593,8 +598,10 @@ def _noisy_walls(core, pts: np.ndarray, unit: np.ndarray, k: int, weights, worke
         raise RuntimeError("orient_mst: components differ between runs over one graph")
     take = np.intersect1d(noisy, info2["wall_components"])
     if len(take):
-        _, double = _double_surfaces(core, pts, unit, info2.get("wall_first_oriented", o2), l2, take, n_comp,
-                                     info2["wall_source"], sample, k, workers, _SEAM_MAX_NOISY)
+        rate, double = _double_surfaces(core, pts, unit, info2.get("wall_first_oriented", o2), l2, take, n_comp,
+                                        info2["wall_source"], sample, k, workers, _SEAM_MAX_NOISY)
+        # a component the first check took for a double surface needs the ordinary limit
+        double |= np.isin(take, doubles) & (rate > _SEAM_MAX)
         take = take[~double]
     return per_component, take.astype(np.int64), (o2, c2, p2, info2)
 
@@ -809,6 +816,7 @@ def orient_normals(
                     mst_info[key][..., take] = info2[key][..., take]
                 walled = np.union1d(walled, take)
                 mst_info["wall_components"] = walled
+                info["double_surface_components"] = np.setdiff1d(info["double_surface_components"], take)
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)

@@ -140,3 +140,31 @@ def test_noisy_thin_walls_of_a_large_cloud_are_found_on_the_sample(monkeypatch):
     assert _outward_fraction(out, truth) >= 0.9
     monkeypatch.setattr(orient_mod, "_NOISY_GATE", np.inf)
     assert _outward_fraction(sne.orient_normals(p, nr), truth) < 0.75
+
+
+@pytest.mark.parametrize("second_rate", [0.01, 0.03])
+def test_a_component_taken_for_a_double_surface_needs_the_ordinary_seam_limit(second_rate, monkeypatch):
+    # A clean thin plate (walled at the default test, a bimodal one) that the first seam check is
+    # made to reject: the second test walls it again, and keeps it only under _SEAM_MAX (2 %),
+    # not the noisy walls' _SEAM_MAX_NOISY (5 %): two gap-2 double balls pass at 5 %.
+    p, truth = thin_slab(10000, rng=30)
+    nr = classical_normals(p, "pca", k=30)
+    real = orient_mod._double_surfaces
+    calls = []
+
+    def judged(*args, **kwargs):
+        rate, double = real(*args, **kwargs)
+        calls.append(rate)
+        if len(calls) == 1:
+            return rate, np.ones_like(double)
+        return np.full_like(rate, second_rate), np.full_like(double, second_rate > orient_mod._SEAM_MAX_NOISY)
+
+    monkeypatch.setattr(orient_mod, "_double_surfaces", judged)
+    out, info = sne.orient_normals(p, nr, return_info=True)
+    assert len(calls) == 2 and np.nanmax(info["wall_bimodality"]) >= orient_mod._NOISY_GATE
+    if second_rate <= orient_mod._SEAM_MAX:
+        assert info["noisy_wall_components"].tolist() == [0] and len(info["double_surface_components"]) == 0
+        assert _outward_fraction(out, truth) >= 0.97
+    else:
+        assert len(info["noisy_wall_components"]) == 0 and info["double_surface_components"].tolist() == [0]
+        np.testing.assert_array_equal(out, sne.orient_normals(p, nr, thin_walls=False))
