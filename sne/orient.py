@@ -403,18 +403,18 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
     return piece_sign[seg]
 
 
-def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int):
+def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int, size: int = WALL_SAMPLE):
     """`(hint, sample, noisy_hint)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on
-    a random `WALL_SAMPLE`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point
+    a random `size`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point
     is a wall point with a parallel normal (|cos| >= 0.8) on the point's own side of the wall; the threshold
     moves by the point's offset and turns with its normal's sign; sample: `(indices
-    (WALL_SAMPLE,) int64 sorted, their normals (WALL_SAMPLE, 3) float32)`; noisy_hint: the same from the wall test at
+    (size,) int64 sorted, their normals (size, 3) float32)`; noisy_hint: the same from the wall test at
     `_NOISY_WALL_Z` where the sample's bimodality probes reach `_NOISY_GATE` (noisy walls, see the constants), else
     None. `(None, None, None)` when the sample has no walls at either test."""
     from .classical import classical_normals
 
     m = pts.shape[0]
-    pick = np.sort(np.random.default_rng(0).choice(m, WALL_SAMPLE, replace=False))
+    pick = np.sort(np.random.default_rng(0).choice(m, size, replace=False))
     sp = np.ascontiguousarray(pts[pick])
     # The sample's own PCA normals: fitted over the sample's wider neighbourhoods they are as
     # smooth as the wall test expects at that spacing (with the cloud's k=30 normals of 100k
@@ -654,6 +654,7 @@ def orient_normals(
     guide=None,
     thin_walls: bool = True,
     dipole: bool = True,
+    wall_sample: int | None = None,
     return_confidence: bool = False,
     return_info: bool = False,
     drop_invalid: bool = False,
@@ -681,6 +682,10 @@ def orient_normals(
         module doc); False gives the plain Hoppe tree.
     dipole: auto: after the outward check, choose the signs of the tree's segments by a
         global dipole-field energy (`sne.dipole`; see the module doc); False skips it.
+    wall_sample: thin walls: the size of the sample a cloud of more than twice as many points
+        is also tested for walls on (default `WALL_SAMPLE`, 10k; see the module doc). A part of
+        a larger cloud passes its share of the whole cloud's, so that every part looks for
+        walls at the density the whole cloud would (`sne.orient_tiles` does).
     return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
     return_info: also return a dict (method used, components, graph size, votes, ...;
         mst/auto: `tree_parent` `(N,)` int64, each point's parent row in the spanning forest
@@ -706,6 +711,7 @@ def orient_normals(
         if not isinstance(value, (bool, np.bool_)):
             raise TypeError(f"{flag}: expected True or False, got {value!r}")
     k = check_int(DEFAULT_K if k is None else k, "k")
+    n_wall_sample = check_int(WALL_SAMPLE if wall_sample is None else wall_sample, "wall_sample")
     nthreads = resolve_workers(workers)
 
     o3d_cloud = points if _is_open3d(points) else None
@@ -777,8 +783,8 @@ def orient_normals(
         inverse[order] = np.arange(m, dtype=order.dtype)
         unit32 = np.take(field.astype(np.float32), order, axis=0)
         pts_m = np.take(pts, order, axis=0)
-        hint, wall_sample, noisy_hint = (_sample_wall_hint(_core, pts_m, unit32, nthreads)
-                                         if thin_walls and m > 2 * WALL_SAMPLE else (None, None, None))
+        hint, sample, noisy_hint = (_sample_wall_hint(_core, pts_m, unit32, nthreads, n_wall_sample)
+                                    if thin_walls and m > 2 * n_wall_sample else (None, None, None))
         oriented_m, conf_m, labels_m, parent_m, mst_info = _core.orient_mst(
             pts_m, unit32, kk, weights, nthreads, bool(thin_walls), hint)
         walled = mst_info.get("wall_components")
@@ -789,7 +795,7 @@ def orient_normals(
             info.update(wall_seam_rate=np.zeros(0), double_surface_components=np.zeros(0, dtype=np.int64))
         if walled is not None and len(walled):
             rate, double = _double_surfaces(_core, pts_m, unit32, seam_oriented, labels_m, walled,
-                                            int(mst_info["n_components"]), source, wall_sample, kk, nthreads)
+                                            int(mst_info["n_components"]), source, sample, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
                 plain_o, plain_c, plain_l, plain_p, plain_info = _core.orient_mst(
@@ -805,7 +811,7 @@ def orient_normals(
         probe_rows, probe_score = mst_info.pop("bimodality_rows", None), mst_info.pop("bimodality", None)
         if walled is not None:
             medians, take, rerun = _noisy_walls(_core, pts_m, unit32, kk, weights, nthreads, hint, noisy_hint,
-                                                wall_sample, labels_m, int(mst_info["n_components"]), probe_rows,
+                                                sample, labels_m, int(mst_info["n_components"]), probe_rows,
                                                 probe_score, info["double_surface_components"])
             info.update(wall_bimodality=medians, noisy_wall_components=take)
             if len(take):  # those components as the looser wall test oriented them

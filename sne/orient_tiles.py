@@ -82,6 +82,7 @@ SEGMENT_AGAINST = 0.5
 # high noise 66.51 -> 77.34 %, whole-cloud run 77.60; torus high 76.27 -> 80.53; box.STL low
 # 92.97 -> 95.90); it costs 1-2 points at med noise (ballA 94.79 -> 93.37), less than at 0.5.
 POINT_AGAINST = 0.9
+TILE_WALL_SAMPLE_MIN = 1000  # fewer points than that make no wall test (tiles of a very large cloud)
 WALL_TRUST = 0.9  # agreement with the sample at its points that a walled tile component needs for those steps
 
 
@@ -124,6 +125,18 @@ def _sampled(rows: np.ndarray, n_valid: int, sample: int) -> np.ndarray:
 
     cut = np.uint64(min(int(sample / n_valid * 2.0**64), 2**64 - 1))
     return splitmix64(rows, _SAMPLE_SEED) < cut
+
+
+def tile_wall_sample(tile_points: int, total_points: int) -> int:
+    """The thin-wall sample of a tile (`sne.orient_normals(wall_sample=)`): its share of the
+    whole cloud's `WALL_SAMPLE`, so that each tile looks for walls at the density the whole
+    cloud would be tested at, not at 10k points of its own (walls a few of the cloud's
+    spacings thick are thin at the whole cloud's 10k-point density only: round.stl at 300k
+    points and low noise, 9 tiles, 85.0 -> 91.3 % outward); at least `TILE_WALL_SAMPLE_MIN`."""
+    from .orient import WALL_SAMPLE
+
+    share = WALL_SAMPLE * tile_points / max(total_points, 1)
+    return max(TILE_WALL_SAMPLE_MIN, int(round(share)))
 
 
 def _orient_kwargs(spec: OrientSpec, workers: int) -> dict:
@@ -266,6 +279,7 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
     rows, xyz, normals = _tile_normals(plan, t)
     p64 = xyz.astype(np.float64)
     oriented, info = orient_normals(p64, normals, method=spec.method, return_info=True,
+                                    wall_sample=tile_wall_sample(len(rows), int(np.sum(plan.counts))),
                                     **_orient_kwargs(spec, workers))
     comp = np.asarray(info["components"])
     n_comp = int(info["n_components"])

@@ -22,3 +22,12 @@ def thin_slab(n, rng, half=(0.5, 0.4, 0.005), dtype=np.float32):
         pts.append(q)
         nrm.append(nr)
     return np.vstack(pts).astype(dtype), np.vstack(nrm).astype(dtype)
+
+
+def noisy_slab(n=10000, half=0.006, noise=0.003, seed=7):
+    """`thin_slab` with Gaussian noise of `noise` per axis, 2 * `half` thick: at the defaults
+    its two faces are ~1 sample spacing and 4 noise deviations apart, too blurred for the
+    ordinary wall test (6 deviations over 16-24 neighbours). float32 points and normals."""
+    rng = np.random.default_rng(seed)
+    p, truth = thin_slab(n, rng=seed, half=(0.5, 0.4, half), dtype=np.float64)
+    return (p + rng.normal(0, noise, p.shape)).astype(np.float32), truth.astype(np.float32)

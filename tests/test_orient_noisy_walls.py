@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
-from synthetic import thin_slab
+from synthetic import noisy_slab, thin_slab
 
 import sne
 import sne.orient as orient_mod
@@ -17,15 +17,6 @@ from sne.data.shapes import sample_analytic
 
 def _outward_fraction(oriented, truth):
     return float(np.mean(np.einsum("ij,ij->i", oriented, truth) > 0))
-
-
-def _noisy_slab(n=10000, half=0.006, noise=0.003, seed=7):
-    """A closed 1 x 0.8 x 2*half plate, Gaussian noise of `noise` per axis: at these defaults
-    its two faces are ~1 sample spacing apart and 4 noise deviations, too blurred for the
-    ordinary wall test (6 deviations over 16-24 neighbours)."""
-    rng = np.random.default_rng(seed)
-    p, truth = thin_slab(n, rng=seed, half=(0.5, 0.4, half), dtype=np.float64)
-    return (p + rng.normal(0, noise, p.shape)).astype(np.float32), truth.astype(np.float32)
 
 
 def _bimodality_reference(p, nr, rows, k, min_separation):
@@ -68,7 +59,7 @@ def _bimodality_reference(p, nr, rows, k, min_separation):
 
 
 def test_wall_bimodality_matches_numpy():
-    ps, ts = _noisy_slab(3000, noise=0.002, seed=3)
+    ps, ts = noisy_slab(3000, noise=0.002, seed=3)
     pb, tb = sample_analytic("sphere", 1500, rng=4)
     pb = pb * 0.3 + np.float32([2.0, 0, 0]) + np.random.default_rng(5).normal(0, 0.01, pb.shape).astype(np.float32)
     p = np.vstack([ps, pb]).astype(np.float32)
@@ -86,7 +77,7 @@ def test_wall_bimodality_matches_numpy():
 
 @pytest.mark.parametrize("seed", [7, 8])
 def test_noisy_thin_walls_orient_outward(seed, monkeypatch):
-    p, truth = _noisy_slab(seed=seed)
+    p, truth = noisy_slab(seed=seed)
     nr = classical_normals(p, "pca", k=30)
     # the ordinary wall test finds too few wall points for the wall rules here
     assert np.isfinite(_core.orient_walls(p, nr.astype(np.float32), 2)).mean() < orient_mod._NOISY_MIN_PROBES / 1000
@@ -116,7 +107,7 @@ def test_noisy_walls_leave_noisy_shapes_unchanged(shape, monkeypatch):
 
 
 def test_wall_z_loosens_the_wall_test_and_is_checked():
-    p, _ = _noisy_slab(5000, seed=9)
+    p, _ = noisy_slab(5000, seed=9)
     nr = classical_normals(p, "pca", k=30).astype(np.float32)
     strict = np.isfinite(_core.orient_walls(p, nr, 2))
     loose = np.isfinite(_core.orient_walls(p, nr, 2, 3.5))
@@ -132,7 +123,7 @@ def test_wall_z_loosens_the_wall_test_and_is_checked():
 def test_noisy_thin_walls_of_a_large_cloud_are_found_on_the_sample(monkeypatch):
     # 30k points: the wall test runs on a 10k sample too (orient_mod.WALL_SAMPLE), whose own
     # probes see the blurred walls; the cloud's own test stays at its default threshold.
-    p, truth = _noisy_slab(30000, seed=7)
+    p, truth = noisy_slab(30000, seed=7)
     assert len(p) > 2 * orient_mod.WALL_SAMPLE
     nr = classical_normals(p, "pca", k=30)
     out, info = sne.orient_normals(p, nr, return_info=True)
@@ -168,3 +159,13 @@ def test_a_component_taken_for_a_double_surface_needs_the_ordinary_seam_limit(se
     else:
         assert len(info["noisy_wall_components"]) == 0 and info["double_surface_components"].tolist() == [0]
         np.testing.assert_array_equal(out, sne.orient_normals(p, nr, thin_walls=False))
+
+
+def test_wall_sample_is_checked():
+    p, _ = noisy_slab(3000, seed=9)
+    nr = classical_normals(p, "pca", k=30)
+    for bad, err in ((0, ValueError), (-5, ValueError), (2.5, TypeError), (True, TypeError)):
+        with pytest.raises(err, match="wall_sample"):
+            sne.orient_normals(p, nr, wall_sample=bad)
+    # a sample at least half the cloud's size means no sample at all: the cloud's own test
+    np.testing.assert_array_equal(sne.orient_normals(p, nr, wall_sample=1500), sne.orient_normals(p, nr))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic import thin_slab
+from synthetic import noisy_slab, thin_slab
 
 import sne
 import sne.orient as orient_module
@@ -326,3 +326,28 @@ def test_the_models_normals_orient_on_tiles_over_pca(tmp_path, monkeypatch):
     info = estimate_normals_file(path, tmp_path / "t.npy", "sne", tile_size=3.0, orient="auto", threads=2)
     assert info["tiled"] and not info["orient_whole"] and info["n_tiles"] >= 3
     assert outward(sio.read_cloud(tmp_path / "t.npy").normals, truth) > 0.99
+
+
+def test_tile_wall_sample_is_the_tiles_share_of_the_whole_clouds():
+    assert ot.tile_wall_sample(30_000, 300_000) == orient_module.WALL_SAMPLE // 10
+    assert ot.tile_wall_sample(100_000, 300_000) == round(orient_module.WALL_SAMPLE / 3)
+    assert ot.tile_wall_sample(1_000, 10**7) == ot.TILE_WALL_SAMPLE_MIN
+
+
+def test_tiles_look_for_noisy_walls_at_the_whole_clouds_density(tmp_path, monkeypatch):
+    # A 60k-point plate whose faces noise blurs: the whole run finds its walls on a 10k
+    # sample (the second wall test); a tile looking on 10k points of its own sees them
+    # several spacings apart and orients like the plain tree, and a 6k sample cannot tell
+    # its faces apart either.
+    p, truth = noisy_slab(60000, seed=7)
+    path = tmp_path / "slab.npy"
+    np.save(path, p.astype(np.float64) + UTM)
+    whole = estimate_normals_file(path, tmp_path / "w.npy", "pca", orient="auto")
+    assert not whole["tiled"] and outward(sio.read_cloud(tmp_path / "w.npy").normals, truth) > 0.9
+    monkeypatch.setattr(ot, "ORIENT_SAMPLE", 6000)
+    info = estimate_normals_file(path, tmp_path / "t.npy", "pca", orient="auto", tile_size=0.5)
+    assert info["tiled"] and info["n_tiles"] > 1
+    assert outward(sio.read_cloud(tmp_path / "t.npy").normals, truth) > 0.9
+    monkeypatch.setattr(ot, "tile_wall_sample", lambda tile_points, total_points: orient_module.WALL_SAMPLE)
+    estimate_normals_file(path, tmp_path / "u.npy", "pca", orient="auto", tile_size=0.5)
+    assert outward(sio.read_cloud(tmp_path / "u.npy").normals, truth) < 0.7
