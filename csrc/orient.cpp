@@ -322,9 +322,9 @@ void wall_bimodality(const LeafTree& tree, const float* P, const float* N, size_
           if (id[pos[r]] != i) nb[t++] = id[pos[r]];
         if (t < K) continue;  // fewer than k others (duplicates of i fill the tree)
         const double nx = N[3 * i], ny = N[3 * i + 1], nz = N[3 * i + 2];
-        // tangent frame: u = n x helper, v = n x u (the reference's construction)
-        const double hx = std::fabs(nx) < 0.9 ? 1.0 : 0.0, hy = std::fabs(nx) < 0.9 ? 0.0 : 1.0;
-        double ux = ny * 0.0 - nz * hy, uy = nz * hx - nx * 0.0, uz = nx * hy - ny * hx;
+        // tangent frame: u = n x h with h = x (or y where n is near x), v = n x u
+        const double hx = std::fabs(nx) < 0.9 ? 1.0 : 0.0, hy = 1.0 - hx;
+        double ux = -nz * hy, uy = nz * hx, uz = nx * hy - ny * hx;
         const double ul = std::sqrt(ux * ux + uy * uy + uz * uz);
         ux /= ul, uy /= ul, uz /= ul;
         const double vx = ny * uz - nz * uy, vy = nz * ux - nx * uz, vz = nx * uy - ny * ux;
