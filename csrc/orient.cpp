@@ -1350,13 +1350,18 @@ void register_orient(py::module_& m) {
         "wall_first_oriented (N,3) float32: the first weight's orientation, present where a walled component "
         "kept another weight's); wall_z: the wall test's separation in pooled deviations (default 6; lower "
         "finds walls blurred by noise)");
+  m.attr("orient_wall_z") = kWallMinZ;
+  m.attr("orient_wall_min_share") = kWallMinShare;
   m.def("orient_wall_bimodality", &orient_wall_bimodality, py::arg("points"), py::arg("normals"),
-        py::arg("probes"), py::arg("k"), py::arg("min_separation"), py::arg("workers"),
+        py::arg("probes") = kProbeLeaves, py::arg("k") = kProbeK, py::arg("min_separation") = kProbeSeparation,
+        py::arg("workers") = -1,
         "(N,3), (N,3) unit -> (rows (M,) int64, score (M,) float64), M = min(probes, leaves): for one point "
         "of each of `probes` kd-tree leaves spread over the cloud, the 2-means separation (pooled deviations) "
         "of the residuals of its k nearest and itself off a quadric fit to their offsets along its normal; 0 "
         "where the groups are closer than min_separation x the k-th neighbour distance or the far group is "
-        "not mostly parallel");
+        "not mostly parallel; the defaults are orient_mst's probes. Module attributes orient_wall_z (the wall test's "
+        "default separation, pooled deviations) and orient_wall_min_share (the share of a component's points that must "
+        "be wall points for the wall rules)");
   m.def("orient_walls", &orient_walls, py::arg("points"), py::arg("normals"), py::arg("workers"),
         py::arg("wall_z") = kWallMinZ,
         "(N,3), (N,3) unit -> (N,) float32: per point, the offset along its normal that separates its "

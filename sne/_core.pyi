@@ -8,7 +8,7 @@ import collections.abc
 import numpy
 import numpy.typing
 import typing
-__all__: list[str] = ['KDTree', 'ModelEngine', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'dipole_polish', 'dipole_segment_matrix', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_wall_bimodality', 'orient_walls', 'patch_graph', 'segment_labels']
+__all__: list[str] = ['KDTree', 'ModelEngine', 'TriangleBVH', 'attention_f32', 'attention_kernel', 'bias_gelu_f32', 'build_info', 'classical_normals', 'dipole_polish', 'dipole_segment_matrix', 'edge_gather_backward_f32', 'edge_gather_backward_f64', 'edge_gather_f32', 'edge_gather_f64', 'eig_sym3', 'extract_patches', 'gather_max_backward_f32', 'gather_max_backward_f64', 'gather_max_f32', 'gather_max_f64', 'knn_self', 'layer_norm_f32', 'merge_add', 'merge_finish', 'morton_order', 'orient_graph', 'orient_mst', 'orient_outward_votes', 'orient_wall_bimodality', 'orient_wall_min_share', 'orient_wall_z', 'orient_walls', 'patch_graph', 'segment_labels']
 class KDTree:
     """
     kd-tree over (N, 3) float32 points (own copy). Private: use sne.KDTree.
@@ -179,9 +179,9 @@ def orient_outward_votes(points: typing.Annotated[numpy.typing.ArrayLike, numpy.
     """
     -> (votes (C, 2) int64, point votes (N,) int8): per component, points whose normal points outward / inward by a voxel flood-fill parity test, and each point's vote (+1 out, -1 in, 0 none)
     """
-def orient_wall_bimodality(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], probes: typing.SupportsInt | typing.SupportsIndex, k: typing.SupportsInt | typing.SupportsIndex, min_separation: typing.SupportsFloat | typing.SupportsIndex, workers: typing.SupportsInt | typing.SupportsIndex) -> tuple:
+def orient_wall_bimodality(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], probes: typing.SupportsInt | typing.SupportsIndex = 150, k: typing.SupportsInt | typing.SupportsIndex = 48, min_separation: typing.SupportsFloat | typing.SupportsIndex = 0.15, workers: typing.SupportsInt | typing.SupportsIndex = -1) -> tuple:
     """
-    (N,3), (N,3) unit -> (rows (M,) int64, score (M,) float64), M = min(probes, leaves): for one point of each of `probes` kd-tree leaves spread over the cloud, the 2-means separation (pooled deviations) of the residuals of its k nearest and itself off a quadric fit to their offsets along its normal; 0 where the groups are closer than min_separation x the k-th neighbour distance or the far group is not mostly parallel
+    (N,3), (N,3) unit -> (rows (M,) int64, score (M,) float64), M = min(probes, leaves): for one point of each of `probes` kd-tree leaves spread over the cloud, the 2-means separation (pooled deviations) of the residuals of its k nearest and itself off a quadric fit to their offsets along its normal; 0 where the groups are closer than min_separation x the k-th neighbour distance or the far group is not mostly parallel; the defaults are orient_mst's probes. Module attributes orient_wall_z (the wall test's default separation, pooled deviations) and orient_wall_min_share (the share of a component's points that must be wall points for the wall rules)
     """
 def orient_walls(points: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], normals: typing.Annotated[numpy.typing.ArrayLike, numpy.float32], workers: typing.SupportsInt | typing.SupportsIndex, wall_z: typing.SupportsFloat | typing.SupportsIndex = 6.0) -> numpy.typing.NDArray[numpy.float32]:
     """
@@ -196,3 +196,5 @@ def segment_labels(n: typing.SupportsInt | typing.SupportsIndex, edges: typing.A
     n, edges (E,2) int64 -> (n,) int64: connected component of each vertex, numbered 0..C-1 in order of the components' smallest vertices
     """
 build_info: dict = {'nanoflann_version': '1.4.2', 'nanoflann_version_macro': 322, 'threads': 'openmp', 'hardware_concurrency': 2, 'native_build': False, 'compiler': '12.2.0'}
+orient_wall_min_share: float  # kWallMinShare
+orient_wall_z: float  # kWallMinZ

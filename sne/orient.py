@@ -213,9 +213,6 @@ _SEAM_CHUNK = 1 << 19  # graph edges per step of the seam count
 # seam check took it for a double surface: at 5 % two gap-2 double balls were walled again
 # (100 -> 51 %), at 2 % none of the 159 double surfaces, while the tray's blurred walls,
 # rejected at 6 (12.5 % seams), pass at 3.5 (1.2 %: 51 -> 98 %).
-_PROBE_LEAVES, _PROBE_K, _PROBE_SEPARATION = 150, 48, 0.15  # as orient_mst's probes
-_DEFAULT_WALL_Z = 6.0  # the wall test's threshold (orient_mst's kWallMinZ)
-_WALL_SHARE = 0.1  # of a component's points wall points, for the wall rules (orient_mst's kWallMinShare)
 _NOISY_MIN_PROBES = 100  # of the ~1800 probes: a component of ~6 % of the cloud
 _NOISY_GATE = 3.3
 _NOISY_WALL_Z = 3.5
@@ -421,7 +418,7 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int,
     # points it found 432 wall points on box.STL low noise, with these 4851).
     sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
     sn = np.ascontiguousarray(np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32))
-    _, score = core.orient_wall_bimodality(sp, sn, _PROBE_LEAVES, _PROBE_K, _PROBE_SEPARATION, nthreads)
+    _, score = core.orient_wall_bimodality(sp, sn, workers=nthreads)  # orient_mst's probes
     noisy = len(score) >= _NOISY_MIN_PROBES and float(np.median(score)) >= _NOISY_GATE
     tests = [core.orient_walls(sp, sn, nthreads)] + ([core.orient_walls(sp, sn, nthreads, _NOISY_WALL_Z)] if noisy else [])
     if not any(np.isfinite(th).any() for th in tests):
@@ -548,19 +545,33 @@ def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarr
     return rate, double
 
 
-def _noisy_wall_components(labels: np.ndarray, candidates: np.ndarray, probe_rows: np.ndarray,
+def _take_components(run, labels: np.ndarray, components: np.ndarray, oriented: np.ndarray, conf: np.ndarray,
+                     parent: np.ndarray, info: dict) -> None:
+    """Overwrite the rows of `components` (labels `(M,)`) in `oriented` `(M, 3)`, `conf` and
+    `parent` `(M,)`, and their columns of info's per-component choices, with another
+    `orient_mst` `run` over the same graph (its 5-tuple)."""
+    o2, c2, l2, p2, info2 = run
+    if not np.array_equal(l2, labels):  # pragma: no cover - the graph is the same
+        raise RuntimeError("orient_mst: components differ between runs over one graph")
+    redo = np.isin(labels, components)
+    oriented[redo], conf[redo], parent[redo] = o2[redo], c2[redo], p2[redo]
+    for key in ("distance_weight_choice", "disagreement"):
+        info[key][..., components] = info2[key][..., components]
+
+
+def _noisy_wall_components(labels: np.ndarray, n_comp: int, probe_rows: np.ndarray,
                            probe_score: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Of the component labels `candidates` `(C',)`, those whose bimodality probes
-    (orient_mst's info `bimodality_rows` `(M,)` int64 and `bimodality` `(M,)` float64, see
+    """The components (labels `(M,)`, `n_comp` of them) whose bimodality probes (orient_mst's
+    info `bimodality_rows` `(P,)` int64 and `bimodality` `(P,)` float64, see
     `_core.orient_wall_bimodality`) have a median of at least `_NOISY_GATE`, over at least
-    `_NOISY_MIN_PROBES` probes; and every candidate's median `(C',)` (NaN: too few probes)."""
+    `_NOISY_MIN_PROBES` probes; and every component's median `(C,)` (NaN: too few probes)."""
     at = labels[probe_rows]
-    medians = np.full(len(candidates), np.nan)
-    for i, c in enumerate(candidates):
-        score = probe_score[at == c]
-        if len(score) >= _NOISY_MIN_PROBES:
-            medians[i] = float(np.median(score))
-    return candidates[medians >= _NOISY_GATE], medians
+    medians = np.full(n_comp, np.nan)
+    # at most len(probes) / _NOISY_MIN_PROBES components qualify: a soup of many bodies has no
+    # loop over all of them
+    for c in np.flatnonzero(np.bincount(at, minlength=n_comp) >= _NOISY_MIN_PROBES):
+        medians[c] = float(np.median(probe_score[at == c]))
+    return np.flatnonzero(medians >= _NOISY_GATE), medians
 
 
 def _noisy_walls(core, pts: np.ndarray, unit: np.ndarray, k: int, weights, workers: int, hint, noisy_hint, sample,
@@ -570,40 +581,36 @@ def _noisy_walls(core, pts: np.ndarray, unit: np.ndarray, k: int, weights, worke
     normals `unit` `(M, 3)` orient_mst ran on, with its `labels` `(M,)`. Candidates: the
     components whose bimodality probes (`probe_rows` `(P,)`, `probe_score` `(P,)`) reach
     `_NOISY_GATE`, or that `noisy_hint` (`_sample_wall_hint`'s, None: no noisy walls on the
-    sample) reaches on `_WALL_SHARE` of their points. They are oriented again (the wall test
+    sample) reaches on the wall rules' share of their points
+    (`_core.orient_wall_min_share`). They are oriented again (the wall test
     at `_NOISY_WALL_Z` where the cloud's probes decided, else at the default with the
     sample's noisy walls) and kept where walled with a seam rate under `_SEAM_MAX_NOISY`, or
     under `_SEAM_MAX` for those the first check took for double surfaces (`doubles`
     `(D,)`). Returns the probes' median per
     component `(C,)` (NaN where not judged), the kept components `(T,)` int64, and the
-    second run's `(oriented, confidence, parent, info)` (None if it did not run)."""
-    cand = np.arange(n_comp)
-    noisy, medians = _noisy_wall_components(labels, cand, probe_rows, probe_score)
-    per_component = np.full(n_comp, np.nan)
-    per_component[cand] = medians
+    second `orient_mst` run's result (None if it did not run)."""
+    noisy, per_component = _noisy_wall_components(labels, n_comp, probe_rows, probe_score)
     # Where the sample found noisy walls, it carries them and the cloud's own test keeps its
     # threshold: at the cloud's finer spacing the looser test turned density variants'
     # regions (100k points, round.stl gradient 99.4 -> 97.9 %, box.STL 93.2 -> 92.5 %).
-    wall_z = _NOISY_WALL_Z if noisy_hint is None else _DEFAULT_WALL_Z
-    if noisy_hint is not None:
+    if noisy_hint is None:
+        wall_z = _NOISY_WALL_Z
+    else:  # and the components the sample's noisy walls reach
+        wall_z, hint = core.orient_wall_z, noisy_hint
         hinted = np.bincount(labels, weights=np.isfinite(noisy_hint), minlength=n_comp)
-        sizes = np.bincount(labels, minlength=n_comp)
-        noisy = np.union1d(noisy, cand[hinted[cand] >= _WALL_SHARE * sizes[cand]])
-    none = np.zeros(0, dtype=np.int64)
+        noisy = np.union1d(noisy, np.flatnonzero(hinted >= core.orient_wall_min_share * np.bincount(labels)))
     if not len(noisy):
-        return per_component, none, None
-    o2, c2, l2, p2, info2 = core.orient_mst(pts, unit, k, weights, workers, True,
-                                            hint if noisy_hint is None else noisy_hint, wall_z)
-    if not np.array_equal(l2, labels):  # pragma: no cover - the graph is the same
-        raise RuntimeError("orient_mst: components differ between runs over one graph")
+        return per_component, np.zeros(0, dtype=np.int64), None
+    run = core.orient_mst(pts, unit, k, weights, workers, True, hint, wall_z)
+    info2 = run[4]
     take = np.intersect1d(noisy, info2["wall_components"])
     if len(take):
-        rate, double = _double_surfaces(core, pts, unit, info2.get("wall_first_oriented", o2), l2, take, n_comp,
-                                        info2["wall_source"], sample, k, workers, _SEAM_MAX_NOISY)
+        rate, double = _double_surfaces(core, pts, unit, info2.get("wall_first_oriented", run[0]), labels, take,
+                                        n_comp, info2["wall_source"], sample, k, workers, _SEAM_MAX_NOISY)
         # a component the first check took for a double surface needs the ordinary limit
         double |= np.isin(take, doubles) & (rate > _SEAM_MAX)
         take = take[~double]
-    return per_component, take.astype(np.int64), (o2, c2, p2, info2)
+    return per_component, take.astype(np.int64), run
 
 
 def _transfer_signs(core, pts: np.ndarray, unit: np.ndarray, guide_oriented: np.ndarray, guide_conf: np.ndarray,
@@ -798,14 +805,8 @@ def orient_normals(
                                             int(mst_info["n_components"]), source, sample, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
-                plain_o, plain_c, plain_l, plain_p, plain_info = _core.orient_mst(
-                    pts_m, unit32, kk, weights, nthreads, False, None)
-                if not np.array_equal(plain_l, labels_m):  # pragma: no cover - the graph is the same
-                    raise RuntimeError("orient_mst: components differ between runs over one graph")
-                redo = np.isin(labels_m, walled[double])
-                oriented_m[redo], conf_m[redo], parent_m[redo] = plain_o[redo], plain_c[redo], plain_p[redo]
-                for key in ("distance_weight_choice", "disagreement"):
-                    mst_info[key][..., walled[double]] = plain_info[key][..., walled[double]]
+                _take_components(_core.orient_mst(pts_m, unit32, kk, weights, nthreads, False, None), labels_m,
+                                 walled[double], oriented_m, conf_m, parent_m, mst_info)
                 walled = walled[~double]
                 mst_info["wall_components"] = walled
         probe_rows, probe_score = mst_info.pop("bimodality_rows", None), mst_info.pop("bimodality", None)
@@ -815,11 +816,7 @@ def orient_normals(
                                                 probe_score, info["double_surface_components"])
             info.update(wall_bimodality=medians, noisy_wall_components=take)
             if len(take):  # those components as the looser wall test oriented them
-                o2, c2, p2, info2 = rerun
-                redo = np.isin(labels_m, take)
-                oriented_m[redo], conf_m[redo], parent_m[redo] = o2[redo], c2[redo], p2[redo]
-                for key in ("distance_weight_choice", "disagreement"):
-                    mst_info[key][..., take] = info2[key][..., take]
+                _take_components(rerun, labels_m, take, oriented_m, conf_m, parent_m, mst_info)
                 walled = np.union1d(walled, take)
                 mst_info["wall_components"] = walled
                 info["double_surface_components"] = np.setdiff1d(info["double_surface_components"], take)
