@@ -62,6 +62,13 @@ Methods
         cut into the tree's pieces, and each piece of 20 points or more whose own points
         vote inward decisively is turned (info `n_split_flips`). The dipole energy cannot
         do it: a closed object's sign does not change its own energy.
+        Then each component the grid still left undecided and no wall rule oriented, if it
+        is closed by its vector area (|sum a_i n_i| at most 0.1 of sum a_i, areas a_i from
+        the k-th neighbour distances), takes the sign that makes its enclosed volume
+        positive: sum a_i n_i . (p_i - c) about its centroid c, by the divergence theorem,
+        where that sum is at least 0.1 of sum |a_i n_i . (p_i - c)| (a thin plate at 1.2 %
+        noise, which the grid leaks through: 12.2 -> 87.8 % outward). Info `volume_share`
+        (per component, NaN where not judged), `volume_flipped_components`.
 
 Thin walls (mst and auto, `thin_walls=True`, the default)
     Where a part is thinner than a k-neighbourhood (sheet metal, a shell, a thin plate),
@@ -221,6 +228,17 @@ _SEAM_MAX_NOISY = 0.05
 _SPLIT_SHARE = 0.2
 _SPLIT_MIN_PIECE = 20  # smaller tree pieces do not decide on their own votes
 _SPLIT_VOTE_PASSES = 3  # the undecided pieces' neighbour vote
+# Signed volume (_volume_flips): a closed surface oriented outward encloses a positive volume,
+# 1/3 sum_i a_i n_i . (p_i - c) by the divergence theorem, whatever c, for then sum_i a_i n_i ~ 0.
+# Over the 336 10k clouds and 56 100k clouds of bench/RESULTS.md ("Signed volume"), the
+# components the grid left undecided (thin plates, sparse or noisy shells) and not walled, with
+# |sum a n| / sum a under _VOLUME_MAX_OPEN: the volume's sign was the ground truth's on every
+# one with a reliable ground truth; open sheets and one-sided scans measured 0.13-0.70, where
+# the sign is the reference point's, not the shape's. _VOLUME_MIN_SHARE: the least net share of
+# sum |a n . (p - c)| (a coin-toss orientation nets ~0).
+_VOLUME_MAX_OPEN = 0.1
+_VOLUME_MIN_SHARE = 0.1
+_VOLUME_MIN_POINTS = 100
 
 
 def _is_open3d(obj) -> bool:
@@ -436,6 +454,46 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int,
         hint[ok] = (np.sign(cos[ok]) * (t[ok] - off[ok])).astype(np.float32)
         hints.append(hint)
     return hints[0], (pick, sn), (hints[1] if noisy else None)
+
+
+def _volume_flips(pts: np.ndarray, oriented: np.ndarray, area: np.ndarray, labels: np.ndarray,
+                  eligible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The signed-volume check of the `eligible` `(C,)` bool components (labels `(M,)`) over
+    points `(M, 3)`, oriented normals `(M, 3)` and per-point areas `(M,)` (any common scale):
+    `(flip (C,) float64 -1 where a closed component encloses a negative volume, else +1,
+    share (C,) float64)`, share = sum a n . (p - c) / sum |a n . (p - c)| about the
+    component's area-weighted centroid c (NaN where not judged). A component is judged when
+    it is eligible, has `_VOLUME_MIN_POINTS`, and is closed by its vector area
+    (|sum a n| / sum a <= `_VOLUME_MAX_OPEN`); it flips when share <= -`_VOLUME_MIN_SHARE`."""
+    n_comp = len(eligible)
+    flip = np.ones(n_comp)
+    share = np.full(n_comp, np.nan)
+    sizes = np.bincount(labels, minlength=n_comp)
+    judged = eligible & (sizes >= _VOLUME_MIN_POINTS)
+    cand = np.flatnonzero(judged)
+    if len(cand) == 1 and sizes[cand[0]] == len(labels):
+        groups = [(cand[0], slice(None))]
+    else:  # the candidates' rows grouped by label: one sort, however many components
+        rows = np.flatnonzero(judged[labels])
+        rows = rows[np.argsort(labels[rows], kind="stable")]
+        groups = zip(cand, np.split(rows, np.cumsum(sizes[cand])[:-1]))
+    # a component at a time, whole-array sums: 9 weighted bincounts took 110 ms on a
+    # 1M-point component, these 40 ms
+    for c, rows in groups:
+        a = area[rows].astype(np.float64)
+        total = float(a.sum())
+        if not total > 0:
+            continue
+        p, nrm = pts[rows].astype(np.float64), oriented[rows].astype(np.float64)
+        if np.linalg.norm(a @ nrm) > _VOLUME_MAX_OPEN * total:
+            continue  # open: the sum depends on the reference point, not on the shape
+        flux = a * np.einsum("ij,ij->i", nrm, p - (a @ p) / total)
+        gross = float(np.abs(flux).sum())
+        if gross > 0:
+            share[c] = float(flux.sum()) / gross
+            if share[c] <= -_VOLUME_MIN_SHARE:
+                flip[c] = -1.0
+    return flip, share
 
 
 def _decisive(votes: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -862,6 +920,18 @@ def orient_normals(
                                       np.take(sign, order), kk, nthreads)
                 info["n_split_flips"] = int(np.count_nonzero(turn < 0))
                 sign = sign * np.take(turn, inverse)
+            # Last, the closed components the grid could not judge (thin plates and shells it
+            # leaks through, noisy ones) and no wall rule oriented: by their enclosed volume.
+            eligible = votes.sum(axis=1) == 0
+            if walled is not None:
+                eligible[walled] = False
+            if eligible.any():
+                vflip, share = _volume_flips(pts, field * sign[:, None], np.take(knn_sq_m, inverse), labels, eligible)
+                sign = sign * vflip[labels]
+                info.update(volume_share=share, volume_flipped_components=np.flatnonzero(vflip < 0))
+            else:
+                info.update(volume_share=np.full(len(votes), np.nan),
+                            volume_flipped_components=np.zeros(0, dtype=np.int64))
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
             sign, conf, n_unsure = _transfer_signs(_core, pts, unit, field * sign[:, None], conf, kk, nthreads)
