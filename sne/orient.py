@@ -125,6 +125,14 @@ Thin walls (mst and auto, `thin_walls=True`, the default)
     component, `double_surface_components`. Two sheets that never cross (a scan scaled
     about the centre of a ball) stay indistinguishable from a hollow shell and keep the
     wall rules.
+    Wall rules that contradict themselves: the outermost points of a shape seen from
+    outside all face out (or, under a wrong global sign, all in). A walled component of
+    500 points or more whose 2 % most extreme points along one axis direction vote out by
+    at least 0.5 (sum v |v| / sum v^2, v = n . direction) and along another in by as much,
+    where the orientation without the wall rules does not, is oriented without them: the
+    wall points were right, but the tree reached the rest from them across crossings the
+    wall test missed (box.STL scanned at 100k points: 55 -> 89 % consistent). Info:
+    `inconsistent_wall_components`. Tiles (`clipped_xy`) look along z only.
     A cloud of more than 2 x `WALL_SAMPLE` points is also tested on a random sample of
     `WALL_SAMPLE` points with their own PCA normals: a wall a few of the cloud's spacings
     thick is 1-2 of the sample's, where the test sees it and its other side, and each
@@ -224,6 +232,16 @@ _NOISY_MIN_PROBES = 100  # of the ~1800 probes: a component of ~6 % of the cloud
 _NOISY_GATE = 3.3
 _NOISY_WALL_Z = 3.5
 _SEAM_MAX_NOISY = 0.05
+# Wall rules that contradict themselves (_inconsistent_walls): a scan of box.STL at 100k points
+# had its wall points right (the sample's, 100 %) and two thirds of the rest wrong, where the
+# tree reached the outer faces from the walls across edges no wall test flagged (55 %
+# consistent, 89 % without the rules). Its extreme points' votes per axis direction were
+# 0.13, -0.22, 1.0, -1.0, -0.96, 0.4; every other walled component of the 10k and 100k
+# benchmark clouds had all six above -0.25 (bench/RESULTS.md, "Wall rules that contradict
+# themselves").
+_EXTREME_SHARE = 0.02
+_EXTREME_MIXED = 0.5
+_EXTREME_MIN_POINTS = 500
 # Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
 _SPLIT_SHARE = 0.2
 _SPLIT_MIN_PIECE = 20  # smaller tree pieces do not decide on their own votes
@@ -603,6 +621,46 @@ def _double_surfaces(core, pts: np.ndarray, unit: np.ndarray, oriented: np.ndarr
     return rate, double
 
 
+def _extreme_votes(pts: np.ndarray, oriented: np.ndarray, rows: np.ndarray, axes) -> np.ndarray:
+    """`(2 len(axes),)` float64 in [-1, 1]: per direction -d, +d of each axis d in `axes`, how
+    the oriented normals `(M, 3)` of the component's `rows` `(R,)` most extreme along it
+    (`_EXTREME_SHARE` of them, as orient_mst's own sign vote) point: sum v |v| / sum v^2 of
+    v = n . direction, +1 when all point outward along it, -1 when all point inward."""
+    r = len(rows)
+    m = max(1, int(_EXTREME_SHARE * r))
+    votes = []
+    for d in axes:
+        part = np.argpartition(pts[rows, d], (m - 1, r - m) if r > m else m - 1)  # both ends in one pass
+        for s, ends in ((-1.0, part[:m]), (1.0, part[r - m:])):
+            v = s * oriented[rows[ends], d].astype(np.float64)
+            weight = float(np.sum(v * v))
+            votes.append(float(np.sum(v * np.abs(v))) / weight if weight > 0 else 0.0)
+    return np.asarray(votes)
+
+
+def _inconsistent_walls(pts: np.ndarray, walled_oriented: np.ndarray, labels: np.ndarray, walled: np.ndarray,
+                        plain_run, axes) -> tuple[np.ndarray, np.ndarray]:
+    """The walled components (labels `(W,)`) whose wall rules contradict themselves at the
+    extremes: the outermost points along one direction point out and along another in
+    (`_extreme_votes` of `walled_oriented` `(M, 3)` reach +`_EXTREME_MIXED` and
+    -`_EXTREME_MIXED`), where the orientation without the rules (`plain_run()`, orient_mst's
+    5-tuple, called only if some component is mixed) does not. Whatever a consistent
+    orientation's global sign, the outermost points of a shape seen from outside all face
+    the same way, out or in. Returns those components `(T,)` int64 and the plain run (None
+    if it did not run)."""
+    def mixed(votes):
+        return votes.max() >= _EXTREME_MIXED and votes.min() <= -_EXTREME_MIXED
+
+    rows_of = {int(c): np.flatnonzero(labels == c) for c in walled}
+    suspects = [c for c, rows in rows_of.items()
+                if len(rows) >= _EXTREME_MIN_POINTS and mixed(_extreme_votes(pts, walled_oriented, rows, axes))]
+    if not suspects:
+        return np.zeros(0, dtype=np.int64), None
+    run = plain_run()
+    take = [c for c in suspects if not mixed(_extreme_votes(pts, run[0], rows_of[c], axes))]
+    return np.asarray(take, dtype=np.int64), run
+
+
 def _take_components(run, labels: np.ndarray, components: np.ndarray, oriented: np.ndarray, conf: np.ndarray,
                      parent: np.ndarray, info: dict) -> None:
     """Overwrite the rows of `components` (labels `(M,)`) in `oriented` `(M, 3)`, `conf` and
@@ -720,6 +778,7 @@ def orient_normals(
     thin_walls: bool = True,
     dipole: bool = True,
     wall_sample: int | None = None,
+    clipped_xy: bool = False,
     return_confidence: bool = False,
     return_info: bool = False,
     drop_invalid: bool = False,
@@ -751,6 +810,9 @@ def orient_normals(
         is also tested for walls on (default `WALL_SAMPLE`, 10k; see the module doc). A part of
         a larger cloud passes its share of the whole cloud's, so that every part looks for
         walls at the density the whole cloud would (`sne.orient_tiles` does).
+    clipped_xy: the points are a piece cut from a larger cloud along x and y (a tile, as
+        `sne.orient_tiles` orients them): the wall rules' consistency check looks at the
+        extremes along z only, for along x and y they are the cut, not the shape's outside.
     return_confidence: also return the per-point confidence `(N,)` float32 in [0, 1].
     return_info: also return a dict (method used, components, graph size, votes, ...;
         mst/auto: `tree_parent` `(N,)` int64, each point's parent row in the spanning forest
@@ -854,6 +916,13 @@ def orient_normals(
             pts_m, unit32, kk, weights, nthreads, bool(thin_walls), hint)
         walled = mst_info.get("wall_components")
         source = mst_info.pop("wall_source", None)
+        plain_runs = []
+
+        def plain_run():  # the same graph without the wall rules, run at most once
+            if not plain_runs:
+                plain_runs.append(_core.orient_mst(pts_m, unit32, kk, weights, nthreads, False, None))
+            return plain_runs[0]
+
         # The seam limit was measured on the plain-cost wall trees; a distance term hides seams.
         seam_oriented = mst_info.pop("wall_first_oriented", oriented_m)
         if walled is not None:
@@ -863,8 +932,7 @@ def orient_normals(
                                             int(mst_info["n_components"]), source, sample, kk, nthreads)
             info.update(wall_seam_rate=rate, double_surface_components=walled[double])
             if double.any():  # those components again without the wall rules (same graph, same labels)
-                _take_components(_core.orient_mst(pts_m, unit32, kk, weights, nthreads, False, None), labels_m,
-                                 walled[double], oriented_m, conf_m, parent_m, mst_info)
+                _take_components(plain_run(), labels_m, walled[double], oriented_m, conf_m, parent_m, mst_info)
                 walled = walled[~double]
                 mst_info["wall_components"] = walled
         probe_rows, probe_score = mst_info.pop("bimodality_rows", None), mst_info.pop("bimodality", None)
@@ -878,6 +946,15 @@ def orient_normals(
                 walled = np.union1d(walled, take)
                 mst_info["wall_components"] = walled
                 info["double_surface_components"] = np.setdiff1d(info["double_surface_components"], take)
+            info["inconsistent_wall_components"] = np.zeros(0, dtype=np.int64)
+            if len(walled):
+                bad, plain = _inconsistent_walls(pts_m, oriented_m, labels_m, walled, plain_run,
+                                                 (2,) if clipped_xy else (0, 1, 2))
+                if len(bad):  # those components as without the wall rules
+                    _take_components(plain, labels_m, bad, oriented_m, conf_m, parent_m, mst_info)
+                    walled = np.setdiff1d(walled, bad)
+                    mst_info["wall_components"] = walled
+                    info["inconsistent_wall_components"] = bad
         oriented = np.take(oriented_m, inverse, axis=0)
         conf = np.take(conf_m, inverse)
         labels = np.take(labels_m, inverse)

@@ -279,7 +279,7 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
     rows, xyz, normals = _tile_normals(plan, t)
     p64 = xyz.astype(np.float64)
     oriented, info = orient_normals(p64, normals, method=spec.method, return_info=True,
-                                    wall_sample=tile_wall_sample(len(rows), int(np.sum(plan.counts))),
+                                    wall_sample=tile_wall_sample(len(rows), int(np.sum(plan.counts))), clipped_xy=True,
                                     **_orient_kwargs(spec, workers))
     comp = np.asarray(info["components"])
     n_comp = int(info["n_components"])
