@@ -421,6 +421,29 @@ constexpr double kProbeSeparation = 0.15;
 // Symmetrised graph: edge {i, j} for j in knn(i), kept once -- by the smaller
 // index when the relation is mutual, else by the point that lists the other.
 // Edges come out in a deterministic order (by i, then neighbour rank).
+// The median over every stride-th graph edge (about `sample` of them) of how far its chord d
+// leaves the two ends' tangent planes, max(|n_a . d|, |n_b . d|) / |d| (sne.dipole.chord_ratio):
+// ~0 on clean smooth sheets, ~0.6 where noise dominates the normals at the graph's scale.
+constexpr size_t kChordSampleEdges = 20000;
+double median_edge_chord(const Graph& g, const float* P, const float* N, size_t sample) {
+  const size_t e_all = g.a.size();
+  if (e_all == 0) return 0.0;
+  const size_t stride = std::max<size_t>(1, e_all / sample);
+  std::vector<float> r;
+  r.reserve(e_all / stride + 1);
+  for (size_t e = 0; e < e_all; e += stride) {
+    const float *pa = P + 3 * size_t(g.a[e]), *pb = P + 3 * size_t(g.b[e]);
+    const float *na = N + 3 * size_t(g.a[e]), *nb = N + 3 * size_t(g.b[e]);
+    const float d[3] = {pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]};
+    const float len = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    const float off = std::max(std::fabs(na[0] * d[0] + na[1] * d[1] + na[2] * d[2]),
+                               std::fabs(nb[0] * d[0] + nb[1] * d[1] + nb[2] * d[2]));
+    r.push_back(len > 0 ? off / len : 0.0f);
+  }
+  std::nth_element(r.begin(), r.begin() + r.size() / 2, r.end());
+  return r[r.size() / 2];
+}
+
 Graph build_graph(const float* p, const float* nr, size_t n, size_t k, int nw, bool walls = false,
                   double wall_z = kWallMinZ) {
   std::vector<uint32_t> nb;
@@ -724,6 +747,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
   uint64_t find_steps = 0, bfs_visits = 0;
   double tree_cost = 0;
   float median_knn_radius = 0;
+  double median_chord = 0;
   float inlier_lo[3] = {P[0], P[1], P[2]}, inlier_hi[3] = {P[0], P[1], P[2]};
   std::vector<int64_t> wall_components;
   std::vector<int64_t> probe_rows;  // thin walls: the bimodality probes (wall_bimodality)
@@ -757,6 +781,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
     probe_rows = std::move(g.probe_rows);
     probe_score = std::move(g.probe_score);
     median_knn_radius = g.median_knn_radius;
+    median_chord = median_edge_chord(g, P, N, kChordSampleEdges);
     if (n > 1) std::copy(g.knn_sq.begin(), g.knn_sq.end(), knn_sq.mutable_data());
     else if (n == 1) knn_sq.mutable_data()[0] = 0.0f;
     // Components of the graph (each weight's forest spans the same ones), labelled in
@@ -1133,6 +1158,7 @@ py::tuple orient_mst(const farray& pts, const farray& nrm, size_t k, const std::
   info["bfs_visits"] = bfs_visits;
   info["tree_cost"] = tree_cost;
   info["median_knn_radius"] = median_knn_radius;
+  info["median_chord"] = median_chord;
   info["knn_sq_radius"] = knn_sq;
   info["inlier_box"] = py::make_tuple(py::make_tuple(inlier_lo[0], inlier_lo[1], inlier_lo[2]),
                                       py::make_tuple(inlier_hi[0], inlier_hi[1], inlier_hi[2]));
@@ -1337,7 +1363,7 @@ void register_orient(py::module_& m) {
         py::arg("distance_weights"), py::arg("workers"), py::arg("thin_walls") = false,
         py::arg("wall_hint") = py::none(), py::arg("wall_z") = kWallMinZ,
         "(N,3), (N,3) unit -> (oriented (N,3) float32, confidence (N,) float32, component (N,) int64, "
-        "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances)): "
+        "parent (N,) int64 (-1 at seeds), info dict (knn_sq_radius: (N,) squared k-th neighbour distances; median_chord: the median over ~20k graph edges of max(|n_a.d|, |n_b.d|) / |d|, d the chord)): "
         "Hoppe MST sign propagation per component, one forest per distance weight (edge cost "
         "1 - |n_i.n_j| + w * d / mean(d)), each component keeping the orientation that contradicts the "
         "fewest of its graph edges (info distance_weight_choice (C,) int64: the index of the weight kept; "

@@ -69,6 +69,16 @@ Methods
         where that sum is at least 0.1 of sum |a_i n_i . (p_i - c)| (a thin plate at 1.2 %
         noise, which the grid leaks through: 12.2 -> 87.8 % outward). Info `volume_share`
         (per component, NaN where not judged), `volume_flipped_components`.
+        Last, on a cloud of more than 2 x `COARSE_SAMPLE` points whose normals are noisy at
+        its own scale (the median chord of its graph's edges, orient_mst's info
+        `median_chord`, at least 0.5 of the way out of the tangent planes: PCA k=30 normals
+        of 100k points at 0.6 % noise and more), a random sample of `COARSE_SAMPLE` points
+        with its own PCA k=30 normals (wider neighbourhoods, less noisy for the sample's
+        spacing) is oriented whole, and each point its nearest sample points vote against
+        by nearly all their weight (`sne.orient_vote`, the votes taken relative to the
+        component's own sign) is turned; not in walled components, nor in pieces of a cloud
+        (`clipped_xy`, whose caller votes: `sne.orient_tiles`). 100k points: ballA high noise
+        93.2 -> 96.9 %. Info `coarse_vote_flips`.
 
 Thin walls (mst and auto, `thin_walls=True`, the default)
     Where a part is thinner than a k-neighbourhood (sheet metal, a shell, a thin plate),
@@ -242,6 +252,15 @@ _SEAM_MAX_NOISY = 0.05
 _EXTREME_SHARE = 0.02
 _EXTREME_MIXED = 0.5
 _EXTREME_MIN_POINTS = 500
+# Coarse vote (_coarse_vote): where noise dominates the cloud's normals at its own scale (the
+# median chord of its graph's edges, orient_mst's info `median_chord`, at least _COARSE_NOISY:
+# PCA k=30 normals of 100k-point clouds measured 0.57-0.64 at 0.6 and 1.2 % noise, at most 0.42
+# without noise or at 0.12 %, on the 56 test clouds of bench/RESULTS.md, "A coarse sample's
+# vote"), a sample of COARSE_SAMPLE points with its own PCA normals, wider and so less noisy
+# for its spacing, is oriented whole, and each point it all but unanimously votes against
+# (`sne.orient_vote.POINT_AGAINST`) is turned: 100k points, ballA high noise 93.2 -> 96.9 %.
+COARSE_SAMPLE = 10_000
+_COARSE_NOISY = 0.5
 # Components whose outward vote splits: two objects a spacing apart (see _segment_flips)
 _SPLIT_SHARE = 0.2
 _SPLIT_MIN_PIECE = 20  # smaller tree pieces do not decide on their own votes
@@ -661,6 +680,30 @@ def _inconsistent_walls(pts: np.ndarray, walled_oriented: np.ndarray, labels: np
     return np.asarray(take, dtype=np.int64), run
 
 
+def _coarse_vote(pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, settled: np.ndarray,
+                 nthreads: int) -> np.ndarray:
+    """Signs `(M,)` float64 (+1 keep, -1 turn) for the oriented normals `(M, 3)` of the points
+    `(M, 3)` (labels `(M,)`) from a `COARSE_SAMPLE`-point random sample's orientation (auto,
+    its own PCA k=`GUIDE_K` normals; see the constants): per component, the sample's votes
+    (`sne.orient_vote.sample_votes`) are taken relative to the component's own global sign
+    (their sum's sign), and a point they are against by `POINT_AGAINST` of their weight is
+    turned, unless its component is in `settled` (walled: the votes would cross its walls)."""
+    from .classical import classical_normals
+    from .orient_vote import POINT_AGAINST, sample_votes
+
+    m = len(pts)
+    pick = np.sort(np.random.default_rng(0).choice(m, COARSE_SAMPLE, replace=False))
+    sp = np.ascontiguousarray(pts[pick])
+    sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
+    sn = np.where((sinfo["status"] == 0)[:, None], sn, oriented[pick]).astype(np.float32)
+    s_oriented = orient_normals(sp, sn, method="auto", workers=nthreads)  # COARSE_SAMPLE points: no vote of its own
+    vote, weight = sample_votes(pts, oriented, sp, s_oriented, nthreads)
+    n_comp = int(labels.max()) + 1
+    vote *= np.where(np.bincount(labels, weights=vote, minlength=n_comp) < 0, -1.0, 1.0)[labels]
+    turn = (vote < -POINT_AGAINST * weight) & ~np.isin(labels, settled)
+    return np.where(turn, -1.0, 1.0)
+
+
 def _take_components(run, labels: np.ndarray, components: np.ndarray, oriented: np.ndarray, conf: np.ndarray,
                      parent: np.ndarray, info: dict) -> None:
     """Overwrite the rows of `components` (labels `(M,)`) in `oriented` `(M, 3)`, `conf` and
@@ -1009,6 +1052,12 @@ def orient_normals(
             else:
                 info.update(volume_share=np.full(len(votes), np.nan),
                             volume_flipped_components=np.zeros(0, dtype=np.int64))
+            info["coarse_vote_flips"] = 0
+            if not clipped_xy and m > 2 * COARSE_SAMPLE and mst_info["median_chord"] >= _COARSE_NOISY:
+                turn = _coarse_vote(pts, field * sign[:, None], labels,
+                                    walled if walled is not None else np.zeros(0, dtype=np.int64), nthreads)
+                sign = sign * turn
+                info["coarse_vote_flips"] = int(np.count_nonzero(turn < 0))
             info.update(method="auto", outward_votes=votes, flipped_components=np.flatnonzero(flip < 0))
         if guide_arr is not None:  # signs found on the guide: transfer them to the normals
             sign, conf, n_unsure = _transfer_signs(_core, pts, unit, field * sign[:, None], conf, kk, nthreads)

@@ -15,7 +15,7 @@ How
     2. Each tile's interior is oriented on its own by the same method (the thin-wall rules
        at full density; for auto also its dipole step), which fixes its signs up to one per
        connected component of the tile's graph. Each such component then takes the sign its
-       points vote for: a point's vote is ``sum_j w_j (n_i . m_j)`` over its `VOTE_K` nearest
+       points vote for (`sne.orient_vote`): a point's vote is ``sum_j w_j (n_i . m_j)`` over its `VOTE_K` nearest
        sample points j (oriented normals m_j), where ``w_j`` falls from 1 to 0 as the chord
        p_i - p_j leaves j's tangent plane (sine 0 -> `SIDE_LIMIT`): across a thin wall, the
        other face's sample points, whose normals are opposite, weigh little or nothing.
@@ -57,15 +57,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .orient_vote import POINT_AGAINST, VOTE_K, sample_votes
+
 __all__ = ["ORIENT_SAMPLE", "OrientSpec", "orient_tiles", "orient_tile", "sample_points_for", "oriented_file"]
 
 ORIENT_SAMPLE = 1_000_000  # points oriented whole (a 1M-point orientation takes ~2-3 s, ~0.5 GB)
-VOTE_K = 4  # nearest sample points voting for a tile point's sign
-SIDE_LIMIT = 0.5  # sine of a chord out of a sample point's tangent plane at which its vote falls to 0
 _SAMPLE_SEED = 0x5A17
 _SAMPLE_BYTES = 48  # a sample point's rows, coordinates (float32 and float64) and normals, beyond the orientation
 _MIN_SAMPLE = 10_000
-_QUERY_CHUNK = 1 << 18  # tile points per vote query (bounds the (chunk, VOTE_K, 3) buffers)
 # A segment of a tile (`_segments`) of at least SEGMENT_MIN points is turned when the
 # sample's votes against it outweigh those for it by this share of their total weight.
 # Smaller segments and closer votes keep the tile's own signs: at high noise most segments
@@ -76,12 +75,7 @@ _QUERY_CHUNK = 1 << 18  # tile points per vote query (bounds the (chunk, VOTE_K,
 # decimated-max med noise from 93.33 to 90.14 %.
 SEGMENT_MIN = 50
 SEGMENT_AGAINST = 0.5
-# Then a single point is turned where its own vote is against it by this share of its weight:
-# at high noise a tile's forest is wrong in pieces too small or split to be segments, which
-# the sample, less noisy for its spacing, gets right (300k points, 30k sample: decimated-max
-# high noise 66.51 -> 77.34 %, whole-cloud run 77.60; torus high 76.27 -> 80.53; box.STL low
-# 92.97 -> 95.90); it costs 1-2 points at med noise (ballA 94.79 -> 93.37), less than at 0.5.
-POINT_AGAINST = 0.9
+# Then single points the sample all but unanimously votes against: `sne.orient_vote.POINT_AGAINST`.
 TILE_WALL_SAMPLE_MIN = 1000  # fewer points than that make no wall test (tiles of a very large cloud)
 WALL_TRUST = 0.9  # agreement with the sample at its points that a walled tile component needs for those steps
 
@@ -196,28 +190,6 @@ def _orient_sample(plan, spec: OrientSpec, threads, log) -> dict:
     return meta
 
 
-def _votes(xyz: np.ndarray, oriented: np.ndarray, s_xyz: np.ndarray, s_nrm: np.ndarray,
-           workers: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each tile point's vote for its current sign, `(m,)` float64 (see the module doc), and
-    the votes' total weight ``sum_j w_j |n_i . m_j|`` `(m,)` (a unanimous vote: +-weight)."""
-    from .knn import KDTree
-
-    tree = KDTree(s_xyz)
-    kk = min(VOTE_K, len(s_xyz))
-    out, total = np.zeros(len(xyz)), np.zeros(len(xyz))
-    for a in range(0, len(xyz), _QUERY_CHUNK):
-        p, n = xyz[a:a + _QUERY_CHUNK].astype(np.float64), oriented[a:a + _QUERY_CHUNK].astype(np.float64)
-        d, j = tree.query(p, k=kk, workers=workers)
-        m = s_nrm[j].astype(np.float64)  # (c, K, 3)
-        chord = p[:, None, :] - s_xyz[j].astype(np.float64)
-        sine = np.abs(np.einsum("ckd,ckd->ck", chord, m)) / np.maximum(d, 1e-30)
-        w = np.clip(1.0 - sine / SIDE_LIMIT, 0.0, 1.0)
-        c = np.einsum("cd,ckd->ck", n, m)
-        out[a:a + _QUERY_CHUNK] = np.einsum("ck,ck->c", w, c)
-        total[a:a + _QUERY_CHUNK] = np.einsum("ck,ck->c", w, np.abs(c))
-    return out, total
-
-
 def _segments(pts: np.ndarray, oriented: np.ndarray, parent: np.ndarray) -> np.ndarray:
     """`(m,)` int64 segment of each point: the subtrees of the tile's spanning forest
     `parent` `(m,)` (-1 at roots) left when the edges whose oriented normals disagree
@@ -297,7 +269,7 @@ def orient_tile(plan, t: int, spec: OrientSpec, threads: int | None = None) -> d
     near, s_nrm_near = near[ok], s_nrm_near[ok]
     vote, weight = np.zeros(len(rows)), np.zeros(len(rows))
     if near.size and keep.any():
-        vote[keep], weight[keep] = _votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near, workers)
+        vote[keep], weight[keep] = sample_votes(xyz[keep], oriented[keep], np.asarray(s_xyz[near]), s_nrm_near, workers)
     # `turn` (m,): each point's sign relative to the tile's own orientation, step by step.
     total = np.bincount(comp[keep], weights=vote[keep], minlength=n_comp)
     flip = np.where(total < 0, -1.0, 1.0)

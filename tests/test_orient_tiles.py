@@ -13,6 +13,7 @@ from synthetic import noisy_slab, thin_slab
 import sne
 import sne.orient as orient_module
 import sne.orient_tiles as ot
+import sne.orient_vote as ov
 from sne import io as sio
 from sne.cli import main
 from sne.tiles import estimate_normals_file
@@ -167,13 +168,13 @@ def test_a_component_wholly_inside_its_tile_keeps_its_signs(objects, tmp_path, m
 
 def brute_votes(xyz, oriented, s_xyz, s_nrm):
     d = np.linalg.norm(xyz[:, None, :] - s_xyz[None], axis=2)
-    j = np.argsort(d, axis=1)[:, :ot.VOTE_K]
+    j = np.argsort(d, axis=1)[:, :ov.VOTE_K]
     out, total = np.zeros(len(xyz)), np.zeros(len(xyz))
     for i in range(len(xyz)):
         for jj in j[i]:
             chord = xyz[i] - s_xyz[jj]
             sine = abs(chord @ s_nrm[jj]) / np.linalg.norm(chord)
-            w = max(0.0, 1.0 - sine / ot.SIDE_LIMIT)
+            w = max(0.0, 1.0 - sine / ov.SIDE_LIMIT)
             out[i] += w * (oriented[i] @ s_nrm[jj])
             total[i] += w * abs(oriented[i] @ s_nrm[jj])
     return out, total
@@ -186,7 +187,7 @@ def test_votes_equal_brute_force():
     s_nrm /= np.linalg.norm(s_nrm, axis=1, keepdims=True)
     xyz = rng.uniform(-1, 1, (200, 3)).astype(np.float32)
     oriented = rng.standard_normal((200, 3)).astype(np.float32)
-    got, got_w = ot._votes(xyz, oriented, s_xyz, s_nrm, 2)
+    got, got_w = ov.sample_votes(xyz, oriented, s_xyz, s_nrm, 2)
     ref, ref_w = brute_votes(xyz.astype(np.float64), oriented.astype(np.float64), s_xyz.astype(np.float64),
                              s_nrm.astype(np.float64))
     assert np.allclose(got, ref, atol=1e-6) and np.allclose(got_w, ref_w, atol=1e-6) and (ref != 0).mean() > 0.5
@@ -205,10 +206,10 @@ def test_votes_of_a_thin_plates_other_face_count_less():
     up, down = np.tile([0, 0, 1.0], (n // 4, 1)), np.tile([0, 0, -1.0], (n // 4, 1))
     s_nrm = np.vstack([up, down]).astype(np.float32)
     q = np.vstack([top[1::4], bottom[1::4]]).astype(np.float32)
-    assert (ot._votes(q, np.vstack([up, down]).astype(np.float32), s_xyz, s_nrm, 1)[0] > 0).mean() > 0.98
+    assert (ov.sample_votes(q, np.vstack([up, down]).astype(np.float32), s_xyz, s_nrm, 1)[0] > 0).mean() > 0.98
     # without the side weight the other face's points cancel or turn many votes (0.41 here)
     d = np.linalg.norm(q[:, None] - s_xyz[None], axis=2)
-    nearest = np.argsort(d, axis=1)[:, :ot.VOTE_K]
+    nearest = np.argsort(d, axis=1)[:, :ov.VOTE_K]
     plain = np.einsum("id,ikd->i", np.vstack([up, down]), s_nrm[nearest])
     assert (plain <= 0).mean() > 0.3
 
