@@ -247,7 +247,7 @@ _SEAM_MAX_NOISY = 0.05
 # tree reached the outer faces from the walls across edges no wall test flagged (55 %
 # consistent, 89 % without the rules). Its extreme points' votes per axis direction were
 # 0.13, -0.22, 1.0, -1.0, -0.96, 0.4; every other walled component of the 10k and 100k
-# benchmark clouds had all six above -0.25 (bench/RESULTS.md, "Wall rules that contradict
+# benchmark clouds had none below -0.25 (bench/RESULTS.md, "Wall rules that contradict
 # themselves").
 _EXTREME_SHARE = 0.02
 _EXTREME_MIXED = 0.5
