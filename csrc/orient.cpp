@@ -292,26 +292,26 @@ std::vector<float> centroid_sides(const float* p, const float* nr, size_t n, siz
 // rows (M,): the probed points; score (M,): their separations.
 void wall_bimodality(const LeafTree& tree, const float* P, const float* N, size_t n, size_t probes, size_t k,
                      double min_separation, int nw, std::vector<int64_t>& rows, std::vector<double>& score) {
-    const uint32_t* id = tree.ids();
-    const size_t L = tree.leaves();
-    const size_t M = std::min(probes, L);
-    std::vector<size_t> first(M + 1, 0);  // probe s covers output rows first[s] .. first[s + 1]
-    for (size_t s = 0; s < M; ++s) {
+  const uint32_t* id = tree.ids();
+  const size_t L = tree.leaves();
+  const size_t M = std::min(probes, L);
+  std::vector<size_t> first(M + 1, 0);  // probe s covers output rows first[s] .. first[s + 1]
+  for (size_t s = 0; s < M; ++s) {
+    const size_t j = std::min(L - 1, static_cast<size_t>((double(s) + 0.5) * double(L) / double(M)));
+    first[s + 1] = first[s] + (j + 1 < L ? tree.leaf_begin(j + 1) : n) - tree.leaf_begin(j);
+  }
+  rows.resize(first[M]);
+  score.assign(first[M], 0.0);
+  const size_t K = k + 1, kq = k + 1;
+  parallel_for(M, nw, 8, [&](size_t lo, size_t hi) {
+    LeafTree::Batch b;
+    std::vector<uint32_t> nb(K);
+    std::vector<double> o(K), uu(K), vv(K), res(K), sorted(K), c1(K + 1), c2(K + 1);
+    std::vector<size_t> order(K);
+    for (size_t s = lo; s < hi; ++s) {
       const size_t j = std::min(L - 1, static_cast<size_t>((double(s) + 0.5) * double(L) / double(M)));
-      first[s + 1] = first[s] + (j + 1 < L ? tree.leaf_begin(j + 1) : n) - tree.leaf_begin(j);
-    }
-    rows.resize(first[M]);
-    score.assign(first[M], 0.0);
-    const size_t K = k + 1, kq = k + 1;
-    parallel_for(M, nw, 8, [&](size_t lo, size_t hi) {
-      LeafTree::Batch b;
-      std::vector<uint32_t> nb(K);
-      std::vector<double> o(K), uu(K), vv(K), res(K), sorted(K), c1(K + 1), c2(K + 1);
-      std::vector<size_t> order(K);
-      for (size_t s = lo; s < hi; ++s) {
-        const size_t j = std::min(L - 1, static_cast<size_t>((double(s) + 0.5) * double(L) / double(M)));
-        tree.search_leaf(j, kq, b);
-        for (size_t lane = 0; lane < b.m; ++lane) {
+      tree.search_leaf(j, kq, b);
+      for (size_t lane = 0; lane < b.m; ++lane) {
         const size_t out = first[s] + lane;
         const size_t i = id[tree.leaf_begin(j) + lane];
         rows[out] = static_cast<int64_t>(i);
@@ -407,9 +407,9 @@ void wall_bimodality(const LeafTree& tree, const float* P, const float* N, size_
         }
         if (2 * parallel < far) continue;
         score[out] = best_sep / std::sqrt(std::max(best_ss / double(K - 2), 1e-300));
-        }
       }
-    });
+    }
+  });
 }
 
 // The bimodality probes orient_mst(thin_walls) runs on its graph's tree (info

@@ -455,6 +455,20 @@ def _segment_flips(core, pts: np.ndarray, unit: np.ndarray, parent: np.ndarray, 
     return piece_sign[seg]
 
 
+def _pca_sample(pts: np.ndarray, normals: np.ndarray, size: int, nthreads: int):
+    """A random sample of `size` of the points `(M, 3)` (seeded: the same rows every run) with
+    its own PCA k=`GUIDE_K` normals, over the sample's wider neighbourhoods: `(indices (size,)
+    int64 sorted, points (size, 3), normals (size, 3) float32)`; where a neighbourhood has no
+    plane, the point keeps its row of `normals` `(M, 3)`."""
+    from .classical import classical_normals
+
+    pick = np.sort(np.random.default_rng(0).choice(len(pts), size, replace=False))
+    sp = np.ascontiguousarray(pts[pick])
+    sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
+    sn = np.ascontiguousarray(np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32))
+    return pick, sp, sn
+
+
 def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int, size: int = WALL_SAMPLE):
     """`(hint, sample, noisy_hint)`: hint (N,) float32 wall thresholds (NaN off walls, see `_core.orient_walls`) found on
     a random `size`-point sample with its own PCA normals, passed to every cloud point whose nearest sample point
@@ -463,16 +477,11 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int,
     (size,) int64 sorted, their normals (size, 3) float32)`; noisy_hint: the same from the wall test at
     `_NOISY_WALL_Z` where the sample's bimodality probes reach `_NOISY_GATE` (noisy walls, see the constants), else
     None. `(None, None, None)` when the sample has no walls at either test."""
-    from .classical import classical_normals
-
     m = pts.shape[0]
-    pick = np.sort(np.random.default_rng(0).choice(m, size, replace=False))
-    sp = np.ascontiguousarray(pts[pick])
     # The sample's own PCA normals: fitted over the sample's wider neighbourhoods they are as
     # smooth as the wall test expects at that spacing (with the cloud's k=30 normals of 100k
     # points it found 432 wall points on box.STL low noise, with these 4851).
-    sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
-    sn = np.ascontiguousarray(np.where((sinfo["status"] == 0)[:, None], sn, normals[pick]).astype(np.float32))
+    pick, sp, sn = _pca_sample(pts, normals, size, nthreads)
     _, score = core.orient_wall_bimodality(sp, sn, workers=nthreads)  # orient_mst's probes
     noisy = len(score) >= _NOISY_MIN_PROBES and float(np.median(score)) >= _NOISY_GATE
     tests = [core.orient_walls(sp, sn, nthreads)] + ([core.orient_walls(sp, sn, nthreads, _NOISY_WALL_Z)] if noisy else [])
@@ -493,21 +502,27 @@ def _sample_wall_hint(core, pts: np.ndarray, normals: np.ndarray, nthreads: int,
     return hints[0], (pick, sn), (hints[1] if noisy else None)
 
 
-def _volume_flips(pts: np.ndarray, oriented: np.ndarray, area: np.ndarray, labels: np.ndarray,
-                  eligible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _volume_flips(pts: np.ndarray, normals: np.ndarray, sign: np.ndarray, area: np.ndarray, area_row: np.ndarray,
+                  labels: np.ndarray, eligible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The signed-volume check of the `eligible` `(C,)` bool components (labels `(M,)`) over
-    points `(M, 3)`, oriented normals `(M, 3)` and per-point areas `(M,)` (any common scale):
-    `(flip (C,) float64 -1 where a closed component encloses a negative volume, else +1,
-    share (C,) float64)`, share = sum a n . (p - c) / sum |a n . (p - c)| about the
-    component's area-weighted centroid c (NaN where not judged). A component is judged when
-    it is eligible, has `_VOLUME_MIN_POINTS`, and is closed by its vector area
-    (|sum a n| / sum a <= `_VOLUME_MAX_OPEN`); it flips when share <= -`_VOLUME_MIN_SHARE`."""
+    points `(M, 3)` and oriented normals ``normals * sign`` (`(M, 3)`, `(M,)`), point i's area
+    (any common scale) being ``area[area_row[i]]`` (orient_mst's `knn_sq_radius` in Morton
+    order, and the rows' Morton positions): `(flip (C,) float64 -1 where a closed component
+    encloses a negative volume, else +1, share (C,) float64)`, share = sum a n . (p - c) /
+    sum |a n . (p - c)| about the component's area-weighted centroid c (NaN where not judged).
+    A component is judged when it is eligible, has `_VOLUME_MIN_POINTS`, and is closed by its
+    vector area (|sum a n| / sum a <= `_VOLUME_MAX_OPEN`); it flips when share <=
+    -`_VOLUME_MIN_SHARE`. Only the judged components' rows are read."""
     n_comp = len(eligible)
     flip = np.ones(n_comp)
     share = np.full(n_comp, np.nan)
+    if not eligible.any():
+        return flip, share
     sizes = np.bincount(labels, minlength=n_comp)
     judged = eligible & (sizes >= _VOLUME_MIN_POINTS)
     cand = np.flatnonzero(judged)
+    if not len(cand):
+        return flip, share
     if len(cand) == 1 and sizes[cand[0]] == len(labels):
         groups = [(cand[0], slice(None))]
     else:  # the candidates' rows grouped by label: one sort, however many components
@@ -517,11 +532,12 @@ def _volume_flips(pts: np.ndarray, oriented: np.ndarray, area: np.ndarray, label
     # a component at a time, whole-array sums: 9 weighted bincounts took 110 ms on a
     # 1M-point component, these 40 ms
     for c, rows in groups:
-        a = area[rows].astype(np.float64)
+        a = np.take(area, area_row[rows]).astype(np.float64)
         total = float(a.sum())
         if not total > 0:
             continue
-        p, nrm = pts[rows].astype(np.float64), oriented[rows].astype(np.float64)
+        p = pts[rows].astype(np.float64)
+        nrm = normals[rows].astype(np.float64) * sign[rows, None]
         if np.linalg.norm(a @ nrm) > _VOLUME_MAX_OPEN * total:
             continue  # open: the sum depends on the reference point, not on the shape
         flux = a * np.einsum("ij,ij->i", nrm, p - (a @ p) / total)
@@ -688,14 +704,9 @@ def _coarse_vote(pts: np.ndarray, oriented: np.ndarray, labels: np.ndarray, sett
     (`sne.orient_vote.sample_votes`) are taken relative to the component's own global sign
     (their sum's sign), and a point they are against by `POINT_AGAINST` of their weight is
     turned, unless its component is in `settled` (walled: the votes would cross its walls)."""
-    from .classical import classical_normals
     from .orient_vote import POINT_AGAINST, sample_votes
 
-    m = len(pts)
-    pick = np.sort(np.random.default_rng(0).choice(m, COARSE_SAMPLE, replace=False))
-    sp = np.ascontiguousarray(pts[pick])
-    sn, sinfo = classical_normals(sp, "pca", k=GUIDE_K, workers=nthreads, return_info=True)
-    sn = np.where((sinfo["status"] == 0)[:, None], sn, oriented[pick]).astype(np.float32)
+    _, sp, sn = _pca_sample(pts, oriented, COARSE_SAMPLE, nthreads)
     s_oriented = orient_normals(sp, sn, method="auto", workers=nthreads)  # COARSE_SAMPLE points: no vote of its own
     vote, weight = sample_votes(pts, oriented, sp, s_oriented, nthreads)
     n_comp = int(labels.max()) + 1
@@ -1045,13 +1056,9 @@ def orient_normals(
             eligible = votes.sum(axis=1) == 0
             if walled is not None:
                 eligible[walled] = False
-            if eligible.any():
-                vflip, share = _volume_flips(pts, field * sign[:, None], np.take(knn_sq_m, inverse), labels, eligible)
-                sign = sign * vflip[labels]
-                info.update(volume_share=share, volume_flipped_components=np.flatnonzero(vflip < 0))
-            else:
-                info.update(volume_share=np.full(len(votes), np.nan),
-                            volume_flipped_components=np.zeros(0, dtype=np.int64))
+            vflip, share = _volume_flips(pts, field, sign, knn_sq_m, inverse, labels, eligible)
+            sign = sign * vflip[labels]
+            info.update(volume_share=share, volume_flipped_components=np.flatnonzero(vflip < 0))
             info["coarse_vote_flips"] = 0
             if not clipped_xy and m > 2 * COARSE_SAMPLE and mst_info["median_chord"] >= _COARSE_NOISY:
                 turn = _coarse_vote(pts, field * sign[:, None], labels,

@@ -15,8 +15,8 @@ How
     2. Each tile's interior is oriented on its own by the same method (the thin-wall rules
        at full density; for auto also its dipole step), which fixes its signs up to one per
        connected component of the tile's graph. Each such component then takes the sign its
-       points vote for (`sne.orient_vote`): a point's vote is ``sum_j w_j (n_i . m_j)`` over its `VOTE_K` nearest
-       sample points j (oriented normals m_j), where ``w_j`` falls from 1 to 0 as the chord
+       points vote for (`sne.orient_vote`): a point's vote is ``sum_j w_j (n_i . m_j)`` over
+       its `VOTE_K` nearest sample points j (oriented normals m_j), where ``w_j`` falls from 1 to 0 as the chord
        p_i - p_j leaves j's tangent plane (sine 0 -> `SIDE_LIMIT`): across a thin wall, the
        other face's sample points, whose normals are opposite, weigh little or nothing.
        Then each segment of the tile's spanning forest (the subtrees between its weak or

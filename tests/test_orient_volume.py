@@ -16,6 +16,11 @@ def _sphere(n, rng, centre=(0.0, 0.0, 0.0), radius=1.0):
     return np.asarray(centre) + radius * d, d
 
 
+def _flips(pts, nrm, area, labels, eligible):
+    """`_volume_flips` with unit signs and the areas in row order."""
+    return _volume_flips(pts, nrm, np.ones(len(pts)), area, np.arange(len(pts)), labels, eligible)
+
+
 def _reference(pts, nrm, area, labels, eligible):
     """Per component, with loops: the vector area, the centroid and the flux about it."""
     flip = np.ones(len(eligible))
@@ -48,7 +53,13 @@ def test_volume_flips_matches_loops():
     nrm[upper] *= -1.0
     area = rng.uniform(0.5, 1.5, len(pts))
     eligible = np.array([True, True, True])
-    flip, share = _volume_flips(pts.astype(np.float32), nrm.astype(np.float32), area, labels, eligible)
+    # the signs apart and the areas through a permutation, as orient_normals passes them
+    sign = np.where(rng.random(len(pts)) < 0.5, -1.0, 1.0)
+    perm = rng.permutation(len(pts))
+    spread = np.empty_like(area)
+    spread[perm] = area
+    flip, share = _volume_flips(pts.astype(np.float32), (nrm * sign[:, None]).astype(np.float32), sign, spread, perm,
+                                labels, eligible)
     ref_flip, ref_share = _reference(pts, nrm, area, labels, eligible)
     np.testing.assert_array_equal(flip, ref_flip)
     np.testing.assert_allclose(share, ref_share, rtol=1e-5, atol=1e-6, equal_nan=True)
@@ -65,9 +76,9 @@ def test_volume_flips_skips_open_small_and_ineligible_components():
     nrm = np.vstack([hemi_n, small_n, -n])
     labels = np.repeat(np.arange(3), [len(hemi_p), len(small_p), len(p)])
     area = np.ones(len(pts))
-    flip, share = _volume_flips(pts, nrm, area, labels, np.array([True, True, False]))
+    flip, share = _flips(pts, nrm, area, labels, np.array([True, True, False]))
     assert flip.tolist() == [1.0, 1.0, 1.0] and np.isnan(share).all()
-    flip, share = _volume_flips(pts, nrm, area, labels, np.array([True, True, True]))
+    flip, share = _flips(pts, nrm, area, labels, np.array([True, True, True]))
     assert flip.tolist() == [1.0, 1.0, -1.0] and share[2] < -0.95
 
 
@@ -75,7 +86,7 @@ def test_volume_flips_keeps_a_coin_toss():
     rng = np.random.default_rng(5)
     p, n = _sphere(5000, rng)
     n *= np.where(rng.random(len(n)) < 0.5, -1.0, 1.0)[:, None]  # no sign to speak of
-    flip, share = _volume_flips(p, n, np.ones(len(p)), np.zeros(len(p), dtype=np.int64), np.array([True]))
+    flip, share = _flips(p, n, np.ones(len(p)), np.zeros(len(p), dtype=np.int64), np.array([True]))
     assert abs(share[0]) < _VOLUME_MIN_SHARE and flip[0] == 1.0
 
 
